@@ -1,0 +1,92 @@
+"""The FR3 rigid-body model for the controller: Pinocchio model + preallocated data.
+
+The controller sees the 7-DOF arm; the fingers are locked (their mass is lumped into the hand),
+which is what the real robot's model does too. The full 9-DOF model, fingers included, is
+available for checks against the simulator.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from mori.description import fr3, fr3_urdf
+
+ARM_DOF = 7
+
+
+def load_full_model(urdf: Path | None = None) -> pin.Model:
+    """The 9-DOF FR3 + hand model (arm joints, then the two finger joints), armature included."""
+    model = pin.buildModelFromUrdf(str(urdf or fr3_urdf()))
+    armature = np.zeros(model.nv)
+    for i, name in enumerate(fr3.JOINT_NAMES):
+        armature[model.joints[model.getJointId(name)].idx_v] = fr3.ARM_JOINTS[i].armature
+    model.armature = armature
+    return model
+
+
+def load_arm_model(urdf: Path | None = None, finger_width: float = 0.0) -> pin.Model:
+    """The 7-DOF arm model with the fingers locked at ``finger_width`` (total, m)."""
+    full = load_full_model(urdf)
+    q_lock = pin.neutral(full)
+    lock_ids = []
+    for name in fr3.FINGER_JOINT_NAMES:
+        jid = full.getJointId(name)
+        q_lock[full.joints[jid].idx_q] = 0.5 * finger_width
+        lock_ids.append(jid)
+    arm = pin.buildReducedModel(full, lock_ids, q_lock)
+    arm.armature = np.array([j.armature for j in fr3.ARM_JOINTS])
+    return arm
+
+
+class Fr3Model:
+    """Kinematics and dynamics of the arm at one state, recomputed in place by :meth:`update`.
+
+    After ``update(q, dq)`` the attributes hold (all in the base frame):
+
+    - ``p_tcp`` (3,) TCP position, m; ``R_tcp`` (3, 3) TCP orientation.
+    - ``J`` (6, 7) TCP Jacobian, LOCAL_WORLD_ALIGNED: rows are [linear; angular] velocity.
+    - ``M`` (7, 7) joint-space mass matrix with armature, kg m^2; ``Minv`` its inverse.
+    - ``coriolis`` (7,) C(q, dq) dq, Nm (gravity is left out: the robot compensates it).
+    - ``gravity`` (7,) g(q), Nm.
+    """
+
+    def __init__(self, urdf: Path | None = None, *, finger_width: float = 0.0) -> None:
+        self.model = load_arm_model(urdf, finger_width)
+        self.data = self.model.createData()
+        if not self.model.existFrame(fr3.TCP_FRAME):
+            raise ValueError(f"model has no frame {fr3.TCP_FRAME!r}")
+        self.tcp_frame_id = self.model.getFrameId(fr3.TCP_FRAME)
+        self.q_min = self.model.lowerPositionLimit.copy()
+        self.q_max = self.model.upperPositionLimit.copy()
+        data = self.data
+        # Views into Pinocchio's data: they follow every update without a copy.
+        pin.computeAllTerms(self.model, data, pin.neutral(self.model), np.zeros(ARM_DOF))
+        pin.updateFramePlacement(self.model, data, self.tcp_frame_id)
+        oMf = data.oMf[self.tcp_frame_id]
+        self.p_tcp = oMf.translation
+        self.R_tcp = oMf.rotation
+        self.M = data.M
+        self.gravity = data.g
+        self._nle = data.nle
+        self.J = np.zeros((6, ARM_DOF))
+        self.Minv = np.eye(ARM_DOF)
+        self.coriolis = np.zeros(ARM_DOF)
+
+    def update(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Recompute every attribute at (q, dq)."""
+        model, data = self.model, self.data
+        pin.computeAllTerms(model, data, q, dq)
+        pin.updateFramePlacement(model, data, self.tcp_frame_id)
+        self.J[:] = pin.getFrameJacobian(model, data, self.tcp_frame_id, pin.LOCAL_WORLD_ALIGNED)
+        self.Minv[:] = pin.computeMinverse(model, data, q)
+        np.subtract(self._nle, self.gravity, out=self.coriolis)
+
+    def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TCP (position, rotation) at q, computed on a separate data (the cache is untouched)."""
+        data = self.model.createData()
+        pin.framesForwardKinematics(self.model, data, q)
+        oMf = data.oMf[self.tcp_frame_id]
+        return oMf.translation.copy(), oMf.rotation.copy()

@@ -1,0 +1,284 @@
+"""The torque QP solved every 1 ms tick with OSQP's native API.
+
+    min_{tau, s}  ||tau - tau_imp||^2_W + w_s ||s||^2
+    s.t.          ddq_lo <= M^-1 (tau - c) + s <= ddq_hi      (joint position + velocity limits)
+                  tau_lo <= tau <= tau_hi                      (torque limits and torque rate)
+
+ddq = M^-1 (tau - c) is the joint acceleration the torque produces (gravity is compensated by
+the robot); its bounds bring each joint's velocity, within a short horizon, inside a
+position-dependent limit: the FR3's own shrinking velocity limit (fr3.md) and a braking curve
+that stops the joint a margin short of its position limit. The slacks s make every instance
+feasible: the torque box is never empty because the previous command always lies inside it.
+The coupling through M^-1 is the point; a box alone would be a clip.
+
+Matrices are allocated once, updated in place and warm-started. The iteration count and the
+wall time are bounded; on any failure the torque falls back to the impedance torque clipped to
+the box, and the reason is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from mori.control.model import ARM_DOF
+from mori.description import fr3
+from mori.errors import ConfigError
+
+N = ARM_DOF
+_SOLVED = (int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+
+
+@dataclass(frozen=True)
+class TorqueQpConfig:
+    """Limits and solver settings of the torque QP."""
+
+    tau_max: tuple[float, ...] = tuple(float(v) for v in fr3.TAU_MAX)
+    """Torque limit per joint, Nm."""
+    dtau_max_per_tick: float = 0.5
+    """Largest change of the commanded torque per tick, Nm (the robot's reflex is 1 Nm/ms)."""
+    velocity_horizon_s: float = 0.005
+    """Horizon over which a velocity excess must be removed, s."""
+    brake_acceleration: float = 5.0
+    """Deceleration of the braking curve that keeps joints off their position limits, rad/s^2."""
+    position_margin: float = 0.01
+    """Distance short of each position limit at which the braking curve reaches zero speed, rad."""
+    velocity_scale: float = 1.0
+    """Fraction of the FR3 velocity limits to enforce."""
+    torque_weight: float = 1.0
+    """W in the objective (same for every joint)."""
+    slack_weight: float = 1e3
+    """w_s: price of violating a joint-limit row, per (rad/s^2)^2."""
+    max_iter: int = 200
+    """OSQP iteration bound."""
+    time_budget_s: float = 4e-4
+    """OSQP wall-time bound per solve, s."""
+    eps: float = 1e-5
+    """OSQP absolute and relative tolerance."""
+
+    def __post_init__(self) -> None:
+        if len(self.tau_max) != N or not all(np.isfinite(t) and t > 0 for t in self.tau_max):
+            raise ConfigError(f"tau_max must be {N} positive numbers, got {self.tau_max!r}")
+        for name in (
+            "dtau_max_per_tick",
+            "velocity_horizon_s",
+            "brake_acceleration",
+            "velocity_scale",
+            "torque_weight",
+            "slack_weight",
+            "time_budget_s",
+            "eps",
+        ):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        if self.position_margin < 0 or self.max_iter < 1:
+            raise ConfigError("position_margin must be >= 0 and max_iter >= 1")
+
+
+def velocity_limits(q: np.ndarray, *, margin: float, brake: float, scale: float = 1.0):
+    """Position-dependent joint velocity bounds (lo <= 0 <= hi), rad/s.
+
+    The FR3's published shrinking limit, intersected with a braking curve that reaches zero
+    speed ``margin`` short of each position limit.
+    """
+    up_room = np.maximum(0.0, fr3.DQ_LIMIT_A_UPPER - q)
+    lo_room = np.maximum(0.0, q - fr3.DQ_LIMIT_A_LOWER)
+    hi = np.minimum(
+        scale * fr3.DQ_MAX, np.maximum(0.0, -fr3.DQ_LIMIT_C + np.sqrt(fr3.DQ_LIMIT_K * up_room))
+    )
+    lo = np.minimum(
+        scale * fr3.DQ_MAX, np.maximum(0.0, -fr3.DQ_LIMIT_C + np.sqrt(fr3.DQ_LIMIT_K * lo_room))
+    )
+    hi = np.minimum(hi, np.sqrt(2.0 * brake * np.maximum(0.0, fr3.Q_MAX - margin - q)))
+    lo = np.minimum(lo, np.sqrt(2.0 * brake * np.maximum(0.0, q - fr3.Q_MIN - margin)))
+    return -lo, hi
+
+
+class VelocityBounds:
+    """:func:`velocity_limits` evaluated on a stacked [q; -q] vector, allocation-free.
+
+    Mirroring the lower side makes both sides one computation (half the numpy calls).
+    Returns (hi, lo_mag): hi (7,) >= 0 and lo_mag (7,) >= 0, the bound being [-lo_mag, hi].
+    """
+
+    def __init__(self, *, margin: float, brake: float, scale: float = 1.0) -> None:
+        self.a = np.r_[fr3.DQ_LIMIT_A_UPPER, -fr3.DQ_LIMIT_A_LOWER]
+        self.k = np.r_[fr3.DQ_LIMIT_K, fr3.DQ_LIMIT_K]
+        self.c = np.r_[fr3.DQ_LIMIT_C, fr3.DQ_LIMIT_C]
+        self.vmax = scale * np.r_[fr3.DQ_MAX, fr3.DQ_MAX]
+        self.stop = np.r_[fr3.Q_MAX - margin, -(fr3.Q_MIN + margin)]
+        self.two_brake = 2.0 * brake
+        self.x = np.zeros(2 * N)
+        self.v = np.zeros(2 * N)
+        self._t = np.zeros(2 * N)
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        x, v, t = self.x, self.v, self._t
+        x[:N] = q
+        np.negative(q, out=x[N:])
+        np.subtract(self.a, x, out=v)
+        np.maximum(v, 0.0, out=v)
+        v *= self.k
+        np.sqrt(v, out=v)
+        v -= self.c
+        np.maximum(v, 0.0, out=v)
+        np.minimum(v, self.vmax, out=v)
+        np.subtract(self.stop, x, out=t)
+        np.maximum(t, 0.0, out=t)
+        t *= self.two_brake
+        np.sqrt(t, out=t)
+        np.minimum(v, t, out=v)
+        return v
+
+
+@dataclass
+class QpStats:
+    """Counters of the QP since construction."""
+
+    solves: int = 0
+    fallbacks: int = 0
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
+    last_status: str = "unsolved"
+    last_iter: int = 0
+
+    def count_fallback(self, reason: str) -> None:
+        self.fallbacks += 1
+        self.fallback_reasons[reason] = self.fallback_reasons.get(reason, 0) + 1
+
+
+class TorqueQp:
+    """One preallocated, warm-started OSQP problem, solved once per tick by :meth:`solve`."""
+
+    def __init__(self, config: TorqueQpConfig | None = None) -> None:
+        self.config = cfg = config or TorqueQpConfig()
+        self.tau_max = np.asarray(cfg.tau_max, dtype=float)
+        self._neg_tau_max = -self.tau_max
+        w = np.r_[np.full(N, cfg.torque_weight), np.full(N, cfg.slack_weight)]
+        self.P = sp.csc_matrix(np.diag(w))
+        dense_A = np.zeros((2 * N, 2 * N))
+        dense_A[:N, :N] = 1.0  # pattern of M^-1 (dense)
+        dense_A[:N, N:] = np.eye(N)
+        dense_A[N:, :N] = np.eye(N)
+        self.A = sp.csc_matrix(dense_A)
+        # In CSC order, column j < N holds M^-1[:, j] then the box row's 1: Ax[:N*(N+1)]
+        # reshaped (N, N+1) has M^-1^T in its first N columns.
+        self.Ax = self.A.data.copy()
+        self._Ax_minv = self.Ax[: N * (N + 1)].reshape(N, N + 1)[:, :N]
+        self.q = np.zeros(2 * N)
+        self.l = np.zeros(2 * N)
+        self.u = np.zeros(2 * N)
+        self.l[:N], self.u[:N] = -1e3, 1e3
+        self.l[N:], self.u[N:] = -self.tau_max, self.tau_max
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            self.P,
+            self.q,
+            self.A,
+            self.l,
+            self.u,
+            verbose=False,
+            warm_starting=True,
+            polishing=False,
+            max_iter=cfg.max_iter,
+            eps_abs=cfg.eps,
+            eps_rel=cfg.eps,
+            time_limit=cfg.time_budget_s,
+            check_termination=5,
+        )
+        self.stats = QpStats()
+        self.tau = np.zeros(N)
+        self.tau_lo = np.zeros(N)
+        self.tau_hi = np.zeros(N)
+        self.ddq_lo = np.zeros(N)
+        self.ddq_hi = np.zeros(N)
+        self._Minv_c = np.zeros(N)
+        self.solution_slack = np.zeros(N)
+        """Slacks of the joint-limit rows at the last solution, rad/s^2."""
+        self._t14 = np.zeros(2 * N)
+        self._inv_h = 1.0 / cfg.velocity_horizon_s
+        self._vbounds = VelocityBounds(
+            margin=cfg.position_margin, brake=cfg.brake_acceleration, scale=cfg.velocity_scale
+        )
+        # OSQP's Python wrapper re-validates and copies on every update and builds a namespace
+        # on every solve (~30 us); the extension object it wraps takes the arrays as they are.
+        self._native = self.solver._solver
+
+    def torque_box(self, tau_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The torque and torque-rate box around the previous command, written in place."""
+        d = self.config.dtau_max_per_tick
+        np.subtract(tau_prev, d, out=self.tau_lo)
+        np.maximum(self.tau_lo, self._neg_tau_max, out=self.tau_lo)
+        np.add(tau_prev, d, out=self.tau_hi)
+        np.minimum(self.tau_hi, self.tau_max, out=self.tau_hi)
+        return self.tau_lo, self.tau_hi
+
+    def solve(
+        self,
+        tau_imp: np.ndarray,
+        tau_prev: np.ndarray,
+        Minv: np.ndarray,
+        coriolis: np.ndarray,
+        q: np.ndarray,
+        dq: np.ndarray,
+    ) -> np.ndarray:
+        """The commanded torque (7,), Nm, nearest to ``tau_imp`` within every limit.
+
+        ``Minv`` is the inverse mass matrix and ``coriolis`` C(q, dq) dq at (q, dq).
+        ``tau_prev`` must lie inside the torque limits (the previous output always does).
+        The returned array is owned by the QP and overwritten on the next call.
+        """
+        cfg = self.config
+        stats = self.stats
+        stats.solves += 1
+        lo, hi = self.torque_box(tau_prev)
+        if not (np.isfinite(tau_imp).all() and np.isfinite(Minv).all()):
+            stats.count_fallback("non_finite_input")
+            np.nan_to_num(tau_prev, copy=False)
+            np.minimum(np.maximum(tau_prev, lo, out=self.tau), hi, out=self.tau)
+            return self.tau
+        np.dot(Minv, coriolis, out=self._Minv_c)
+        v = self._vbounds(q)  # [hi; lo_mag] >= 0
+        # ddq rows: [(-lo_mag - dq) / h, (hi - dq) / h] + M^-1 c
+        t = self._t14
+        t[:N] = dq
+        np.negative(dq, out=t[N:])
+        np.subtract(v, t, out=t)
+        t *= self._inv_h
+        np.add(t[:N], self._Minv_c, out=self.u[:N])
+        np.subtract(self._Minv_c, t[N:], out=self.l[:N])
+        self.l[N:] = lo
+        self.u[N:] = hi
+        np.multiply(tau_imp, -cfg.torque_weight, out=self.q[:N])
+        self._Ax_minv[:] = Minv.T
+        native = self._native
+        native.update_data_vec(q=self.q, l=self.l, u=self.u)
+        native.update_data_mat(P_x=None, P_i=None, A_x=self.Ax, A_i=None)
+        native.solve()
+        info = native.info
+        status = info.status_val
+        stats.last_iter = info.iter
+        if status not in _SOLVED:
+            stats.last_status = info.status
+            stats.count_fallback(str(info.status).replace(" ", "_"))
+            np.minimum(np.maximum(tau_imp, lo, out=self.tau), hi, out=self.tau)
+            return self.tau
+        solution = native.solution.x
+        x = solution[:N]
+        self.solution_slack = solution[N:]
+        if not np.isfinite(x).all():
+            stats.count_fallback("non_finite_solution")
+            np.minimum(np.maximum(tau_imp, lo, out=self.tau), hi, out=self.tau)
+            return self.tau
+        # The box is a hard limit: OSQP's tolerance must not leak through it.
+        np.minimum(np.maximum(x, lo, out=self.tau), hi, out=self.tau)
+        return self.tau
+
+    def problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The last problem as dense (P, q, A, l, u), for cross-checking with another solver."""
+        A = self.A.copy()
+        A.data[:] = self.Ax
+        return self.P.toarray(), self.q.copy(), A.toarray(), self.l.copy(), self.u.copy()

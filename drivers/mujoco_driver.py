@@ -1,0 +1,169 @@
+"""The simulated FR3: MuJoCo physics at 1 kHz behind the :class:`Driver` interface.
+
+Like the real robot, the simulator compensates gravity itself (``gravcomp`` on every moving
+body), so the controller that runs here runs unchanged on the arm. Gripper commands set a target
+that the finger servos approach at the commanded speed, a little every physics step: they never
+block the loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from mori.description import fr3
+from mori.drivers.base import Driver, RobotState
+from mori.drivers.mujoco_scene import SceneAddition, build_scene
+from mori.errors import DriverError
+
+_CONTACT_TYPES = (
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS,
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL,
+    mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC,
+)
+
+
+def _as_slice(indices: list[int]) -> slice | np.ndarray:
+    """A slice where the indices are contiguous (cheaper to index with), else an index array."""
+    if indices == list(range(indices[0], indices[0] + len(indices))):
+        return slice(indices[0], indices[0] + len(indices))
+    return np.array(indices)
+
+
+class MujocoDriver(Driver):
+    """FR3 + Franka Hand in a MuJoCo scene, stepped one control period per :meth:`write`."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel | None = None,
+        *,
+        additions: Sequence[SceneAddition] = (),
+        q0: np.ndarray | None = None,
+        gripper_width0: float = fr3.GRIPPER_MAX_WIDTH,
+        substeps: int = 1,
+    ) -> None:
+        self.model = model if model is not None else build_scene(additions)
+        self.data = mujoco.MjData(self.model)
+        self.substeps = int(substeps)
+        self.dt = self.model.opt.timestep * self.substeps
+        m = self.model
+
+        def joint(name: str) -> int:
+            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0:
+                raise DriverError(f"scene has no joint {name!r}")
+            return jid
+
+        def actuator(name: str) -> int:
+            aid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+            if aid < 0:
+                raise DriverError(f"scene has no actuator {name!r}")
+            return aid
+
+        arm = [joint(n) for n in fr3.JOINT_NAMES]
+        self._arm_joint_ids = frozenset(arm)
+        fingers = [joint(n) for n in fr3.FINGER_JOINT_NAMES]
+        self._qadr = _as_slice([int(m.jnt_qposadr[j]) for j in arm])
+        self._vadr = _as_slice([int(m.jnt_dofadr[j]) for j in arm])
+        self._finger_qadr = np.array([m.jnt_qposadr[j] for j in fingers])
+        self._finger_vadr = np.array([m.jnt_dofadr[j] for j in fingers])
+        self._arm_act = np.array([actuator(n) for n in fr3.JOINT_NAMES])
+        self._finger_act = np.array([actuator(n) for n in fr3.FINGER_JOINT_NAMES])
+        if not np.array_equal(self._arm_act, np.arange(self._arm_act[0], self._arm_act[0] + 7)):
+            raise DriverError("arm actuators must be contiguous")
+        self._arm_ctrl = slice(int(self._arm_act[0]), int(self._arm_act[0]) + 7)
+        self._finger_act_list = [int(a) for a in self._finger_act]
+        self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, fr3.TCP_FRAME)
+        self._state = RobotState()
+        self._finger_target = 0.5 * gripper_width0
+        self._finger_speed = 0.5 * fr3.GRIPPER_MAX_SPEED
+        self._qfrc_contact = np.zeros(m.nv)
+        self.refused_torques = 0
+        self._closed = False
+        self.reset(q0 if q0 is not None else fr3.Q_HOME, gripper_width0)
+
+    def reset(self, q: np.ndarray, gripper_width: float = fr3.GRIPPER_MAX_WIDTH) -> None:
+        """Put the arm at rest at q with the fingers at ``gripper_width``; the scene's objects go
+        back to their initial poses."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._qadr] = q
+        half = float(np.clip(0.5 * gripper_width, *fr3.FINGER_RANGE))
+        d.qpos[self._finger_qadr] = half
+        d.ctrl[self._finger_act] = half
+        self._finger_target = half
+        mujoco.mj_forward(m, d)
+        self._update_state()
+
+    def read(self) -> RobotState:
+        return self._state
+
+    def write(self, tau: np.ndarray) -> None:
+        if self._closed:
+            raise DriverError("driver is closed")
+        d = self.data
+        if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+            # The last line of defence: a bad torque is never applied, the arm floats instead.
+            self.refused_torques += 1
+            d.ctrl[self._arm_ctrl] = 0.0
+        else:
+            d.ctrl[self._arm_ctrl] = tau
+        for _ in range(self.substeps):
+            self._slew_fingers()
+            mujoco.mj_step(self.model, d)
+        self._update_state()
+
+    def move_gripper(self, width: float, speed: float = fr3.GRIPPER_MAX_SPEED) -> None:
+        if not (np.isfinite(width) and np.isfinite(speed) and speed > 0):
+            raise DriverError(f"bad gripper command width={width!r} speed={speed!r}")
+        self._finger_target = float(np.clip(0.5 * width, *fr3.FINGER_RANGE))
+        self._finger_speed = 0.5 * float(min(speed, fr3.GRIPPER_MAX_SPEED))
+
+    def close(self) -> None:
+        self._closed = True
+
+    # -- simulator extras (not part of the Driver interface) --
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Simulated TCP (position, rotation matrix), base = world frame."""
+        d = self.data
+        return d.site_xpos[self.tcp_site].copy(), d.site_xmat[self.tcp_site].reshape(3, 3).copy()
+
+    def joint_limit_active(self) -> bool:
+        """True if MuJoCo's own joint-limit constraint acts on an arm joint now."""
+        d = self.data
+        for i in range(d.nefc):
+            if d.efc_type[i] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT and d.efc_force[i] != 0:
+                if int(d.efc_id[i]) in self._arm_joint_ids:
+                    return True
+        return False
+
+    def _slew_fingers(self) -> None:
+        ctrl = self.data.ctrl
+        step = self._finger_speed * self.model.opt.timestep
+        target = self._finger_target
+        for a in self._finger_act_list:
+            c = float(ctrl[a])
+            ctrl[a] = c + min(step, max(-step, target - c))
+
+    def _update_state(self) -> None:
+        d, s = self.data, self._state
+        s.time = float(d.time)
+        s.q[:] = d.qpos[self._qadr]
+        s.dq[:] = d.qvel[self._vadr]
+        np.add(d.ctrl[self._arm_ctrl], d.qfrc_gravcomp[self._vadr], out=s.tau_J)
+        qpos = d.qpos
+        s.gripper_width = float(qpos[self._finger_qadr[0]]) + float(qpos[self._finger_qadr[1]])
+        if d.ncon:
+            mask = np.isin(d.efc_type[: d.nefc], _CONTACT_TYPES)
+            forces = np.where(mask, d.efc_force[: d.nefc], 0.0)
+            mujoco.mj_mulJacTVec(self.model, d, self._qfrc_contact, forces)
+            s.tau_ext[:] = self._qfrc_contact[self._vadr]
+        else:
+            s.tau_ext[:] = 0.0

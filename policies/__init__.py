@@ -1,0 +1,1 @@
+"""JAX experts, gate and losses of MoRI."""

@@ -1,0 +1,1 @@
+"""The mori command line."""

@@ -1,0 +1,73 @@
+"""The `mori` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from mori.tools import demo
+
+    report = demo.run(size=args.size)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    for row in report:
+        print(
+            f"waypoint {row['waypoint']}: target {row['target_m']} settled in "
+            f"{row['settle_s']} s, error {row['pos_err_mm']} mm / {row['rot_err_rad']} rad, "
+            f"peak torque {row['tau_peak_Nm']} Nm, peak step {row['dtau_peak_Nm']} Nm, "
+            f"gripper {row['gripper_width_m']} m"
+        )
+    return 0 if all(r["settle_s"] is not None for r in report) else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "control":
+        from mori.tools import bench_control
+
+        result = bench_control.run(
+            sim_ticks=args.sim_ticks, duration_s=args.duration, seed=args.seed
+        )
+    else:  # pragma: no cover - argparse restricts the choices
+        raise SystemExit(f"unknown benchmark {args.what!r}")
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mori", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="the simulated FR3 tracing a square of targets")
+    demo.add_argument("--size", type=float, default=0.1, help="side of the square, m")
+    demo.add_argument("--json", action="store_true", help="print one JSON list")
+    demo.set_defaults(func=_cmd_demo)
+
+    bench = sub.add_parser("bench", help="measure a part of the stack")
+    bench.add_argument("what", choices=["control"], help="which part to measure")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--seed", type=int, default=0, help="seed of the target stream")
+    bench.add_argument(
+        "--sim-ticks", type=int, default=10_000, help="control: unpaced ticks in simulated time"
+    )
+    bench.add_argument(
+        "--duration", type=float, default=10.0, help="control: seconds of the paced 1 kHz loop"
+    )
+    bench.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
