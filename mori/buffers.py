@@ -1,0 +1,240 @@
+"""Transitions and the three buffers of MoRI's Stage II, with their sampling.
+
+- D_demo: offline demonstrations, joined by every human-intervention transition.
+- D_success: D_demo plus the transitions of successful online episodes.
+- D_replay: every online transition, the policy's and the human's.
+
+Batches: D_bc is half D_success, half D_demo; D_rl is half D_replay, half D_demo. Every
+transition is stored with its own next observation, so a buffer never stitches the end of one
+intervention segment to the start of another.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mori.errors import ConfigError
+
+HUMAN = -1
+"""``Transition.expert`` of an action the human (or a scripted demonstrator) executed."""
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One environment step, as the learner stores it."""
+
+    obs: np.ndarray
+    """(obs_dim,) flattened state observation."""
+    action: np.ndarray
+    """(action_dim,) executed action, normalised to [-1, 1], gripper dimension included."""
+    reward: float
+    next_obs: np.ndarray
+    done: bool
+    """The episode reached a terminal state (success or failure): no bootstrapping past it."""
+    intervened: bool = False
+    """A human executed this action instead of the policy."""
+    expert: int = HUMAN
+    """Who chose the action: -1 the human or demonstrator, 0 the BC expert, 1 the RL expert."""
+    policy_action: np.ndarray | None = None
+    """What the policy proposed (when a human overrode it), else None."""
+    images: np.ndarray | None = None
+    """(cameras, H, W, 3) uint8, or None."""
+    next_images: np.ndarray | None = None
+
+
+class ReplayBuffer:
+    """A ring of individually stored transitions in preallocated arrays."""
+
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int,
+        action_dim: int,
+        image_shape: tuple[int, ...] | None = None,
+    ) -> None:
+        if capacity < 1:
+            raise ConfigError("capacity must be >= 1")
+        self.capacity = int(capacity)
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, action_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.done = np.zeros(capacity, np.float32)
+        self.intervened = np.zeros(capacity, bool)
+        self.expert = np.zeros(capacity, np.int8)
+        self.images = self.next_images = None
+        if image_shape is not None:
+            self.images = np.zeros((capacity, *image_shape), np.uint8)
+            self.next_images = np.zeros((capacity, *image_shape), np.uint8)
+        self.size = 0
+        self.cursor = 0
+        self.added = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, t: Transition) -> None:
+        i = self.cursor
+        self.obs[i] = t.obs
+        self.action[i] = t.action
+        self.reward[i] = t.reward
+        self.next_obs[i] = t.next_obs
+        self.done[i] = float(t.done)
+        self.intervened[i] = t.intervened
+        self.expert[i] = t.expert
+        if self.images is not None:
+            if t.images is None or t.next_images is None:
+                raise ConfigError("this buffer stores images: the transition has none")
+            self.images[i] = t.images
+            self.next_images[i] = t.next_images
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        self.added += 1
+
+    def sample_indices(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        if self.size == 0:
+            raise ConfigError("cannot sample from an empty buffer")
+        return rng.integers(0, self.size, n)
+
+    def gather(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        out = {
+            "obs": self.obs[idx],
+            "action": self.action[idx],
+            "reward": self.reward[idx],
+            "next_obs": self.next_obs[idx],
+            "done": self.done[idx],
+        }
+        if self.images is not None:
+            out["images"] = self.images[idx]
+            out["next_images"] = self.next_images[idx]
+        return out
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        d = {
+            "obs": self.obs,
+            "action": self.action,
+            "reward": self.reward,
+            "next_obs": self.next_obs,
+            "done": self.done,
+            "intervened": self.intervened,
+            "expert": self.expert,
+            "meta": np.array([self.size, self.cursor, self.added, self.capacity]),
+        }
+        if self.images is not None:
+            d["images"], d["next_images"] = self.images, self.next_images
+        return d
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        size, cursor, added, capacity = (int(v) for v in d["meta"])
+        if capacity != self.capacity or d["obs"].shape != self.obs.shape:
+            raise ConfigError("checkpointed buffer does not match this buffer's shape")
+        for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
+            getattr(self, key)[:] = d[key]
+        if self.images is not None:
+            self.images[:] = d["images"]
+            self.next_images[:] = d["next_images"]
+        self.size, self.cursor, self.added = size, cursor, added
+
+
+def concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+class MoRIBuffers:
+    """D_demo, D_success and D_replay, with the paper's routing and the paper's two samplers."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        demo_capacity: int = 50_000,
+        success_capacity: int = 200_000,
+        replay_capacity: int = 200_000,
+        image_shape: tuple[int, ...] | None = None,
+    ) -> None:
+        self.demo = ReplayBuffer(demo_capacity, obs_dim, action_dim, image_shape)
+        self.success = ReplayBuffer(success_capacity, obs_dim, action_dim, image_shape)
+        self.replay = ReplayBuffer(replay_capacity, obs_dim, action_dim, image_shape)
+        self.offline_demo_transitions = 0
+        self.intervention_transitions = 0
+        self.autonomous_success_transitions = 0
+
+    def add_demonstration(self, episode: list[Transition]) -> None:
+        """An offline demonstration: into D_demo and D_success."""
+        for t in episode:
+            self.demo.add(t)
+            self.success.add(t)
+        self.offline_demo_transitions += len(episode)
+
+    def add_online_episode(self, episode: list[Transition], success: bool) -> None:
+        """Route an online episode: all of it to D_replay, its interventions to D_demo (and so
+        D_success), and, if it succeeded, the rest of it to D_success."""
+        for t in episode:
+            self.replay.add(t)
+            if t.intervened:
+                self.demo.add(t)
+                self.success.add(t)
+                self.intervention_transitions += 1
+            elif success:
+                self.success.add(t)
+                self.autonomous_success_transitions += 1
+
+    def _half_half(self, a: ReplayBuffer, b: ReplayBuffer, rng, n: int) -> dict[str, np.ndarray]:
+        if len(a) == 0:
+            return b.gather(b.sample_indices(rng, n))
+        half = n // 2
+        return concat(
+            [a.gather(a.sample_indices(rng, half)), b.gather(b.sample_indices(rng, n - half))]
+        )
+
+    def sample_bc(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+        """D_bc: uniform, half from D_success and half from D_demo."""
+        return self._half_half(self.success, self.demo, rng, n)
+
+    def sample_rl(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+        """D_rl: half from D_replay and half from D_demo (all D_demo while D_replay is empty)."""
+        return self._half_half(self.replay, self.demo, rng, n)
+
+    def sample_demo(self, rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+        return self.demo.gather(self.demo.sample_indices(rng, n))
+
+    def ratios(self) -> dict[str, float]:
+        """The paper's buffer metrics, relative to the replay buffer's size.
+
+        demo_ratio: (offline demonstration + intervention transitions) / |D_replay|;
+        auto_success_ratio: autonomous transitions of successful episodes / |D_replay|.
+        """
+        n = max(1, self.replay.added)
+        return {
+            "demo_ratio": (self.offline_demo_transitions + self.intervention_transitions) / n,
+            "auto_success_ratio": self.autonomous_success_transitions / n,
+        }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        out = {}
+        for name in ("demo", "success", "replay"):
+            for k, v in getattr(self, name).state_dict().items():
+                out[f"{name}/{k}"] = v
+        out["counters"] = np.array(
+            [
+                self.offline_demo_transitions,
+                self.intervention_transitions,
+                self.autonomous_success_transitions,
+            ]
+        )
+        return out
+
+    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        for name in ("demo", "success", "replay"):
+            prefix = f"{name}/"
+            getattr(self, name).load_state_dict(
+                {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
+            )
+        (
+            self.offline_demo_transitions,
+            self.intervention_transitions,
+            self.autonomous_success_transitions,
+        ) = (int(v) for v in d["counters"])

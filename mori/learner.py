@@ -1,0 +1,415 @@
+"""The MoRI learner on any gymnasium environment: Stage I offline, Stage II online.
+
+The environment's observation must be a Box or a Dict of Boxes (uint8 HxWx3 boxes are cameras,
+the rest is flattened into the state), its action a Box; ``gripper_index`` names the action
+dimension that is the gripper (mapped to open / hold / close), the others are the continuous
+arm action the BC and RL experts produce. Actions are stored normalised to [-1, 1].
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mori.buffers import HUMAN, MoRIBuffers, Transition
+from mori.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from mori.errors import ConfigError
+from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
+from mori.policies.gripper import command_to_mode, mode_to_command
+
+Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
+"""(raw observation, proposed env action) -> the human's env action, or None to let it be."""
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    agent: MoRIConfig = field(default_factory=MoRIConfig)
+    gripper_index: int | None = -1
+    """Action dimension that is the gripper command; None for an arm-only action."""
+    gripper_threshold: float = 0.5
+    """|command| at or above which a gripper command is open (+) or close (-)."""
+    batch_size: int = 256
+    offline_iterations: int = 2000
+    """N_offline: Stage I iterations on D_demo."""
+    updates_per_step: float = 1.0
+    """Stage II updates per environment step."""
+    update_every: int = 10
+    """Environment steps between update calls (updates are scanned in one call)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 2 or self.offline_iterations < 0 or self.update_every < 1:
+            raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
+        if self.updates_per_step < 0:
+            raise ConfigError("updates_per_step must be >= 0")
+
+
+class SpaceAdapter:
+    """Flattens observations and normalises actions of a gymnasium environment."""
+
+    def __init__(
+        self, observation_space: gym.Space, action_space: gym.Space, gripper_index: int | None
+    ) -> None:
+        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+            raise ConfigError(f"the action space must be a 1-D Box, got {action_space}")
+        if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+            raise ConfigError("the action Box must be bounded")
+        self.low = action_space.low.astype(np.float64)
+        self.high = action_space.high.astype(np.float64)
+        n = action_space.shape[0]
+        self.gripper_index = None if gripper_index is None else gripper_index % n
+        self.arm_idx = np.array([i for i in range(n) if i != self.gripper_index])
+        self.action_dim = n
+        if isinstance(observation_space, gym.spaces.Box):
+            self.keys: list[str] | None = None
+            self.image_keys: list[str] = []
+            self.obs_dim = int(np.prod(observation_space.shape))
+        elif isinstance(observation_space, gym.spaces.Dict):
+            self.keys, self.image_keys = [], []
+            dim = 0
+            for key, space in observation_space.spaces.items():
+                if not isinstance(space, gym.spaces.Box):
+                    raise ConfigError(f"observation {key!r} is not a Box")
+                if space.dtype == np.uint8 and len(space.shape) == 3 and space.shape[-1] == 3:
+                    self.image_keys.append(key)
+                else:
+                    self.keys.append(key)
+                    dim += int(np.prod(space.shape))
+            self.obs_dim = dim
+        else:
+            raise ConfigError(
+                f"the observation space must be a Box or a Dict of Boxes: {observation_space}"
+            )
+
+    @property
+    def cameras(self) -> int:
+        return len(self.image_keys)
+
+    def state(self, obs) -> np.ndarray:
+        if self.keys is None:
+            return np.asarray(obs, np.float32).reshape(-1)
+        return np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in self.keys])
+
+    def images(self, obs) -> np.ndarray | None:
+        if not self.image_keys:
+            return None
+        return np.stack([np.asarray(obs[k], np.uint8) for k in self.image_keys])
+
+    def normalize(self, env_action: np.ndarray) -> np.ndarray:
+        a = 2.0 * (np.asarray(env_action, np.float64) - self.low) / (self.high - self.low) - 1.0
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def denormalize(self, action: np.ndarray) -> np.ndarray:
+        return (
+            self.low + 0.5 * (np.asarray(action, np.float64) + 1.0) * (self.high - self.low)
+        ).astype(np.float32)
+
+    def compose(self, arm: np.ndarray, gripper_mode: int) -> np.ndarray:
+        """Normalised full action from the arm action and a gripper mode."""
+        a = np.zeros(self.action_dim, np.float32)
+        a[self.arm_idx] = arm
+        if self.gripper_index is not None:
+            a[self.gripper_index] = mode_to_command(gripper_mode)
+        return a
+
+
+def default_success(reward: float, terminated: bool, info: dict) -> bool:
+    """gymnasium's ``is_success`` where the environment reports it, else a positive terminal
+    reward (the sparse-reward convention)."""
+    if "is_success" in info:
+        return bool(info["is_success"])
+    return bool(terminated and reward > 0)
+
+
+@dataclass
+class EpisodeResult:
+    transitions: list[Transition]
+    success: bool
+    length: int
+    return_: float
+    interventions: int
+    rl_steps: int
+    """Policy steps the RL expert chose (the paper's RL-expert selection ratio numerator)."""
+    policy_steps: int
+
+
+class MoRILearner:
+    """Stage I + Stage II MoRI on one gymnasium environment."""
+
+    def __init__(
+        self,
+        env: gym.Env,
+        config: LearnerConfig | None = None,
+        *,
+        success_fn: Callable[[float, bool, dict], bool] = default_success,
+    ) -> None:
+        self.env = env
+        self.config = cfg = config or LearnerConfig()
+        self.spaces = SpaceAdapter(env.observation_space, env.action_space, cfg.gripper_index)
+        if self.spaces.cameras != cfg.agent.cameras:
+            raise ConfigError(
+                f"the environment has {self.spaces.cameras} cameras, the agent expects "
+                f"{cfg.agent.cameras}"
+            )
+        self.success_fn = success_fn
+        self.agent = shared_agent(self.spaces.obs_dim, len(self.spaces.arm_idx), cfg.agent)
+        self.state: MoRIState = self.agent.init(jax.random.PRNGKey(cfg.seed))
+        image_shape = None
+        if self.spaces.cameras:
+            space = env.observation_space.spaces[self.spaces.image_keys[0]]
+            image_shape = (self.spaces.cameras, *space.shape)
+        self.buffers = MoRIBuffers(
+            self.spaces.obs_dim, self.spaces.action_dim, image_shape=image_shape
+        )
+        self.rng = np.random.default_rng(cfg.seed)
+        self._act_key = jax.random.PRNGKey(cfg.seed + 1)
+        self.counters = {"episodes": 0, "env_steps": 0, "updates": 0, "offline_updates": 0}
+        self._pending_updates = 0.0
+
+    # -- data --
+
+    def transition(
+        self,
+        obs,
+        env_action: np.ndarray,
+        reward: float,
+        next_obs,
+        terminated: bool,
+        *,
+        intervened: bool = False,
+        expert: int = HUMAN,
+        policy_action: np.ndarray | None = None,
+    ) -> Transition:
+        sp = self.spaces
+        return Transition(
+            obs=sp.state(obs),
+            action=sp.normalize(env_action),
+            reward=float(reward),
+            next_obs=sp.state(next_obs),
+            done=bool(terminated),
+            intervened=intervened,
+            expert=expert,
+            policy_action=None if policy_action is None else sp.normalize(policy_action),
+            images=sp.images(obs),
+            next_images=sp.images(next_obs),
+        )
+
+    def add_demonstrations(self, episodes: list[list[Transition]]) -> None:
+        for episode in episodes:
+            self.buffers.add_demonstration(episode)
+
+    def _batch(self, d: dict[str, np.ndarray]) -> Batch:
+        sp, cfg = self.spaces, self.config
+        action = d["action"]
+        if sp.gripper_index is None:
+            gripper = np.full(action.shape[0], 1, np.int32)
+        else:
+            gripper = command_to_mode(action[:, sp.gripper_index], cfg.gripper_threshold)
+        return Batch(
+            obs=d["obs"],
+            action=action[:, sp.arm_idx],
+            gripper=gripper,
+            reward=d["reward"],
+            next_obs=d["next_obs"],
+            done=d["done"],
+            images=d.get("images"),
+            next_images=d.get("next_images"),
+        )
+
+    def _stacked(self, sampler, n: int) -> Batch:
+        batches = [self._batch(sampler(self.rng, self.config.batch_size)) for _ in range(n)]
+        return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *batches)
+
+    # -- Stage I --
+
+    def pretrain(self, iterations: int | None = None, chunk: int = 50) -> dict[str, float]:
+        """Stage I on D_demo: BC, DBC, critic, AWAC actor. Returns the last metrics."""
+        n = self.config.offline_iterations if iterations is None else iterations
+        if len(self.buffers.demo) == 0:
+            raise ConfigError("Stage I needs demonstrations in D_demo")
+        metrics: dict = {}
+        done = 0
+        while done < n:
+            k = min(chunk, n - done)
+            batch = self._stacked(self.buffers.sample_demo, k)
+            self.state, metrics = self.agent.offline_scan(self.state, batch)
+            done += k
+        self.counters["offline_updates"] += n
+        return {k: float(v) for k, v in metrics.items()}
+
+    # -- Stage II --
+
+    def update(self, n: int) -> dict[str, float]:
+        """n Stage II updates (D_bc for BC, DBC and gate; D_rl for critic and actor)."""
+        if n <= 0:
+            return {}
+        bc = self._stacked(self.buffers.sample_bc, n)
+        rl = self._stacked(self.buffers.sample_rl, n)
+        self.state, metrics = self.agent.online_scan(self.state, bc, rl)
+        self.counters["updates"] += n
+        return {k: float(v) for k, v in metrics.items()}
+
+    def policy_action(self, obs, *, deterministic: bool, force_expert: int | None = None):
+        """(env action, expert, info) of the MoRI policy at one raw observation.
+
+        ``force_expert`` (0 = BC, 1 = RL) bypasses the gate: the single-expert baselines.
+        """
+        sp = self.spaces
+        self._act_key, key = jax.random.split(self._act_key)
+        images = sp.images(obs)
+        out = self.agent.act(
+            self.state.params,
+            jnp.asarray(sp.state(obs)),
+            key,
+            None if images is None else jnp.asarray(images),
+            deterministic=deterministic,
+        )
+        arm, expert = np.asarray(out.action), int(out.expert)
+        if force_expert is not None:
+            arm = np.asarray(out.bc_action if force_expert == 0 else out.rl_action)
+            expert = force_expert
+        action = sp.compose(arm, int(out.gripper))
+        return sp.denormalize(action), expert, out
+
+    def run_episode(
+        self,
+        *,
+        train: bool,
+        deterministic: bool = False,
+        intervene: Intervention | None = None,
+        seed: int | None = None,
+        on_step: Callable[[dict], None] | None = None,
+        force_expert: int | None = None,
+    ) -> EpisodeResult:
+        """One episode; with ``train`` it goes to the buffers and updates run as it goes."""
+        cfg = self.config
+        if seed is None and train:
+            # Seeded per training episode, so a resumed run replays the same scenes.
+            seed = cfg.seed * 1_000_003 + self.counters["episodes"]
+        obs, _ = self.env.reset(seed=seed)
+        transitions: list[Transition] = []
+        success, total, interventions, rl_steps, policy_steps = False, 0.0, 0, 0, 0
+        while True:
+            proposed, expert, out = self.policy_action(
+                obs, deterministic=deterministic, force_expert=force_expert
+            )
+            human = intervene(obs, proposed) if intervene is not None else None
+            executed = proposed if human is None else np.asarray(human, np.float32)
+            if human is None:
+                policy_steps += 1
+                rl_steps += expert == 1
+            else:
+                interventions += 1
+            next_obs, reward, terminated, truncated, info = self.env.step(executed)
+            total += float(reward)
+            transitions.append(
+                self.transition(
+                    obs,
+                    executed,
+                    reward,
+                    next_obs,
+                    terminated,
+                    intervened=human is not None,
+                    expert=HUMAN if human is not None else expert,
+                    policy_action=None if human is None else proposed,
+                )
+            )
+            if on_step is not None:
+                on_step({"obs": obs, "action": executed, "expert": expert, "act": out})
+            if train:
+                self.counters["env_steps"] += 1
+                self._pending_updates += cfg.updates_per_step
+                if self.counters["env_steps"] % cfg.update_every == 0 and len(self.buffers.replay):
+                    n = int(self._pending_updates)
+                    self._pending_updates -= n
+                    self.update(n)
+            obs = next_obs
+            if terminated or truncated:
+                success = self.success_fn(float(reward), bool(terminated), info)
+                break
+        if train:
+            self.buffers.add_online_episode(transitions, success)
+            self.counters["episodes"] += 1
+        return EpisodeResult(
+            transitions, success, len(transitions), total, interventions, rl_steps, policy_steps
+        )
+
+    def finetune(
+        self,
+        env_steps: int,
+        *,
+        intervene: Intervention | None = None,
+        on_episode: Callable[[EpisodeResult], None] | None = None,
+    ) -> list[EpisodeResult]:
+        """Stage II for at least ``env_steps`` environment steps (whole episodes)."""
+        results = []
+        start = self.counters["env_steps"]
+        while self.counters["env_steps"] - start < env_steps:
+            result = self.run_episode(train=True, intervene=intervene)
+            results.append(result)
+            if on_episode is not None:
+                on_episode(result)
+        return results
+
+    def evaluate(
+        self,
+        episodes: int,
+        *,
+        deterministic: bool = True,
+        seed: int = 10_000,
+        force_expert: int | None = None,
+    ) -> dict:
+        """Success rate, mean length and RL-expert selection ratio, no learning."""
+        t0 = time.perf_counter()
+        res = [
+            self.run_episode(
+                train=False, deterministic=deterministic, seed=seed + i, force_expert=force_expert
+            )
+            for i in range(episodes)
+        ]
+        policy = sum(r.policy_steps for r in res)
+        return {
+            "success_rate": float(np.mean([r.success for r in res])),
+            "episode_length": float(np.mean([r.length for r in res])),
+            "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
+            "eval_s": time.perf_counter() - t0,
+        }
+
+    # -- checkpoints --
+
+    def save(self, directory: Path) -> Path:
+        meta = {
+            "counters": self.counters,
+            "pending_updates": self._pending_updates,
+            "np_rng": self.rng.bit_generator.state,
+            "act_key": np.asarray(jax.random.key_data(self._act_key)).tolist()
+            if jnp.issubdtype(self._act_key.dtype, jax.dtypes.prng_key)
+            else np.asarray(self._act_key).tolist(),
+        }
+        return save_checkpoint(
+            directory,
+            self.counters["updates"] + self.counters["offline_updates"],
+            state=self.state,
+            buffers=self.buffers.state_dict(),
+            meta=meta,
+        )
+
+    def restore(self, directory: Path) -> Path:
+        """Restore the newest checkpoint in ``directory``; returns its path."""
+        path = latest_checkpoint(directory)
+        state, buffers, meta = load_checkpoint(path, self.state)
+        self.state = state
+        self.buffers.load_state_dict(buffers)
+        self.counters = dict(meta["counters"])
+        self._pending_updates = float(meta["pending_updates"])
+        self.rng.bit_generator.state = meta["np_rng"]
+        self._act_key = jnp.asarray(np.array(meta["act_key"], dtype=np.uint32))
+        return path

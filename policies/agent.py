@@ -1,0 +1,519 @@
+"""The MoRI agent: every head in one parameter tree, one optimiser per head, pure updates.
+
+Heads: ``encoder`` (per-camera CNNs; empty for state observations), ``bc`` (BC ensemble),
+``actor`` (tanh-Gaussian RL expert), ``critic`` (Q ensemble), ``gripper`` (DBC expert), ``gate``
+and ``log_alpha`` (SAC temperature). Each head has its own optax transform, and a head's
+optimiser state changes only in the step of that head's own loss: no shared multi-transform that
+would advance Adam moments of frozen heads.
+
+Stage I (:meth:`MoRIAgent.offline_update`): BC (eq. 1), DBC (eq. 4), critic (eq. 2) and the AWAC
+actor (eq. 3) on D_demo; the gate untouched. Stage II (:meth:`MoRIAgent.online_update`): the
+critic ``utd`` times (eq. 5), the SAC actor with the BC regulariser (eq. 6), the temperature, BC
+and DBC on D_bc, and the gate (eq. 7) on D_bc. Both are jitted; ``*_scan`` variants run many
+updates per call with ``lax.scan``.
+
+Expert variances (the gate's sigma_bc(s), sigma_rl(s)), in squared action units, averaged over
+the action dimensions:
+
+- sigma_rl(s): the variance of the RL expert's action distribution. For a = tanh(u),
+  u ~ N(mu, s^2), the delta method gives Var[a_i] ~= (1 - tanh(mu_i)^2)^2 s_i^2.
+- sigma_bc(s): the variance of the BC ensemble's heads around their mean. Each head is fit on
+  its own bootstrap resample of the data, so heads agree where the demonstrations pin the
+  action down and disagree away from them: an estimate of the expert's epistemic uncertainty,
+  which is what "how sure is this expert here" asks.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from mori.errors import ConfigError
+from mori.policies import losses
+from mori.policies.networks import (
+    BCEnsemble,
+    CriticEnsemble,
+    Gate,
+    GripperExpert,
+    ObsEncoder,
+    TanhGaussianActor,
+    random_shift,
+)
+
+HEADS = ("encoder", "bc", "actor", "critic", "gripper", "gate", "log_alpha")
+BC, RL = 0, 1
+"""Expert indices (the gate's output order)."""
+
+
+@dataclass(frozen=True)
+class MoRIConfig:
+    """Hyper-parameters of the learner (paper symbols in brackets)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the BC, RL, critic and gripper MLPs."""
+    gate_hidden: tuple[int, ...] = (128, 128)
+    critic_ensemble: int = 2
+    bc_heads: int = 5
+    bc_bootstrap: float = 0.8
+    """Probability that a sample is in a BC head's bootstrap mask."""
+    cameras: int = 0
+    """Number of 128x128x3 cameras; 0 means state observations only."""
+    discount: float = 0.97
+    """[gamma] of the TD target."""
+    polyak: float = 0.005
+    """Target-network step: target <- (1 - polyak) target + polyak critic."""
+    lr: float = 3e-4
+    """Adam learning rate of every head but the temperature."""
+    lr_temperature: float = 3e-4
+    grad_clip: float = 10.0
+    init_temperature: float = 0.05
+    target_entropy: float | None = None
+    """SAC target entropy; None means -action_dim / 2."""
+    awac_lambda: float = 1.0
+    """[lambda] of eq. 3."""
+    awac_max_weight: float = 20.0
+    """Clip of exp(A / lambda) in eq. 3."""
+    value_samples: int = 4
+    """Actor samples for V(s) = E_{a~pi} Q(s, a) in the AWAC advantage."""
+    bc_regularizer: float = 2.5
+    """[beta] of eq. 6."""
+    gate_specialization: float = 0.1
+    """[alpha] of eq. 7."""
+    gate_load_balance: float = 1.0
+    """[beta] of eq. 7."""
+    gate_entropy: float = 0.01
+    """[gamma] of eq. 7."""
+    utd: int = 1
+    """Critic updates per Stage II update (update-to-data ratio of the critic)."""
+    image_shift: int = 4
+    """DrQ random-shift padding, pixels."""
+
+    def __post_init__(self) -> None:
+        if self.critic_ensemble < 2:
+            raise ConfigError("critic_ensemble must be >= 2 for clipped double-Q")
+        if self.bc_heads < 2:
+            raise ConfigError("bc_heads must be >= 2 to measure the BC expert's spread")
+        if not 0 < self.bc_bootstrap <= 1:
+            raise ConfigError("bc_bootstrap must be in (0, 1]")
+        if not 0 <= self.discount < 1:
+            raise ConfigError("discount must be in [0, 1)")
+        if self.utd < 1 or self.value_samples < 1:
+            raise ConfigError("utd and value_samples must be >= 1")
+
+
+@flax.struct.dataclass
+class Batch:
+    """Transitions for an update; actions are the arm part, normalised to [-1, 1]."""
+
+    obs: jax.Array
+    """(B, obs_dim) state observations."""
+    action: jax.Array
+    """(B, action_dim) continuous (arm) action."""
+    gripper: jax.Array
+    """(B,) int gripper mode of the action (open / hold / close)."""
+    reward: jax.Array
+    next_obs: jax.Array
+    done: jax.Array
+    """(B,) 1.0 where the episode ended in a terminal state (no bootstrapping)."""
+    images: jax.Array | None = None
+    """(B, cameras, H, W, 3) uint8, or None."""
+    next_images: jax.Array | None = None
+
+
+@flax.struct.dataclass
+class MoRIState:
+    params: dict[str, Any]
+    target_critic: Any
+    target_encoder: Any
+    opt: dict[str, Any]
+    rng: jax.Array
+    steps: dict[str, jax.Array]
+    """Number of optimiser steps each head has taken."""
+
+
+@flax.struct.dataclass
+class ActOutput:
+    action: jax.Array
+    """(..., action_dim) executed arm action (BC's or RL's by the hard switch, eq. 8)."""
+    gripper: jax.Array
+    """(...,) gripper mode from the DBC expert."""
+    expert: jax.Array
+    """(...,) 0 = BC, 1 = RL."""
+    weights: jax.Array
+    """(..., 2) gate output (w_bc, w_rl)."""
+    bc_action: jax.Array
+    rl_action: jax.Array
+    sigma_bc: jax.Array
+    sigma_rl: jax.Array
+
+
+def hard_switch(weights: jax.Array, bc_action: jax.Array, rl_action: jax.Array):
+    """Eq. 8: the BC action where w_bc > w_rl, else the RL action; also the chosen expert."""
+    use_bc = weights[..., 0] > weights[..., 1]
+    action = jnp.where(use_bc[..., None], bc_action, rl_action)
+    return action, jnp.where(use_bc, BC, RL)
+
+
+def sigma_rl_of(mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Delta-method variance of tanh(u), u ~ N(mean, std^2), averaged over dimensions."""
+    return jnp.mean((1.0 - jnp.tanh(mean) ** 2) ** 2 * jnp.exp(2.0 * log_std), axis=-1)
+
+
+def sigma_bc_of(head_actions: jax.Array) -> jax.Array:
+    """Variance of the BC heads (heads, ..., A) around their mean, averaged over dimensions."""
+    return jnp.mean(jnp.var(head_actions, axis=0), axis=-1)
+
+
+class MoRIAgent:
+    """Pure functions of the MoRI learner for fixed observation and action sizes."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: MoRIConfig | None = None):
+        self.config = cfg = config or MoRIConfig()
+        self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
+        self.target_entropy = (
+            -0.5 * action_dim if cfg.target_entropy is None else float(cfg.target_entropy)
+        )
+        self.encoder = ObsEncoder(cfg.cameras)
+        self.bc = BCEnsemble(action_dim, cfg.bc_heads, cfg.hidden)
+        self.actor = TanhGaussianActor(action_dim, cfg.hidden)
+        self.critic = CriticEnsemble(cfg.critic_ensemble, cfg.hidden)
+        self.gripper = GripperExpert(cfg.hidden)
+        self.gate = Gate(cfg.gate_hidden)
+
+        def adam(lr: float) -> optax.GradientTransformation:
+            return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(lr))
+
+        self.tx: dict[str, optax.GradientTransformation] = {
+            h: adam(cfg.lr_temperature if h == "log_alpha" else cfg.lr) for h in HEADS
+        }
+        self.offline_update = jax.jit(self._offline_update)
+        self.online_update = jax.jit(self._online_update)
+        self.offline_scan = jax.jit(self._scan(self._offline_update))
+        self.online_scan = jax.jit(self._scan(self._online_update))
+        self.act = jax.jit(self._act, static_argnames=("deterministic",))
+
+    # -- initialisation --
+
+    def init(self, rng: jax.Array) -> MoRIState:
+        cfg = self.config
+        keys = jax.random.split(rng, 8)
+        obs = jnp.zeros((1, self.obs_dim))
+        images = jnp.zeros((1, cfg.cameras, 128, 128, 3), jnp.uint8) if cfg.cameras > 0 else None
+        enc_vars = self.encoder.init(keys[0], obs, images)
+        enc_params = enc_vars.get("params", {})
+        feat = self.encoder.apply({"params": enc_params}, obs, images)
+        act = jnp.zeros((1, self.action_dim))
+        params = {
+            "encoder": enc_params,
+            "bc": self.bc.init(keys[1], feat)["params"],
+            "actor": self.actor.init(keys[2], feat)["params"],
+            "critic": self.critic.init(keys[3], feat, act)["params"],
+            "gripper": self.gripper.init(keys[4], feat)["params"],
+            "gate": self.gate.init(keys[5], feat)["params"],
+            "log_alpha": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32)),
+        }
+        return MoRIState(
+            params=params,
+            target_critic=params["critic"],
+            target_encoder=params["encoder"],
+            opt={h: self.tx[h].init(params[h]) for h in HEADS},
+            rng=keys[6],
+            steps={h: jnp.zeros((), jnp.int32) for h in HEADS},
+        )
+
+    # -- forward passes --
+
+    def features(self, enc_params, obs, images=None):
+        return self.encoder.apply({"params": enc_params}, obs, images)
+
+    def _policy_sample(self, actor_params, feat, rng):
+        mean, log_std = self.actor.apply({"params": actor_params}, feat)
+        u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        return jnp.tanh(u), losses.tanh_gaussian_log_prob_pre(mean, log_std, u), mean, log_std
+
+    def _act(self, params, obs, rng, images=None, *, deterministic: bool = True) -> ActOutput:
+        """The MoRI action for observations (..., obs_dim): eq. 8 plus the DBC gripper mode."""
+        feat = self.features(params["encoder"], obs, images)
+        heads = self.bc.apply({"params": params["bc"]}, feat)
+        bc_action = jnp.mean(heads, axis=0)
+        mean, log_std = self.actor.apply({"params": params["actor"]}, feat)
+        k_a, k_g = jax.random.split(rng)
+        if deterministic:
+            rl_action = jnp.tanh(mean)
+        else:
+            rl_action = jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(k_a, mean.shape))
+        logits = self.gripper.apply({"params": params["gripper"]}, feat)
+        if deterministic:
+            grip = jnp.argmax(logits, axis=-1)
+        else:
+            grip = jax.random.categorical(k_g, logits, axis=-1)
+        weights = self.gate.apply({"params": params["gate"]}, feat)
+        action, expert = hard_switch(weights, bc_action, rl_action)
+        return ActOutput(
+            action=action,
+            gripper=grip,
+            expert=expert,
+            weights=weights,
+            bc_action=bc_action,
+            rl_action=rl_action,
+            sigma_bc=sigma_bc_of(heads),
+            sigma_rl=sigma_rl_of(mean, log_std),
+        )
+
+    def q_values(self, params, obs, action, images=None) -> jax.Array:
+        """Q of (obs, action) for every critic member, (ensemble, ...)."""
+        feat = self.features(params["encoder"], obs, images)
+        return self.critic.apply({"params": params["critic"]}, feat, action)
+
+    # -- steps of single heads (each returns new state pieces for its own head only) --
+
+    def _apply(self, state: MoRIState, head: str, grads) -> MoRIState:
+        params = state.params
+        updates, opt = self.tx[head].update(grads, state.opt[head], params[head])
+        new_params = dict(params)
+        new_params[head] = optax.apply_updates(params[head], updates)
+        return state.replace(
+            params=new_params,
+            opt={**state.opt, head: opt},
+            steps={**state.steps, head: state.steps[head] + 1},
+        )
+
+    def _augment(self, rng, images):
+        if images is None:
+            return None
+        return random_shift(rng, images, self.config.image_shift)
+
+    def _critic_step(self, state: MoRIState, batch: Batch, rng) -> tuple[MoRIState, dict]:
+        cfg = self.config
+        p = state.params
+        k_aug, k_aug2, k_next = jax.random.split(rng, 3)
+        images = self._augment(k_aug, batch.images)
+        next_images = self._augment(k_aug2, batch.next_images)
+        # Target: a' ~ pi(s') from the current actor, Q from the target networks.
+        next_feat_actor = self.features(p["encoder"], batch.next_obs, next_images)
+        next_a, _, _, _ = self._policy_sample(
+            p["actor"], jax.lax.stop_gradient(next_feat_actor), k_next
+        )
+        next_feat_t = self.features(state.target_encoder, batch.next_obs, next_images)
+        next_q = self.critic.apply({"params": state.target_critic}, next_feat_t, next_a)
+        y = losses.td_target(batch.reward, batch.done, next_q, cfg.discount)
+        has_encoder = cfg.cameras > 0
+
+        def loss_fn(critic_params, enc_params):
+            feat = self.features(enc_params, batch.obs, images)
+            q = self.critic.apply({"params": critic_params}, feat, batch.action)
+            return losses.critic_loss(q, y), q
+
+        (loss, q), (g_critic, g_enc) = jax.value_and_grad(loss_fn, argnums=(0, 1), has_aux=True)(
+            p["critic"], p["encoder"]
+        )
+        state = self._apply(state, "critic", g_critic)
+        if has_encoder:  # the encoder learns from the critic only (DrQ)
+            state = self._apply(state, "encoder", g_enc)
+        tau = cfg.polyak
+        target_critic = optax.incremental_update(state.params["critic"], state.target_critic, tau)
+        target_encoder = optax.incremental_update(
+            state.params["encoder"], state.target_encoder, tau
+        )
+        state = state.replace(target_critic=target_critic, target_encoder=target_encoder)
+        return state, {"critic_loss": loss, "q_mean": jnp.mean(q)}
+
+    def _detached_features(self, state: MoRIState, batch: Batch, rng):
+        images = self._augment(rng, batch.images)
+        return jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs, images))
+
+    def _bc_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
+        cfg = self.config
+        mask = jax.random.bernoulli(rng, cfg.bc_bootstrap, (cfg.bc_heads, batch.obs.shape[0]))
+
+        def loss_fn(bc_params):
+            heads = self.bc.apply({"params": bc_params}, feat)
+            return losses.bc_loss(heads, batch.action, mask.astype(jnp.float32)), heads
+
+        (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
+        # The heads before this step are returned so the gate can reuse them.
+        return self._apply(state, "bc", grads), {"bc_loss": loss, "_heads": heads}
+
+    def _dbc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
+        def loss_fn(gripper_params):
+            logits = self.gripper.apply({"params": gripper_params}, feat)
+            return losses.dbc_loss(logits, batch.gripper)
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.params["gripper"])
+        return self._apply(state, "gripper", grads), {"dbc_loss": loss}
+
+    def _awac_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
+        cfg = self.config
+        p = state.params
+        q_data = jnp.min(self.critic.apply({"params": p["critic"]}, feat, batch.action), axis=0)
+        keys = jax.random.split(rng, cfg.value_samples)
+
+        def q_of_sample(k):
+            a, _, _, _ = self._policy_sample(p["actor"], feat, k)
+            return jnp.min(self.critic.apply({"params": p["critic"]}, feat, a), axis=0)
+
+        value = jnp.mean(jax.vmap(q_of_sample)(keys), axis=0)
+        advantage = q_data - value
+
+        def loss_fn(actor_params):
+            mean, log_std = self.actor.apply({"params": actor_params}, feat)
+            log_prob = losses.tanh_gaussian_log_prob(mean, log_std, batch.action)
+            return losses.awac_actor_loss(log_prob, advantage, cfg.awac_lambda, cfg.awac_max_weight)
+
+        loss, grads = jax.value_and_grad(loss_fn)(p["actor"])
+        return self._apply(state, "actor", grads), {
+            "awac_loss": loss,
+            "advantage": jnp.mean(advantage),
+        }
+
+    def _sac_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
+        cfg = self.config
+        p = state.params
+        alpha = jnp.exp(p["log_alpha"])
+        bc_action = jnp.mean(self.bc.apply({"params": p["bc"]}, feat), axis=0)
+
+        def loss_fn(actor_params):
+            a, log_prob, mean, _ = self._policy_sample(actor_params, feat, rng)
+            q = jnp.min(self.critic.apply({"params": p["critic"]}, feat, a), axis=0)
+            rl_action = jnp.tanh(mean)  # pi_rl(s): the expert's deterministic action
+            loss = losses.sac_actor_loss(
+                q, log_prob, alpha, rl_action, bc_action, cfg.bc_regularizer
+            )
+            return loss, log_prob
+
+        (loss, log_prob), grads = jax.value_and_grad(loss_fn, has_aux=True)(p["actor"])
+        state = self._apply(state, "actor", grads)
+
+        def temp_fn(log_alpha):
+            return losses.temperature_loss(log_alpha, log_prob, self.target_entropy)
+
+        t_loss, t_grad = jax.value_and_grad(temp_fn)(state.params["log_alpha"])
+        state = self._apply(state, "log_alpha", t_grad)
+        return state, {
+            "actor_loss": loss,
+            "entropy": -jnp.mean(log_prob),
+            "alpha": alpha,
+            "temperature_loss": t_loss,
+        }
+
+    def _gate_step(self, state: MoRIState, feat, heads=None) -> tuple[MoRIState, dict]:
+        cfg = self.config
+        p = state.params
+        if heads is None:
+            heads = self.bc.apply({"params": p["bc"]}, feat)
+        mean, log_std = self.actor.apply({"params": p["actor"]}, feat)
+        s_bc = jax.lax.stop_gradient(sigma_bc_of(heads))
+        s_rl = jax.lax.stop_gradient(sigma_rl_of(mean, log_std))
+
+        def loss_fn(gate_params):
+            w = self.gate.apply({"params": gate_params}, feat)
+            loss, parts = losses.moe_gate_loss(
+                w,
+                s_bc,
+                s_rl,
+                specialization=cfg.gate_specialization,
+                load_balance=cfg.gate_load_balance,
+                entropy=cfg.gate_entropy,
+            )
+            return loss, (parts, w)
+
+        (loss, (parts, w)), grads = jax.value_and_grad(loss_fn, has_aux=True)(p["gate"])
+        state = self._apply(state, "gate", grads)
+        return state, {
+            "gate_loss": loss,
+            "w_rl": jnp.mean(w[:, 1]),
+            "sigma_bc": jnp.mean(s_bc),
+            "sigma_rl": jnp.mean(s_rl),
+            **{f"gate_{k}": v for k, v in parts.items()},
+        }
+
+    # -- the two stages --
+
+    def _offline_update(self, state: MoRIState, demo: Batch) -> tuple[MoRIState, dict]:
+        """Stage I: BC, DBC, critic and AWAC actor on a D_demo batch; the gate untouched."""
+        rng, k_c, k_f, k_bc, k_aw = jax.random.split(state.rng, 5)
+        state = state.replace(rng=rng)
+        state, m_c = self._critic_step(state, demo, k_c)
+        feat = self._detached_features(state, demo, k_f)
+        state, m_bc = self._bc_step(state, demo, feat, k_bc)
+        m_bc.pop("_heads")
+        state, m_g = self._dbc_step(state, demo, feat)
+        state, m_a = self._awac_step(state, demo, feat, k_aw)
+        return state, {**m_c, **m_bc, **m_g, **m_a}
+
+    def _online_update(
+        self, state: MoRIState, bc_batch: Batch, rl_batch: Batch
+    ) -> tuple[MoRIState, dict]:
+        """Stage II: critic x utd and SAC actor on D_rl; BC, DBC and gate on D_bc.
+
+        With utd > 1 the D_rl batch is split into utd minibatches, one per critic step.
+        """
+        cfg = self.config
+        rng, k_f, k_bc, k_sac, k_fb = jax.random.split(state.rng, 5)
+        state = state.replace(rng=rng)
+        if cfg.utd == 1:
+            state, m_c = self._critic_step(state, rl_batch, jax.random.fold_in(rng, 1))
+        else:
+            minis = jax.tree.map(
+                lambda x: x.reshape(cfg.utd, x.shape[0] // cfg.utd, *x.shape[1:]), rl_batch
+            )
+
+            def body(s, inp):
+                mini, i = inp
+                return self._critic_step(s, mini, jax.random.fold_in(rng, i))
+
+            state, m_cs = jax.lax.scan(body, state, (minis, jnp.arange(cfg.utd)))
+            m_c = jax.tree.map(lambda x: x[-1], m_cs)
+        feat_rl = self._detached_features(state, rl_batch, k_f)
+        state, m_a = self._sac_step(state, rl_batch, feat_rl, k_sac)
+        feat_bc = self._detached_features(state, bc_batch, k_fb)
+        state, m_bc = self._bc_step(state, bc_batch, feat_bc, k_bc)
+        state, m_g = self._dbc_step(state, bc_batch, feat_bc)
+        state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_heads"))
+        return state, {**m_c, **m_a, **m_bc, **m_g, **m_gate}
+
+    @staticmethod
+    def _scan(update: Callable) -> Callable:
+        """Many updates in one call: batches stacked on a leading axis."""
+
+        def run(state, *batches):
+            def body(s, bs):
+                return update(s, *bs)
+
+            state, metrics = jax.lax.scan(body, state, batches)
+            return state, jax.tree.map(lambda x: x[-1], metrics)
+
+        return run
+
+
+@functools.lru_cache(maxsize=8)
+def shared_agent(obs_dim: int, action_dim: int, config: MoRIConfig) -> MoRIAgent:
+    """One agent (and so one set of compiled functions) per (sizes, config) in a process."""
+    return MoRIAgent(obs_dim, action_dim, config)
+
+
+def param_count(tree) -> int:
+    return int(sum(x.size for x in jax.tree.leaves(tree)))
+
+
+__all__ = [
+    "BC",
+    "RL",
+    "ActOutput",
+    "Batch",
+    "MoRIAgent",
+    "MoRIConfig",
+    "MoRIState",
+    "hard_switch",
+    "param_count",
+    "shared_agent",
+    "sigma_bc_of",
+    "sigma_rl_of",
+]

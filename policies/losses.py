@@ -1,0 +1,121 @@
+"""The losses of the paper's Method section, one pure function each, on plain arrays.
+
+Equation numbers follow the paper (shared/paper). Network outputs come in as arrays, so each
+loss can be checked against a NumPy re-derivation and differentiated by whoever calls it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+TANH_EPS = 1e-6
+
+
+def bc_loss(pred: jax.Array, action: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Eq. 1: E ||pi_bc(s) - a||^2.
+
+    ``pred`` is (heads, B, A) or (B, A); ``mask`` (heads, B) gives each head its bootstrap
+    sample (mean over the masked pairs; without a mask, over all).
+    """
+    sq = jnp.sum((pred - action) ** 2, axis=-1)
+    if mask is None:
+        return jnp.mean(sq)
+    return jnp.sum(sq * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def td_target(
+    reward: jax.Array, done: jax.Array, next_q_target: jax.Array, discount: float
+) -> jax.Array:
+    """y = r + gamma (1 - done) min_i Qbar_i(s', a'), a' ~ pi(s') (clipped double-Q).
+
+    ``next_q_target`` is (ensemble, B). The paper's eq. 2/5 have no entropy bonus in y; terminal
+    transitions (success) do not bootstrap.
+    """
+    return reward + discount * (1.0 - done) * jnp.min(next_q_target, axis=0)
+
+
+def critic_loss(q: jax.Array, target: jax.Array) -> jax.Array:
+    """Eqs. 2 and 5: E (Q_phi(s, a) - y)^2, summed over ensemble members, mean over the batch."""
+    return jnp.sum(jnp.mean((q - jax.lax.stop_gradient(target)) ** 2, axis=-1))
+
+
+def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """log pi(a|s) for a = tanh(u), u ~ N(mean, std^2); ``action`` in (-1, 1). Sum over dims."""
+    a = jnp.clip(action, -1.0 + TANH_EPS, 1.0 - TANH_EPS)
+    u = jnp.arctanh(a)
+    return tanh_gaussian_log_prob_pre(mean, log_std, u)
+
+
+def tanh_gaussian_log_prob_pre(mean: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
+    """log pi(tanh(u)|s) from the pre-squash sample u (numerically stable Jacobian term)."""
+    gauss = -0.5 * (((u - mean) / jnp.exp(log_std)) ** 2 + 2.0 * log_std + jnp.log(2.0 * jnp.pi))
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))
+    log_det = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.sum(gauss - log_det, axis=-1)
+
+
+def awac_actor_loss(
+    log_prob: jax.Array, advantage: jax.Array, lam: float, max_weight: float
+) -> jax.Array:
+    """Eq. 3: -E[log pi(a|s) exp(A(s, a) / lambda)], the weight clipped at ``max_weight``."""
+    weight = jnp.minimum(jnp.exp(jax.lax.stop_gradient(advantage) / lam), max_weight)
+    return -jnp.mean(log_prob * weight)
+
+
+def sac_actor_loss(
+    q: jax.Array,
+    log_prob: jax.Array,
+    alpha: jax.Array,
+    rl_action: jax.Array,
+    bc_action: jax.Array,
+    beta: float,
+) -> jax.Array:
+    """Eq. 6: -E[Q(s, a~pi) + alpha H(pi(.|s)) - beta ||pi_rl(s) - pi_bc(s)||^2].
+
+    The entropy is estimated by -log pi(a|s) of the reparameterised sample; ``alpha`` and the
+    BC action are constants here.
+    """
+    entropy = -log_prob
+    reg = jnp.sum((rl_action - jax.lax.stop_gradient(bc_action)) ** 2, axis=-1)
+    return -jnp.mean(q + jax.lax.stop_gradient(alpha) * entropy - beta * reg)
+
+
+def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
+    """SAC's adaptive temperature: alpha rises while the entropy is below its target."""
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+def dbc_loss(logits: jax.Array, label: jax.Array) -> jax.Array:
+    """Eq. 4: -E log pi_dbc(a_g|s) over the three gripper modes (open, hold, close)."""
+    log_p = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.mean(jnp.take_along_axis(log_p, label[..., None], axis=-1)[..., 0])
+
+
+def moe_gate_loss(
+    weights: jax.Array,
+    sigma_bc: jax.Array,
+    sigma_rl: jax.Array,
+    *,
+    specialization: float,
+    load_balance: float,
+    entropy: float,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eq. 7 over a batch: weighted variance + alpha specialisation + beta load balancing
+    + gamma (-entropy). ``weights`` (B, 2) = (w_bc, w_rl); the sigmas (B,) are constants.
+
+    E[w] in the load-balancing term is the batch mean of the weights.
+    """
+    w_bc, w_rl = weights[:, 0], weights[:, 1]
+    s_bc, s_rl = jax.lax.stop_gradient(sigma_bc), jax.lax.stop_gradient(sigma_rl)
+    variance = jnp.mean(w_bc * s_bc + w_rl * s_rl)
+    special = jnp.mean(0.5 - jnp.abs(w_bc - 0.5))
+    balance = (jnp.mean(w_bc) - 0.5) ** 2 + (jnp.mean(w_rl) - 0.5) ** 2
+    ent = jnp.mean(-jnp.sum(weights * jnp.log(jnp.clip(weights, 1e-8, 1.0)), axis=-1))
+    total = variance + specialization * special + load_balance * balance - entropy * ent
+    return total, {
+        "variance": variance,
+        "specialization": special,
+        "balance": balance,
+        "entropy": ent,
+    }

@@ -1,0 +1,140 @@
+"""The agent's structure: what each step may touch, the hard switch, the gripper mapping."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mori.policies.agent import (
+    BC,
+    RL,
+    Batch,
+    MoRIAgent,
+    MoRIConfig,
+    hard_switch,
+    sigma_bc_of,
+    sigma_rl_of,
+)
+from mori.policies.gripper import CLOSE, HOLD, OPEN, command_to_mode, mode_to_command
+from mori.policies.numpy_policy import NumpyMoRIPolicy
+
+OBS, ACT, B = 12, 4, 32
+
+
+@pytest.fixture(scope="module")
+def agent():
+    return MoRIAgent(OBS, ACT, MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16)))
+
+
+def _batch(seed: int) -> Batch:
+    r = np.random.default_rng(seed)
+    f = np.float32
+    return Batch(
+        obs=jnp.asarray(r.normal(size=(B, OBS)), f),
+        action=jnp.asarray(r.uniform(-1, 1, (B, ACT)), f),
+        gripper=jnp.asarray(r.integers(0, 3, B), jnp.int32),
+        reward=jnp.asarray(r.uniform(size=B), f),
+        next_obs=jnp.asarray(r.normal(size=(B, OBS)), f),
+        done=jnp.asarray(r.uniform(size=B) < 0.1, f),
+    )
+
+
+def _same(a, b) -> bool:
+    return all(
+        bool(jnp.array_equal(x, y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_gate_step_moves_only_the_gate(agent):
+    state = agent.init(jax.random.PRNGKey(0))
+    feat = _batch(1).obs
+    new, _ = jax.jit(agent._gate_step)(state, feat)
+    for head in ("encoder", "bc", "actor", "critic", "gripper", "log_alpha"):
+        assert _same(state.params[head], new.params[head]), head
+        assert _same(state.opt[head], new.opt[head]), head
+    assert not _same(state.params["gate"], new.params["gate"])
+    assert _same(state.target_critic, new.target_critic)
+    assert int(new.steps["gate"]) == 1 and int(new.steps["bc"]) == 0
+
+
+def test_unstepped_optimisers_keep_their_state(agent):
+    state = agent.init(jax.random.PRNGKey(0))
+    new, _ = agent.offline_update(state, _batch(2))
+    # Stage I steps BC, DBC, critic and actor; the gate and the temperature never.
+    for head in ("gate", "log_alpha"):
+        assert _same(state.params[head], new.params[head])
+        assert _same(state.opt[head], new.opt[head])
+        assert int(new.steps[head]) == 0
+    for head in ("bc", "gripper", "critic", "actor"):
+        assert int(new.steps[head]) == 1
+        assert not _same(state.opt[head], new.opt[head])
+    # Stage II steps every head once (utd = 1).
+    newer, _ = agent.online_update(new, _batch(3), _batch(4))
+    for head in ("bc", "gripper", "critic", "actor", "gate", "log_alpha"):
+        assert int(newer.steps[head]) == int(new.steps[head]) + 1
+
+
+def test_target_network_is_a_polyak_average(agent):
+    state = agent.init(jax.random.PRNGKey(0))
+    new, _ = jax.jit(agent._critic_step)(state, _batch(5), jax.random.PRNGKey(1))
+    tau = agent.config.polyak
+    for t_new, t_old, p in zip(
+        jax.tree.leaves(new.target_critic),
+        jax.tree.leaves(state.target_critic),
+        jax.tree.leaves(new.params["critic"]),
+        strict=True,
+    ):
+        np.testing.assert_allclose(t_new, (1 - tau) * t_old + tau * p, rtol=1e-6, atol=1e-7)
+
+
+def test_hard_switch_eq8_is_exact():
+    w = jnp.array([[0.7, 0.3], [0.3, 0.7], [0.5, 0.5]])
+    bc, rl = jnp.full((3, 2), 1.0), jnp.full((3, 2), -1.0)
+    action, expert = hard_switch(w, bc, rl)
+    np.testing.assert_array_equal(action, [[1, 1], [-1, -1], [-1, -1]])  # a tie goes to RL
+    np.testing.assert_array_equal(expert, [BC, RL, RL])
+
+
+def test_gripper_modes_round_trip():
+    np.testing.assert_array_equal(
+        command_to_mode([1.0, 0.5, 0.49, 0.0, -0.49, -0.5, -1.0]),
+        [OPEN, OPEN, HOLD, HOLD, HOLD, CLOSE, CLOSE],
+    )
+    np.testing.assert_array_equal(mode_to_command([OPEN, HOLD, CLOSE]), [1.0, 0.0, -1.0])
+    for mode in (OPEN, HOLD, CLOSE):
+        assert command_to_mode(mode_to_command(mode)) == mode
+
+
+def test_expert_variances():
+    heads = jnp.array([[[0.0, 1.0]], [[1.0, 1.0]]])  # 2 heads, 1 sample, 2 dims
+    np.testing.assert_allclose(sigma_bc_of(heads), [0.125])  # var(0, 1) = 0.25 on one dim of two
+    mean, log_std = jnp.zeros((1, 2)), jnp.log(jnp.full((1, 2), 0.1))
+    np.testing.assert_allclose(sigma_rl_of(mean, log_std), [0.01], rtol=1e-6)  # tanh'(0) = 1
+    # Saturated mean: the squashed action barely varies.
+    assert float(sigma_rl_of(jnp.full((1, 2), 3.0), log_std)[0]) < 1e-4
+
+
+def test_act_combines_the_switch_and_the_gripper(agent):
+    state = agent.init(jax.random.PRNGKey(3))
+    obs = _batch(6).obs
+    out = agent.act(state.params, obs, jax.random.PRNGKey(0))
+    use_bc = np.asarray(out.weights[:, 0] > out.weights[:, 1])
+    expected = np.where(use_bc[:, None], np.asarray(out.bc_action), np.asarray(out.rl_action))
+    np.testing.assert_array_equal(out.action, expected)
+    np.testing.assert_array_equal(out.expert, np.where(use_bc, BC, RL))
+    assert np.all((np.asarray(out.gripper) >= 0) & (np.asarray(out.gripper) <= 2))
+    np.testing.assert_allclose(np.asarray(out.weights).sum(-1), 1.0, rtol=1e-6)
+
+
+def test_numpy_policy_matches_the_jax_policy(agent):
+    state = agent.init(jax.random.PRNGKey(4))
+    state, _ = agent.offline_update(state, _batch(7))
+    policy = NumpyMoRIPolicy(state.params)
+    for i in range(20):
+        obs = np.random.default_rng(i).normal(size=OBS).astype(np.float32)
+        ref = agent.act(state.params, jnp.asarray(obs), jax.random.PRNGKey(0))
+        mine = policy(obs)
+        np.testing.assert_allclose(mine.action, ref.action, atol=1e-5)
+        assert mine.expert == int(ref.expert) and mine.gripper == int(ref.gripper)
+        assert mine.w_bc == pytest.approx(float(ref.weights[0]), abs=1e-6)

@@ -1,0 +1,73 @@
+"""The learner end to end on the point-mass task, and an exact resume from a checkpoint."""
+
+import jax
+import numpy as np
+import pytest
+from pointmass import PointMassGrasp, demonstrations
+
+from mori.checkpoint import latest_checkpoint
+from mori.learner import LearnerConfig, MoRILearner
+from mori.policies.agent import MoRIConfig
+
+SMALL = MoRIConfig(hidden=(64, 64), gate_hidden=(32, 32), discount=0.95)
+
+
+def _learner(seed=0, offline_iterations=1000) -> MoRILearner:
+    cfg = LearnerConfig(
+        agent=SMALL,
+        batch_size=128,
+        offline_iterations=offline_iterations,
+        update_every=20,
+        seed=seed,
+    )
+    learner = MoRILearner(PointMassGrasp(), cfg)
+    learner.add_demonstrations(demonstrations(learner, 20, seed=seed))
+    return learner
+
+
+@pytest.mark.slow
+def test_mori_reaches_its_golden_score_and_beats_bc_alone():
+    learner = _learner()
+    learner.pretrain()
+    bc_alone = learner.evaluate(50, force_expert=0)["success_rate"]
+    learner.finetune(1500)
+    mori = learner.evaluate(50)
+    # Golden score of this seeded run: 0.88 (BC alone after Stage I: 0.76).
+    assert mori["success_rate"] >= 0.8
+    assert mori["success_rate"] > bc_alone
+    assert 0.0 < mori["rl_ratio"] < 1.0  # the gate uses both experts
+    ratios = learner.buffers.ratios()
+    assert 0 < ratios["auto_success_ratio"] <= 1
+
+
+def test_resume_is_exact(tmp_path):
+    a = _learner(seed=3, offline_iterations=20)
+    a.pretrain()
+    a.finetune(60)
+    a.save(tmp_path / "ckpt")
+    a.finetune(60)
+    b = _learner(seed=3, offline_iterations=20)
+    b.restore(tmp_path / "ckpt")
+    b.finetune(60)
+    assert a.counters == b.counters
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(a.buffers.replay.obs, b.buffers.replay.obs)
+
+
+def test_a_crash_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    a = _learner(seed=4, offline_iterations=10)
+    a.pretrain()
+    first = a.save(tmp_path)
+    a.pretrain(10)
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", boom)
+    with pytest.raises(OSError):
+        a.save(tmp_path)
+    assert latest_checkpoint(tmp_path) == first
+    b = _learner(seed=4, offline_iterations=10)
+    b.restore(tmp_path)
+    assert b.counters["offline_updates"] == 10
