@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mori.control import kernels
 from mori.control.impedance import ImpedanceGains, ImpedanceLaw
 from mori.control.model import ARM_DOF, Fr3Model
 from mori.control.torque_qp import TorqueQp, TorqueQpConfig
@@ -74,6 +75,19 @@ class CartesianController:
         self._holding = False
         self.qp_time_s = 0.0
         """Wall time of the last QP solve, s."""
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One tick's computations on the real arrays, so no kernel compiles in the loop."""
+        from mori.description import fr3
+
+        q, dq = fr3.Q_HOME.copy(), np.zeros(ARM_DOF)
+        self.model.update(q, dq)
+        sm = self.smoother
+        sm.reset(self.model.p_tcp, self.model.R_tcp)
+        tau_imp = self.law.compute(self.model, dq, q, sm.p_ref, sm.R_ref, sm.v_ref)
+        self.qp.solve(tau_imp, np.zeros(ARM_DOF), self.model.Minv, self.model.coriolis, q, dq)
+        self.qp.stats = type(self.qp.stats)()
 
     def close(self) -> None:
         self.smoother.close()
@@ -130,7 +144,7 @@ class CartesianController:
         """The torque (7,), Nm, gravity excluded, to command for the next period."""
         self.counters.ticks += 1
         self._time = time_s
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+        if not (kernels.all_finite(q) and kernels.all_finite(dq)):
             # No model can be evaluated: ramp the torque toward zero within the rate limit.
             self.counters.bad_states += 1
             lo, hi = self.qp.torque_box(self.tau)

@@ -13,9 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
-from scipy.linalg.lapack import dposv
 
+from mori.control import kernels
 from mori.control.model import ARM_DOF, Fr3Model
 from mori.description import fr3
 from mori.errors import ConfigError
@@ -79,23 +78,14 @@ class ImpedanceLaw:
         self.k_n = g.nullspace_stiffness
         self.d_n = 2.0 * np.sqrt(g.nullspace_stiffness)
         self.q_n = np.asarray(g.nullspace_posture, dtype=float)
-        self.lam_I = g.pinv_damping * np.eye(6)
-        # Work arrays: the law allocates nothing per call beyond what numpy's matmul does.
-        self.error = np.zeros(6)
-        self.wrench = np.zeros(6)
-        self.v_tcp = np.zeros(6)
-        self.tau = np.zeros(ARM_DOF)
-        self._tau_n = np.zeros(ARM_DOF)
-        self._JJt = np.zeros((6, 6))
-        self.inertia_aware = g.inertia_aware_damping
+        self.inertia_aware = bool(g.inertia_aware_damping)
         self._two_zeta_sqrtK = 2.0 * g.damping_ratio * np.sqrt(self.K)
-        self._JMinv = np.zeros((6, ARM_DOF))
-        self._Lambda_inv = np.zeros((6, 6))
-        self._eye6 = np.eye(6)
-        self._neg_clip = -self.clip
-        self._negJT = np.zeros((ARM_DOF, 6))
-        self._tmp6 = np.zeros(6)
-        self._tmp7 = np.zeros(ARM_DOF)
+        # Outputs and scratch: the law allocates nothing per call.
+        self.error = np.zeros(6)
+        self.tau = np.zeros(ARM_DOF)
+        self.ok = True
+        self._work = np.zeros(kernels.WORK_SIZE)
+        kernels.warm_up()
 
     def compute(
         self,
@@ -106,49 +96,32 @@ class ImpedanceLaw:
         R_ref: np.ndarray,
         v_ref: np.ndarray,
     ) -> np.ndarray:
-        """Impedance torque (7,), Nm, tracking (p_ref, R_ref) with reference twist v_ref (6,)."""
-        e, w, v = self.error, self.wrench, self.v_tcp
-        np.subtract(model.p_tcp, p_ref, out=e[:3])
-        e[3:] = pin.log3(model.R_tcp @ R_ref.T)
-        np.minimum(e, self.clip, out=e)
-        np.maximum(e, self._neg_clip, out=e)
-        J = model.J
-        np.dot(J, dq, out=v)
-        v -= v_ref
-        # -wrench = K e + D (v - v_ref)
-        np.multiply(self.K, e, out=w)
-        if self.inertia_aware:
-            self._update_damping(model)
-        v *= self.D
-        w += v
-        np.dot(self._neg_JT(J), w, out=self.tau)
-        if self.k_n > 0.0:
-            tau_n = self._tau_n
-            np.subtract(self.q_n, q, out=tau_n)
-            tau_n *= self.k_n
-            np.multiply(dq, self.d_n, out=self._tmp7)
-            tau_n -= self._tmp7
-            # N tau_n = tau_n - J^T (J J^T + lam I)^-1 J tau_n
-            np.dot(J, J.T, out=self._JJt)
-            self._JJt += self.lam_I
-            np.dot(J, tau_n, out=self._tmp6)
-            _, x, info = dposv(self._JJt, self._tmp6)
-            if info == 0:
-                np.dot(J.T, x, out=self._tmp7)
-                tau_n -= self._tmp7
-                self.tau += tau_n
-        self.tau += model.coriolis
+        """Impedance torque (7,), Nm, tracking (p_ref, R_ref) with reference twist v_ref (6,).
+
+        The clipped error lands in ``self.error``, the damping used in ``self.D``.
+        """
+        self.ok = kernels.impedance(
+            model.p_tcp,
+            model.R_tcp,
+            model.J,
+            model.Minv,
+            model.coriolis,
+            q,
+            dq,
+            p_ref,
+            R_ref,
+            v_ref,
+            self.K,
+            self.D,
+            self._two_zeta_sqrtK,
+            self.inertia_aware,
+            self.clip,
+            self.k_n,
+            self.d_n,
+            self.q_n,
+            self.gains.pinv_damping,
+            self._work,
+            self.tau,
+            self.error,
+        )
         return self.tau
-
-    def _update_damping(self, model: Fr3Model) -> None:
-        # Lambda^-1 = J M^-1 J^T; only the diagonal of Lambda is needed: solve for all of it.
-        np.dot(model.J, model.Minv, out=self._JMinv)
-        np.dot(self._JMinv, model.J.T, out=self._Lambda_inv)
-        self._Lambda_inv += self.lam_I
-        _, Lam, info = dposv(self._Lambda_inv, self._eye6)
-        if info == 0:
-            np.multiply(self._two_zeta_sqrtK, np.sqrt(np.diagonal(Lam)), out=self.D)
-
-    def _neg_JT(self, J: np.ndarray) -> np.ndarray:
-        np.negative(J.T, out=self._negJT)
-        return self._negJT

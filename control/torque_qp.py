@@ -24,12 +24,14 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from mori.control import kernels
 from mori.control.model import ARM_DOF
 from mori.description import fr3
 from mori.errors import ConfigError
 
 N = ARM_DOF
-_SOLVED = (int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
 @dataclass(frozen=True)
@@ -98,43 +100,6 @@ def velocity_limits(q: np.ndarray, *, margin: float, brake: float, scale: float 
     return -lo, hi
 
 
-class VelocityBounds:
-    """:func:`velocity_limits` evaluated on a stacked [q; -q] vector, allocation-free.
-
-    Mirroring the lower side makes both sides one computation (half the numpy calls).
-    Returns (hi, lo_mag): hi (7,) >= 0 and lo_mag (7,) >= 0, the bound being [-lo_mag, hi].
-    """
-
-    def __init__(self, *, margin: float, brake: float, scale: float = 1.0) -> None:
-        self.a = np.r_[fr3.DQ_LIMIT_A_UPPER, -fr3.DQ_LIMIT_A_LOWER]
-        self.k = np.r_[fr3.DQ_LIMIT_K, fr3.DQ_LIMIT_K]
-        self.c = np.r_[fr3.DQ_LIMIT_C, fr3.DQ_LIMIT_C]
-        self.vmax = scale * np.r_[fr3.DQ_MAX, fr3.DQ_MAX]
-        self.stop = np.r_[fr3.Q_MAX - margin, -(fr3.Q_MIN + margin)]
-        self.two_brake = 2.0 * brake
-        self.x = np.zeros(2 * N)
-        self.v = np.zeros(2 * N)
-        self._t = np.zeros(2 * N)
-
-    def __call__(self, q: np.ndarray) -> np.ndarray:
-        x, v, t = self.x, self.v, self._t
-        x[:N] = q
-        np.negative(q, out=x[N:])
-        np.subtract(self.a, x, out=v)
-        np.maximum(v, 0.0, out=v)
-        v *= self.k
-        np.sqrt(v, out=v)
-        v -= self.c
-        np.maximum(v, 0.0, out=v)
-        np.minimum(v, self.vmax, out=v)
-        np.subtract(self.stop, x, out=t)
-        np.maximum(t, 0.0, out=t)
-        t *= self.two_brake
-        np.sqrt(t, out=t)
-        np.minimum(v, t, out=v)
-        return v
-
-
 @dataclass
 class QpStats:
     """Counters of the QP since construction."""
@@ -156,7 +121,6 @@ class TorqueQp:
     def __init__(self, config: TorqueQpConfig | None = None) -> None:
         self.config = cfg = config or TorqueQpConfig()
         self.tau_max = np.asarray(cfg.tau_max, dtype=float)
-        self._neg_tau_max = -self.tau_max
         w = np.r_[np.full(N, cfg.torque_weight), np.full(N, cfg.slack_weight)]
         self.P = sp.csc_matrix(np.diag(w))
         dense_A = np.zeros((2 * N, 2 * N))
@@ -164,10 +128,8 @@ class TorqueQp:
         dense_A[:N, N:] = np.eye(N)
         dense_A[N:, :N] = np.eye(N)
         self.A = sp.csc_matrix(dense_A)
-        # In CSC order, column j < N holds M^-1[:, j] then the box row's 1: Ax[:N*(N+1)]
-        # reshaped (N, N+1) has M^-1^T in its first N columns.
+        # In CSC order, column j < N holds M^-1[:, j] then the box row's 1 (kernels.qp_data).
         self.Ax = self.A.data.copy()
-        self._Ax_minv = self.Ax[: N * (N + 1)].reshape(N, N + 1)[:, :N]
         self.q = np.zeros(2 * N)
         self.l = np.zeros(2 * N)
         self.u = np.zeros(2 * N)
@@ -195,25 +157,24 @@ class TorqueQp:
         self.tau_hi = np.zeros(N)
         self.ddq_lo = np.zeros(N)
         self.ddq_hi = np.zeros(N)
-        self._Minv_c = np.zeros(N)
         self.solution_slack = np.zeros(N)
         """Slacks of the joint-limit rows at the last solution, rad/s^2."""
-        self._t14 = np.zeros(2 * N)
         self._inv_h = 1.0 / cfg.velocity_horizon_s
-        self._vbounds = VelocityBounds(
-            margin=cfg.position_margin, brake=cfg.brake_acceleration, scale=cfg.velocity_scale
-        )
+        self._a_hi = fr3.DQ_LIMIT_A_UPPER.copy()
+        self._a_lo = fr3.DQ_LIMIT_A_LOWER.copy()
+        self._v_max = cfg.velocity_scale * fr3.DQ_MAX
+        self._stop_hi = fr3.Q_MAX - cfg.position_margin
+        self._stop_lo = fr3.Q_MIN + cfg.position_margin
         # OSQP's Python wrapper re-validates and copies on every update and builds a namespace
         # on every solve (~30 us); the extension object it wraps takes the arrays as they are.
         self._native = self.solver._solver
+        kernels.warm_up()
 
     def torque_box(self, tau_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The torque and torque-rate box around the previous command, written in place."""
-        d = self.config.dtau_max_per_tick
-        np.subtract(tau_prev, d, out=self.tau_lo)
-        np.maximum(self.tau_lo, self._neg_tau_max, out=self.tau_lo)
-        np.add(tau_prev, d, out=self.tau_hi)
-        np.minimum(self.tau_hi, self.tau_max, out=self.tau_hi)
+        kernels.torque_box(
+            tau_prev, self.tau_max, self.config.dtau_max_per_tick, self.tau_lo, self.tau_hi
+        )
         return self.tau_lo, self.tau_hi
 
     def solve(
@@ -235,25 +196,33 @@ class TorqueQp:
         stats = self.stats
         stats.solves += 1
         lo, hi = self.torque_box(tau_prev)
-        if not (np.isfinite(tau_imp).all() and np.isfinite(Minv).all()):
+        if not (kernels.all_finite(tau_imp) and kernels.all_finite(Minv)):
             stats.count_fallback("non_finite_input")
-            np.nan_to_num(tau_prev, copy=False)
-            np.minimum(np.maximum(tau_prev, lo, out=self.tau), hi, out=self.tau)
+            kernels.clip_into(np.nan_to_num(tau_prev), lo, hi, self.tau)
             return self.tau
-        np.dot(Minv, coriolis, out=self._Minv_c)
-        v = self._vbounds(q)  # [hi; lo_mag] >= 0
-        # ddq rows: [(-lo_mag - dq) / h, (hi - dq) / h] + M^-1 c
-        t = self._t14
-        t[:N] = dq
-        np.negative(dq, out=t[N:])
-        np.subtract(v, t, out=t)
-        t *= self._inv_h
-        np.add(t[:N], self._Minv_c, out=self.u[:N])
-        np.subtract(self._Minv_c, t[N:], out=self.l[:N])
-        self.l[N:] = lo
-        self.u[N:] = hi
-        np.multiply(tau_imp, -cfg.torque_weight, out=self.q[:N])
-        self._Ax_minv[:] = Minv.T
+        kernels.qp_data(
+            q,
+            dq,
+            Minv,
+            coriolis,
+            tau_imp,
+            lo,
+            hi,
+            self._a_hi,
+            self._a_lo,
+            fr3.DQ_LIMIT_C,
+            fr3.DQ_LIMIT_K,
+            self._v_max,
+            self._stop_hi,
+            self._stop_lo,
+            2.0 * cfg.brake_acceleration,
+            self._inv_h,
+            cfg.torque_weight,
+            self.q,
+            self.l,
+            self.u,
+            self.Ax,
+        )
         native = self._native
         native.update_data_vec(q=self.q, l=self.l, u=self.u)
         native.update_data_mat(P_x=None, P_i=None, A_x=self.Ax, A_i=None)
@@ -261,20 +230,19 @@ class TorqueQp:
         info = native.info
         status = info.status_val
         stats.last_iter = info.iter
-        if status not in _SOLVED:
+        if status != _SOLVED and status != _SOLVED_INACCURATE:
             stats.last_status = info.status
             stats.count_fallback(str(info.status).replace(" ", "_"))
-            np.minimum(np.maximum(tau_imp, lo, out=self.tau), hi, out=self.tau)
+            kernels.clip_into(tau_imp, lo, hi, self.tau)
             return self.tau
         solution = native.solution.x
-        x = solution[:N]
         self.solution_slack = solution[N:]
-        if not np.isfinite(x).all():
+        if not kernels.all_finite(solution):
             stats.count_fallback("non_finite_solution")
-            np.minimum(np.maximum(tau_imp, lo, out=self.tau), hi, out=self.tau)
+            kernels.clip_into(tau_imp, lo, hi, self.tau)
             return self.tau
         # The box is a hard limit: OSQP's tolerance must not leak through it.
-        np.minimum(np.maximum(x, lo, out=self.tau), hi, out=self.tau)
+        kernels.clip_into(solution[:N], lo, hi, self.tau)
         return self.tau
 
     def problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

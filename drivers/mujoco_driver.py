@@ -8,6 +8,7 @@ block the loop.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import mujoco
@@ -104,7 +105,7 @@ class MujocoDriver(Driver):
         if self._closed:
             raise DriverError("driver is closed")
         d = self.data
-        if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (7,) or not math.isfinite(float(np.dot(tau, tau))):
             # The last line of defence: a bad torque is never applied, the arm floats instead.
             self.refused_torques += 1
             d.ctrl[self._arm_ctrl] = 0.0

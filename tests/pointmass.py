@@ -11,6 +11,8 @@ modes: open while moving, close on arrival, hold while the grasp settles.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import gymnasium as gym
 import numpy as np
 
@@ -23,7 +25,7 @@ HOLD_STEPS = 2
 
 
 class PointMassGrasp(gym.Env):
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self) -> None:
         self.observation_space = gym.spaces.Box(-2.0, 2.0, (5,), np.float32)

@@ -7,7 +7,7 @@ import qpsolvers
 from helpers import random_arm_q
 from mori.control.impedance import ImpedanceLaw
 from mori.control.model import Fr3Model
-from mori.control.torque_qp import TorqueQp, TorqueQpConfig, VelocityBounds, velocity_limits
+from mori.control.torque_qp import TorqueQp, TorqueQpConfig, velocity_limits
 from mori.description import fr3
 
 
@@ -32,15 +32,22 @@ def test_torque_and_rate_limits_hold_over_10000_random_states(rng):
     assert qp.stats.solves == 10_000
 
 
-def test_velocity_bounds_fast_path_equals_reference(rng):
-    fast = VelocityBounds(margin=0.01, brake=5.0)
+def test_joint_limit_rows_are_the_velocity_limits_through_m_inverse(rng):
+    # Rows 0..6: (v_lo - dq)/h + M^-1 c <= M^-1 tau + s <= (v_hi - dq)/h + M^-1 c.
+    model, qp = Fr3Model(), TorqueQp()
+    h = qp.config.velocity_horizon_s
     for _ in range(200):
         q = rng.uniform(fr3.Q_MIN - 0.05, fr3.Q_MAX + 0.05)
+        dq = rng.uniform(-1, 1, 7) * fr3.DQ_MAX
+        model.update(np.clip(q, fr3.Q_MIN, fr3.Q_MAX), dq)
+        qp.solve(np.zeros(7), np.zeros(7), model.Minv, model.coriolis, q, dq)
         lo, hi = velocity_limits(q, margin=0.01, brake=5.0)
-        v = fast(q)
-        np.testing.assert_allclose(v[:7], hi)
-        np.testing.assert_allclose(-v[7:], lo)
         assert np.all(lo <= 0) and np.all(hi >= 0)
+        mc = model.Minv @ model.coriolis
+        np.testing.assert_allclose(qp.u[:7], (hi - dq) / h + mc, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(qp.l[:7], (lo - dq) / h + mc, rtol=1e-12, atol=1e-9)
+        _, _, A, _, _ = qp.problem()
+        np.testing.assert_allclose(A[:7, :7], model.Minv, rtol=1e-12)
 
 
 def test_velocity_limit_vanishes_before_each_position_limit():

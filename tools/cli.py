@@ -31,6 +31,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = bench_control.run(
             sim_ticks=args.sim_ticks, duration_s=args.duration, seed=args.seed
         )
+    elif args.what == "learner":
+        from mori.tools import bench_learner
+
+        result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -51,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
 
     bench = sub.add_parser("bench", help="measure a part of the stack")
-    bench.add_argument("what", choices=["control"], help="which part to measure")
+    bench.add_argument("what", choices=["control", "learner"], help="which part to measure")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--seed", type=int, default=0, help="seed of the target stream")
     bench.add_argument(
@@ -60,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--duration", type=float, default=10.0, help="control: seconds of the paced 1 kHz loop"
     )
+    bench.add_argument("--scan", type=int, default=10, help="learner: updates per jitted call")
+    bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

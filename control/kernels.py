@@ -1,0 +1,295 @@
+"""Compiled kernels of the 1 kHz tick (numba).
+
+A numpy call on 7-element arrays costs about a microsecond of interpreter and dispatch overhead
+on this class of machine; the impedance law and the QP's bounds need some sixty of them. Each
+kernel here does the same work in one call. They are compiled once and cached on disk
+(``cache=True``), allocate nothing, and write into arrays the caller owns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_PI = math.pi
+WORK_SIZE = 196
+"""Length of the scratch array :func:`impedance` needs."""
+
+
+@numba.njit(cache=True)
+def log3(R: np.ndarray, out: np.ndarray) -> None:
+    """Rotation vector of R (the inverse of Rodrigues' formula), robust near 0 and pi."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    c = 0.5 * (tr - 1.0)
+    vx = R[2, 1] - R[1, 2]
+    vy = R[0, 2] - R[2, 0]
+    vz = R[1, 0] - R[0, 1]
+    # atan2(sin, cos) is accurate at every angle, where acos(cos) loses half the digits near pi.
+    theta = math.atan2(0.5 * math.sqrt(vx * vx + vy * vy + vz * vz), c)
+    if theta < 1e-5:
+        k = 0.5 + theta * theta / 12.0
+        out[0], out[1], out[2] = k * vx, k * vy, k * vz
+        return
+    if theta < _PI - 1e-3:
+        k = theta / (2.0 * math.sin(theta))
+        out[0], out[1], out[2] = k * vx, k * vy, k * vz
+        return
+    # Near pi: the symmetric part is c I + (1 - c) a a^T; take the axis from its largest
+    # diagonal entry, the sign from the antisymmetric part.
+    i = 0
+    if R[1, 1] > R[i, i]:
+        i = 1
+    if R[2, 2] > R[i, i]:
+        i = 2
+    a = np.empty(3)
+    d = math.sqrt(max(0.0, (R[i, i] - c) / (1.0 - c)))
+    for j in range(3):
+        a[j] = (0.5 * (R[i, j] + R[j, i])) / ((1.0 - c) * d) if j != i else d
+    if a[0] * vx + a[1] * vy + a[2] * vz < 0.0:
+        a = -a
+    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    for j in range(3):
+        out[j] = theta * a[j] / n
+
+
+@numba.njit(cache=True)
+def _cholesky6(A: np.ndarray, L: np.ndarray) -> bool:
+    """L L^T = A for a 6x6 symmetric positive definite A; False if it is not."""
+    for i in range(6):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if s <= 0.0:
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@numba.njit(cache=True)
+def _cholesky_solve6(L: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
+    """x = (L L^T)^-1 b."""
+    for i in range(6):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(5, -1, -1):
+        s = x[i]
+        for k in range(i + 1, 6):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@numba.njit(cache=True)
+def impedance(
+    p: np.ndarray,
+    R: np.ndarray,
+    J: np.ndarray,
+    Minv: np.ndarray,
+    coriolis: np.ndarray,
+    q: np.ndarray,
+    dq: np.ndarray,
+    p_ref: np.ndarray,
+    R_ref: np.ndarray,
+    v_ref: np.ndarray,
+    K: np.ndarray,
+    D: np.ndarray,
+    two_zeta_sqrtK: np.ndarray,
+    inertia_aware: bool,
+    clip: np.ndarray,
+    k_n: float,
+    d_n: float,
+    q_n: np.ndarray,
+    lam: float,
+    work: np.ndarray,
+    tau: np.ndarray,
+    error: np.ndarray,
+) -> bool:
+    """The impedance torque into ``tau`` (see :mod:`mori.control.impedance` for the law).
+
+    ``D`` is updated in place when ``inertia_aware``. ``work`` is (WORK_SIZE,) scratch. Returns
+    False if a 6x6 system was not positive definite (that part of the law is then skipped).
+    """
+    ok = True
+    # Error: position, then log(R R_ref^T); clipped per axis.
+    RRt = work[0:9].reshape(3, 3)
+    for i in range(3):
+        error[i] = p[i] - p_ref[i]
+        for j in range(3):
+            RRt[i, j] = R[i, 0] * R_ref[j, 0] + R[i, 1] * R_ref[j, 1] + R[i, 2] * R_ref[j, 2]
+    log3(RRt, error[3:6])
+    for i in range(6):
+        error[i] = min(clip[i], max(-clip[i], error[i]))
+    if inertia_aware:
+        # Lambda^-1 = J M^-1 J^T (+ lam I); D_ii = 2 zeta sqrt(K_i Lambda_ii).
+        JMinv = work[9:51].reshape(6, 7)
+        for i in range(6):
+            for j in range(7):
+                s = 0.0
+                for k in range(7):
+                    s += J[i, k] * Minv[k, j]
+                JMinv[i, j] = s
+        Li = work[51:87].reshape(6, 6)
+        for i in range(6):
+            for j in range(i + 1):
+                s = 0.0
+                for k in range(7):
+                    s += JMinv[i, k] * J[j, k]
+                Li[i, j] = s
+                Li[j, i] = s
+            Li[i, i] += lam
+        L = work[87:123].reshape(6, 6)
+        if _cholesky6(Li, L):
+            e_i = work[123:129]
+            col = work[129:135]
+            for i in range(6):
+                e_i[:] = 0.0
+                e_i[i] = 1.0
+                _cholesky_solve6(L, e_i, col)
+                D[i] = two_zeta_sqrtK[i] * math.sqrt(max(0.0, col[i]))
+        else:
+            ok = False
+    # Wrench: -(K e + D (J dq - v_ref)).
+    w = work[135:141]
+    for i in range(6):
+        v = -v_ref[i]
+        for k in range(7):
+            v += J[i, k] * dq[k]
+        w[i] = -(K[i] * error[i] + D[i] * v)
+    for k in range(7):
+        s = coriolis[k]
+        for i in range(6):
+            s += J[i, k] * w[i]
+        tau[k] = s
+    if k_n > 0.0:
+        tau_n = work[141:148]
+        for k in range(7):
+            tau_n[k] = k_n * (q_n[k] - q[k]) - d_n * dq[k]
+        # N tau_n = tau_n - J^T (J J^T + lam I)^-1 J tau_n
+        JJt = work[148:184].reshape(6, 6)
+        for i in range(6):
+            for j in range(i + 1):
+                s = 0.0
+                for k in range(7):
+                    s += J[i, k] * J[j, k]
+                JJt[i, j] = s
+                JJt[j, i] = s
+            JJt[i, i] += lam
+        Jt = work[184:190]
+        for i in range(6):
+            s = 0.0
+            for k in range(7):
+                s += J[i, k] * tau_n[k]
+            Jt[i] = s
+        x = work[190:196]
+        L = work[87:123].reshape(6, 6)
+        if _cholesky6(JJt, L):
+            _cholesky_solve6(L, Jt, x)
+            for k in range(7):
+                s = tau_n[k]
+                for i in range(6):
+                    s -= J[i, k] * x[i]
+                tau[k] += s
+        else:
+            ok = False
+    return ok
+
+
+@numba.njit(cache=True)
+def qp_data(
+    q: np.ndarray,
+    dq: np.ndarray,
+    Minv: np.ndarray,
+    coriolis: np.ndarray,
+    tau_imp: np.ndarray,
+    tau_lo: np.ndarray,
+    tau_hi: np.ndarray,
+    a_hi: np.ndarray,
+    a_lo: np.ndarray,
+    c: np.ndarray,
+    k: np.ndarray,
+    v_max: np.ndarray,
+    stop_hi: np.ndarray,
+    stop_lo: np.ndarray,
+    two_brake: float,
+    inv_h: float,
+    torque_weight: float,
+    qvec: np.ndarray,
+    lvec: np.ndarray,
+    uvec: np.ndarray,
+    Ax: np.ndarray,
+) -> None:
+    """Fill the QP's q, l, u and the M^-1 entries of A (CSC order) for one tick.
+
+    Velocity bounds per joint: min(v_max, max(0, -c + sqrt(k (a - q)))) on each side (the FR3's
+    shrinking limit), intersected with sqrt(2 brake (stop - q)) (the braking curve).
+    """
+    n = 7
+    for j in range(n):
+        hi = min(v_max[j], max(0.0, -c[j] + math.sqrt(k[j] * max(0.0, a_hi[j] - q[j]))))
+        lo = min(v_max[j], max(0.0, -c[j] + math.sqrt(k[j] * max(0.0, q[j] - a_lo[j]))))
+        hi = min(hi, math.sqrt(two_brake * max(0.0, stop_hi[j] - q[j])))
+        lo = min(lo, math.sqrt(two_brake * max(0.0, q[j] - stop_lo[j])))
+        mc = 0.0
+        for i in range(n):
+            mc += Minv[j, i] * coriolis[i]
+        uvec[j] = (hi - dq[j]) * inv_h + mc
+        lvec[j] = (-lo - dq[j]) * inv_h + mc
+        lvec[n + j] = tau_lo[j]
+        uvec[n + j] = tau_hi[j]
+        qvec[j] = -torque_weight * tau_imp[j]
+        # Column j of A: M^-1[:, j] then the box row's 1.
+        for i in range(n):
+            Ax[j * (n + 1) + i] = Minv[i, j]
+
+
+@numba.njit(cache=True)
+def torque_box(tau_prev: np.ndarray, tau_max: np.ndarray, d: float, lo: np.ndarray, hi: np.ndarray):
+    for j in range(tau_prev.shape[0]):
+        lo[j] = max(-tau_max[j], tau_prev[j] - d)
+        hi[j] = min(tau_max[j], tau_prev[j] + d)
+
+
+@numba.njit(cache=True)
+def clip_into(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> None:
+    for j in range(x.shape[0]):
+        out[j] = min(hi[j], max(lo[j], x[j]))
+
+
+@numba.njit(cache=True)
+def all_finite(x: np.ndarray) -> bool:
+    for v in x.flat:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, not in the first 1 ms tick."""
+    global _warm
+    if _warm:
+        return
+    z3, z6, z7, z14 = np.zeros(3), np.zeros(6), np.zeros(7), np.zeros(14)
+    eye3, J, M = np.eye(3), np.zeros((6, 7)), np.eye(7)
+    log3(eye3, z3)
+    impedance(
+        z3, eye3, J, M, z7, z7, z7, z3, eye3, z6, z6, np.zeros(6), z6, True, z6, 1.0, 1.0,
+        z7, 1e-4, np.zeros(WORK_SIZE), np.zeros(7), np.zeros(6),
+    )  # fmt: skip
+    qp_data(
+        z7, z7, M, z7, z7, z7, z7, z7, z7, z7, z7, z7, z7, z7, 1.0, 1.0, 1.0,
+        np.zeros(14), np.zeros(14), np.zeros(14), np.zeros(70),
+    )  # fmt: skip
+    torque_box(z7, z7, 0.5, np.zeros(7), np.zeros(7))
+    clip_into(z7, z7, z7, np.zeros(7))
+    all_finite(z14)
+    _warm = True
