@@ -64,7 +64,9 @@ class MoRIConfig:
     bc_bootstrap: float = 0.8
     """Probability that a sample is in a BC head's bootstrap mask."""
     cameras: int = 0
-    """Number of 128x128x3 cameras; 0 means state observations only."""
+    """Number of cameras; 0 means state observations only."""
+    image_size: int = 128
+    """Side of the square RGB camera images, pixels."""
     discount: float = 0.97
     """[gamma] of the TD target."""
     polyak: float = 0.005
@@ -205,7 +207,7 @@ class MoRIAgent:
         cfg = self.config
         keys = jax.random.split(rng, 8)
         obs = jnp.zeros((1, self.obs_dim))
-        images = jnp.zeros((1, cfg.cameras, 128, 128, 3), jnp.uint8) if cfg.cameras > 0 else None
+        images = jnp.zeros((1, cfg.cameras, cfg.image_size, cfg.image_size, 3), jnp.uint8) if cfg.cameras > 0 else None
         enc_vars = self.encoder.init(keys[0], obs, images)
         enc_params = enc_vars.get("params", {})
         feat = self.encoder.apply({"params": enc_params}, obs, images)

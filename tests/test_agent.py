@@ -138,3 +138,34 @@ def test_numpy_policy_matches_the_jax_policy(agent):
         np.testing.assert_allclose(mine.action, ref.action, atol=1e-5)
         assert mine.expert == int(ref.expert) and mine.gripper == int(ref.gripper)
         assert mine.w_bc == pytest.approx(float(ref.weights[0]), abs=1e-6)
+
+
+def test_camera_encoder_learns_from_the_critic_only():
+    agent = MoRIAgent(
+        OBS, ACT, MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16), cameras=2, image_size=40)
+    )
+    state = agent.init(jax.random.PRNGKey(0))
+    r = np.random.default_rng(0)
+    images = jnp.asarray(r.integers(0, 255, (B, 2, 40, 40, 3)), jnp.uint8)
+    batch = _batch(8).replace(images=images, next_images=images)
+    new, _ = jax.jit(agent._critic_step)(state, batch, jax.random.PRNGKey(1))
+    assert not _same(state.params["encoder"], new.params["encoder"])
+    assert int(new.steps["encoder"]) == 1
+    # The actor, BC, DBC and gate read detached features: their steps leave the encoder alone.
+    feat = agent._detached_features(new, batch, jax.random.PRNGKey(2))
+    assert feat.shape == (B, OBS + 2 * 64)
+    newer, _ = jax.jit(agent._bc_step)(new, batch, feat, jax.random.PRNGKey(3))
+    assert _same(new.params["encoder"], newer.params["encoder"])
+    out = agent.act(newer.params, batch.obs[:1], jax.random.PRNGKey(0), images[:1])
+    assert out.action.shape == (1, ACT)
+
+
+def test_random_shift_moves_images_by_at_most_the_pad():
+    from mori.policies.networks import random_shift
+
+    img = jnp.zeros((4, 1, 16, 16, 3), jnp.uint8).at[:, :, 8, 8, :].set(255)
+    shifted = np.asarray(random_shift(jax.random.PRNGKey(0), img, pad=2))
+    for k in range(4):
+        ys, xs = np.nonzero(shifted[k, 0, :, :, 0])
+        assert len(ys) == 1 and abs(ys[0] - 8) <= 2 and abs(xs[0] - 8) <= 2
+    assert not all(np.array_equal(shifted[0], shifted[k]) for k in range(1, 4))
