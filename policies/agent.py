@@ -207,7 +207,11 @@ class MoRIAgent:
         cfg = self.config
         keys = jax.random.split(rng, 8)
         obs = jnp.zeros((1, self.obs_dim))
-        images = jnp.zeros((1, cfg.cameras, cfg.image_size, cfg.image_size, 3), jnp.uint8) if cfg.cameras > 0 else None
+        images = (
+            jnp.zeros((1, cfg.cameras, cfg.image_size, cfg.image_size, 3), jnp.uint8)
+            if cfg.cameras > 0
+            else None
+        )
         enc_vars = self.encoder.init(keys[0], obs, images)
         enc_params = enc_vars.get("params", {})
         feat = self.encoder.apply({"params": enc_params}, obs, images)
