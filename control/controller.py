@@ -100,6 +100,7 @@ class CartesianController:
         self.smoother.reset(self.model.p_tcp, self.model.R_tcp)
         self.smoother.set_target(self.targets.p, self.targets.R)
         self.tau[:] = 0.0
+        self.qp.reset()
         self._time = self._last_target_time = time_s
         self._holding = False
 

@@ -135,6 +135,25 @@ class TorqueQp:
         self.u = np.zeros(2 * N)
         self.l[:N], self.u[:N] = -1e3, 1e3
         self.l[N:], self.u[N:] = -self.tau_max, self.tau_max
+        self._setup()
+        self.stats = QpStats()
+        self.tau = np.zeros(N)
+        self.tau_lo = np.zeros(N)
+        self.tau_hi = np.zeros(N)
+        self.ddq_lo = np.zeros(N)
+        self.ddq_hi = np.zeros(N)
+        self.solution_slack = np.zeros(N)
+        """Slacks of the joint-limit rows at the last solution, rad/s^2."""
+        self._inv_h = 1.0 / cfg.velocity_horizon_s
+        self._a_hi = fr3.DQ_LIMIT_A_UPPER.copy()
+        self._a_lo = fr3.DQ_LIMIT_A_LOWER.copy()
+        self._v_max = cfg.velocity_scale * fr3.DQ_MAX
+        self._stop_hi = fr3.Q_MAX - cfg.position_margin
+        self._stop_lo = fr3.Q_MIN + cfg.position_margin
+        kernels.warm_up()
+
+    def _setup(self) -> None:
+        cfg = self.config
         self.solver = osqp.OSQP()
         self.solver.setup(
             self.P,
@@ -151,24 +170,13 @@ class TorqueQp:
             time_limit=cfg.time_budget_s,
             check_termination=5,
         )
-        self.stats = QpStats()
-        self.tau = np.zeros(N)
-        self.tau_lo = np.zeros(N)
-        self.tau_hi = np.zeros(N)
-        self.ddq_lo = np.zeros(N)
-        self.ddq_hi = np.zeros(N)
-        self.solution_slack = np.zeros(N)
-        """Slacks of the joint-limit rows at the last solution, rad/s^2."""
-        self._inv_h = 1.0 / cfg.velocity_horizon_s
-        self._a_hi = fr3.DQ_LIMIT_A_UPPER.copy()
-        self._a_lo = fr3.DQ_LIMIT_A_LOWER.copy()
-        self._v_max = cfg.velocity_scale * fr3.DQ_MAX
-        self._stop_hi = fr3.Q_MAX - cfg.position_margin
-        self._stop_lo = fr3.Q_MIN + cfg.position_margin
         # OSQP's Python wrapper re-validates and copies on every update and builds a namespace
         # on every solve (~30 us); the extension object it wraps takes the arrays as they are.
         self._native = self.solver._solver
-        kernels.warm_up()
+
+    def reset(self) -> None:
+        """A fresh solver (no warm start, no adapted rho): episodes do not depend on the last."""
+        self._setup()
 
     def torque_box(self, tau_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The torque and torque-rate box around the previous command, written in place."""

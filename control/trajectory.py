@@ -161,6 +161,7 @@ class CartesianSmoother:
 
     def reset(self, p: np.ndarray, R: np.ndarray) -> None:
         """Start at rest at pose (p, R)."""
+        self._otg.reset()
         self.R_anchor[:] = R
         self.p_ref[:] = p
         self.R_ref[:] = R

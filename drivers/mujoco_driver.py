@@ -24,6 +24,12 @@ _CONTACT_TYPES = (
     mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL,
     mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC,
 )
+# The contact constraint types are the last three of the enum: one comparison selects them.
+_FIRST_CONTACT_TYPE = min(int(t) for t in _CONTACT_TYPES)
+if sorted(int(t) for t in _CONTACT_TYPES) != list(
+    range(_FIRST_CONTACT_TYPE, _FIRST_CONTACT_TYPE + 3)
+):
+    raise ImportError("unexpected mjtConstraint numbering in this MuJoCo version")
 
 
 def _as_slice(indices: list[int]) -> slice | np.ndarray:
@@ -162,8 +168,8 @@ class MujocoDriver(Driver):
         qpos = d.qpos
         s.gripper_width = float(qpos[self._finger_qadr[0]]) + float(qpos[self._finger_qadr[1]])
         if d.ncon:
-            mask = np.isin(d.efc_type[: d.nefc], _CONTACT_TYPES)
-            forces = np.where(mask, d.efc_force[: d.nefc], 0.0)
+            n = d.nefc
+            forces = np.where(d.efc_type[:n] >= _FIRST_CONTACT_TYPE, d.efc_force[:n], 0.0)
             mujoco.mj_mulJacTVec(self.model, d, self._qfrc_contact, forces)
             s.tau_ext[:] = self._qfrc_contact[self._vadr]
         else:

@@ -206,6 +206,22 @@ class MoRILearner:
         for episode in episodes:
             self.buffers.add_demonstration(episode)
 
+    def add_demonstration_file(self, path: Path) -> int:
+        """Load a :mod:`mori.demos` file into D_demo; returns the number of episodes."""
+        from mori.demos import load_demos
+
+        _, episodes = load_demos(path)
+        self.add_demonstrations(
+            [
+                [
+                    self.transition(s.obs, s.action, s.reward, s.next_obs, s.terminated)
+                    for s in episode
+                ]
+                for episode in episodes
+            ]
+        )
+        return len(episodes)
+
     def _batch(self, d: dict[str, np.ndarray]) -> Batch:
         sp, cfg = self.spaces, self.config
         action = d["action"]

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
+
+# Offscreen rendering on a machine without a display: EGL (Mesa) unless the user chose.
+# It must be set before MuJoCo is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -24,6 +30,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if all(r["settle_s"] is not None for r in report) else 1
 
 
+def _cmd_demos_record(args: argparse.Namespace) -> int:
+    from mori.tools import env_commands
+
+    result = env_commands.record_demos(
+        args.task, args.n, args.out, seed=args.seed, noise=args.noise
+    )
+    print(json.dumps(result))
+    return 0 if result["episodes"] == args.n else 1
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "control":
         from mori.tools import bench_control
@@ -31,6 +47,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = bench_control.run(
             sim_ticks=args.sim_ticks, duration_s=args.duration, seed=args.seed
         )
+    elif args.what == "env":
+        from mori.tools import env_commands
+
+        result = env_commands.bench_env(args.task, steps=args.steps, seed=args.seed)
     elif args.what == "learner":
         from mori.tools import bench_learner
 
@@ -55,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
 
     bench = sub.add_parser("bench", help="measure a part of the stack")
-    bench.add_argument("what", choices=["control", "learner"], help="which part to measure")
+    bench.add_argument("what", choices=["control", "learner", "env"], help="which part to measure")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--seed", type=int, default=0, help="seed of the target stream")
     bench.add_argument(
@@ -66,7 +86,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--scan", type=int, default=10, help="learner: updates per jitted call")
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
+    bench.add_argument("--task", default="drawer", help="env: the task")
+    bench.add_argument("--steps", type=int, default=300, help="env: policy steps timed")
     bench.set_defaults(func=_cmd_bench)
+
+    demos = sub.add_parser("demos", help="record demonstrations")
+    demos_sub = demos.add_subparsers(dest="demos_command", required=True)
+    rec = demos_sub.add_parser("record", help="record with the task's scripted expert")
+    rec.add_argument("--task", default="drawer", help="task name")
+    rec.add_argument("--n", type=int, default=20, help="successful episodes to record")
+    rec.add_argument("--out", type=Path, required=True, help="output .npz file")
+    rec.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    rec.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
+    rec.set_defaults(func=_cmd_demos_record)
     return parser
 
 

@@ -1,0 +1,153 @@
+"""Demonstration files: one ``.npz`` of transitions, from any gymnasium environment.
+
+Format (version 1). Arrays, N transitions in episode order:
+
+- ``obs`` (N, ...) for a Box observation, or ``obs/<key>`` (N, ...) per key of a Dict one;
+  ``next_obs`` / ``next_obs/<key>`` likewise;
+- ``action`` (N, A) the executed action in the environment's own units;
+- ``reward`` (N,) float; ``terminated``, ``truncated``, ``intervened`` (N,) bool;
+- ``episode`` (N,) int, the episode each transition belongs to;
+- ``meta``: a JSON string with ``format`` ("mori-demos"), ``version`` (1), ``env`` (a name),
+  ``action_low`` / ``action_high`` and ``obs_keys`` (null for a Box observation).
+
+Files are written to a temporary name and renamed, so a crash never leaves half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from mori.errors import ConfigError
+
+FORMAT, VERSION = "mori-demos", 1
+
+
+@dataclass
+class RawStep:
+    obs: Any
+    action: np.ndarray
+    reward: float
+    next_obs: Any
+    terminated: bool
+    truncated: bool
+    intervened: bool = False
+
+
+def _stack(values: list, keys: list[str] | None, prefix: str) -> dict[str, np.ndarray]:
+    if keys is None:
+        return {prefix: np.stack([np.asarray(v) for v in values])}
+    return {f"{prefix}/{k}": np.stack([np.asarray(v[k]) for v in values]) for k in keys}
+
+
+def save_demos(path: Path, episodes: list[list[RawStep]], *, env: gym.Env, name: str) -> Path:
+    """Write ``episodes`` to ``path`` (an .npz) in the format above."""
+    if not episodes or not all(episodes):
+        raise ConfigError("nothing to save: every episode needs at least one step")
+    steps = [s for ep in episodes for s in ep]
+    space = env.observation_space
+    keys = list(space.spaces) if isinstance(space, gym.spaces.Dict) else None
+    arrays = {
+        **_stack([s.obs for s in steps], keys, "obs"),
+        **_stack([s.next_obs for s in steps], keys, "next_obs"),
+        "action": np.stack([np.asarray(s.action, np.float32) for s in steps]),
+        "reward": np.array([s.reward for s in steps], np.float32),
+        "terminated": np.array([s.terminated for s in steps]),
+        "truncated": np.array([s.truncated for s in steps]),
+        "intervened": np.array([s.intervened for s in steps]),
+        "episode": np.concatenate([np.full(len(ep), i) for i, ep in enumerate(episodes)]),
+    }
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "env": name,
+        "action_low": np.asarray(env.action_space.low).tolist(),
+        "action_high": np.asarray(env.action_space.high).tolist(),
+        "obs_keys": keys,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_demos(path: Path) -> tuple[dict, list[list[RawStep]]]:
+    """(meta, episodes) of a demonstration file."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise ConfigError(f"{path} is not a {FORMAT} v{VERSION} file")
+        keys = meta["obs_keys"]
+        data = {k: z[k] for k in z.files if k != "meta"}
+
+    def obs_at(prefix: str, i: int):
+        if keys is None:
+            return data[prefix][i]
+        return {k: data[f"{prefix}/{k}"][i] for k in keys}
+
+    episodes: list[list[RawStep]] = []
+    for e in np.unique(data["episode"]):
+        idx = np.nonzero(data["episode"] == e)[0]
+        episodes.append(
+            [
+                RawStep(
+                    obs=obs_at("obs", i),
+                    action=data["action"][i],
+                    reward=float(data["reward"][i]),
+                    next_obs=obs_at("next_obs", i),
+                    terminated=bool(data["terminated"][i]),
+                    truncated=bool(data["truncated"][i]),
+                    intervened=bool(data["intervened"][i]),
+                )
+                for i in idx
+            ]
+        )
+    return meta, episodes
+
+
+def record(
+    env: gym.Env,
+    policy: Callable[[gym.Env, Any], np.ndarray],
+    n: int,
+    *,
+    seed: int = 0,
+    only_successes: bool = True,
+    max_attempts: int | None = None,
+    make_policy: Callable[[int], Callable] | None = None,
+) -> tuple[list[list[RawStep]], int]:
+    """Roll out ``n`` episodes (successful ones only, by default); returns (episodes, attempts).
+
+    ``make_policy(episode_seed)`` builds a fresh policy per episode (a scripted expert with its
+    own state); otherwise ``policy(env, obs)`` is called every step.
+    """
+    episodes: list[list[RawStep]] = []
+    attempts = 0
+    limit = max_attempts if max_attempts is not None else 3 * n
+    while len(episodes) < n and attempts < limit:
+        ep_seed = seed + attempts
+        attempts += 1
+        act = make_policy(ep_seed) if make_policy is not None else policy
+        obs, _ = env.reset(seed=ep_seed)
+        steps: list[RawStep] = []
+        while True:
+            action = np.asarray(act(env, obs), np.float32)
+            nxt, reward, term, trunc, info = env.step(action)
+            steps.append(RawStep(obs, action, float(reward), nxt, bool(term), bool(trunc)))
+            obs = nxt
+            if term or trunc:
+                break
+        if not only_successes or info.get("is_success", False):
+            episodes.append(steps)
+    return episodes, attempts

@@ -1,0 +1,153 @@
+"""The FR3 gymnasium environment: a 10 Hz policy over the 1 kHz controller on an arm backend.
+
+Action (7,), in [-1, 1]: a delta end-effector pose [dx, dy, dz, drx, dry, drz] (scaled by the
+controller's ``ActionScale``: 2 cm and 0.1 rad per unit by default, clipped to the task's
+workspace box) and a gripper command (>= 0.5 open, <= -0.5 close, else hold).
+
+Observation (a Dict of Boxes, base frame, SI units):
+
+- ``tcp_pos`` (3,) m; ``tcp_quat`` (4,) xyzw; ``tcp_vel`` (6,) [v; omega] m/s, rad/s;
+- ``gripper_width`` (1,) m;
+- ``wrench`` (6,) N, Nm: the external wrench at the TCP estimated from tau_ext;
+- ``object`` (k,) the task's privileged object state (simulation only).
+
+Episodes end on success (terminated), the task's step limit (truncated) or a safety stop
+(terminated); ``info["end"]`` says which, ``info["is_success"]`` whether it succeeded.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from mori.control.controller import CartesianController, ControllerConfig
+from mori.description import fr3
+from mori.drivers.mujoco_driver import MujocoDriver
+from mori.drivers.mujoco_scene import build_scene
+from mori.tasks.base import SimView, Task
+
+GRIPPER_OPEN_WIDTH = fr3.GRIPPER_MAX_WIDTH
+GRIPPER_CLOSED_WIDTH = 0.0
+
+
+def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
+    return np.array([q[1], q[2], q[3], q[0]])
+
+
+class Fr3Env(gym.Env):
+    """A task on the simulated FR3 behind the gymnasium API."""
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(
+        self,
+        task: Task,
+        *,
+        controller: ControllerConfig | None = None,
+        policy_hz: float = 10.0,
+        settle_ticks: int = 100,
+    ) -> None:
+        self.task = task
+        model = build_scene([task.add_to_scene])
+        task.bind(model)
+        self.driver = MujocoDriver(model)
+        cfg = controller or ControllerConfig(workspace=task.workspace)
+        self.controller = CartesianController(cfg)
+        self.ticks_per_step = round(1.0 / (policy_hz * self.driver.dt))
+        self.settle_ticks = settle_ticks
+        k = task.object_state_dim
+        box = gym.spaces.Box
+        inf = np.inf
+        self.observation_space = gym.spaces.Dict(
+            {
+                "tcp_pos": box(-inf, inf, (3,), np.float32),
+                "tcp_quat": box(-1.0, 1.0, (4,), np.float32),
+                "tcp_vel": box(-inf, inf, (6,), np.float32),
+                "gripper_width": box(0.0, 0.1, (1,), np.float32),
+                "wrench": box(-inf, inf, (6,), np.float32),
+                "object": box(-inf, inf, (k,), np.float32),
+            }
+        )
+        self.action_space = box(-1.0, 1.0, (7,), np.float32)
+        self._steps = 0
+        self._gripper_target = GRIPPER_OPEN_WIDTH
+
+    # -- gymnasium API --
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        drv = self.driver
+        drv.reset(fr3.Q_HOME, GRIPPER_OPEN_WIDTH)
+        self._gripper_target = GRIPPER_OPEN_WIDTH
+        self.task.randomize(drv.model, drv.data, self.np_random)
+        mujoco.mj_forward(drv.model, drv.data)
+        state = drv.read()
+        self.controller.reset(state.q, state.dq, state.time)
+        self._run_ticks(self.settle_ticks)
+        self._steps = 0
+        return self._observation(), {"is_success": False, "end": None}
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {a.shape}")
+        self.controller.apply_action(a[:6])  # refuses (and counts) a non-finite pose part
+        g = a[6]
+        if np.isfinite(g):
+            if g >= 0.5:
+                self._gripper_target = GRIPPER_OPEN_WIDTH
+            elif g <= -0.5:
+                self._gripper_target = GRIPPER_CLOSED_WIDTH
+            self.driver.move_gripper(self._gripper_target)
+        bad_before = self.controller.counters.bad_states + self.driver.refused_torques
+        self._run_ticks(self.ticks_per_step)
+        self._steps += 1
+        view = self.view()
+        success = self.task.success(view)
+        safety = self.controller.counters.bad_states + self.driver.refused_torques > bad_before
+        obs = self._observation()
+        if not all(np.all(np.isfinite(v)) for v in obs.values()):
+            safety = True
+        end = "success" if success else "safety_stop" if safety else None
+        truncated = end is None and self._steps >= self.task.max_steps
+        if truncated:
+            end = "time_limit"
+        info: dict[str, Any] = {"is_success": success, "end": end}
+        return obs, float(success), success or safety, truncated, info
+
+    def close(self) -> None:
+        self.controller.close()
+        self.driver.close()
+
+    # -- helpers --
+
+    def _run_ticks(self, n: int) -> None:
+        drv, ctl = self.driver, self.controller
+        for _ in range(n):
+            s = drv.read()
+            drv.write(ctl.tick(s.time, s.q, s.dq))
+
+    def view(self) -> SimView:
+        p, R = self.driver.tcp_pose()
+        return SimView(self.driver.model, self.driver.data, p, R, self.driver.read().gripper_width)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        drv, model = self.driver, self.controller.model
+        s = drv.read()
+        model.update(s.q, s.dq)
+        J = model.J
+        # External wrench at the TCP from tau_ext = J^T F (damped least squares).
+        wrench = np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ s.tau_ext)
+        return {
+            "tcp_pos": model.p_tcp.astype(np.float32),
+            "tcp_quat": rotation_to_quat_xyzw(model.R_tcp).astype(np.float32),
+            "tcp_vel": (J @ s.dq).astype(np.float32),
+            "gripper_width": np.array([s.gripper_width], np.float32),
+            "wrench": wrench.astype(np.float32),
+            "object": self.task.object_state(self.view()).astype(np.float32),
+        }

@@ -1,0 +1,18 @@
+"""The simulated tasks, by name."""
+
+from __future__ import annotations
+
+from mori.errors import ConfigError
+from mori.tasks.base import ScriptedExpert, SimView, Task
+from mori.tasks.drawer import DrawerTask
+
+TASKS: dict[str, type[Task]] = {"drawer": DrawerTask}
+
+
+def make_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; known: {', '.join(sorted(TASKS))}")
+    return TASKS[name]()
+
+
+__all__ = ["TASKS", "ScriptedExpert", "SimView", "Task", "make_task"]

@@ -1,0 +1,65 @@
+"""What a task brings to the FR3 environment: scene, randomisation, success, scripted expert."""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from mori.control.trajectory import WorkspaceBox
+
+
+@dataclass(frozen=True)
+class SimView:
+    """Read access to the simulation for a task's detector and its scripted expert."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    tcp_pos: np.ndarray
+    """TCP position, m (world = robot base)."""
+    tcp_rot: np.ndarray
+    """TCP orientation, (3, 3)."""
+    gripper_width: float
+
+
+class Task(abc.ABC):
+    """A manipulation task on the simulated FR3."""
+
+    name: str = "task"
+    max_steps: int = 200
+    """Policy steps before the episode is truncated."""
+    workspace: WorkspaceBox = WorkspaceBox()
+    object_state_dim: int = 0
+
+    @abc.abstractmethod
+    def add_to_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's bodies to the scene (a scene addition)."""
+
+    def bind(self, model: mujoco.MjModel) -> None:  # noqa: B027 - optional hook
+        """Look up ids in the compiled model (called once after compiling)."""
+
+    @abc.abstractmethod
+    def randomize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator):
+        """Place the task's objects for a new episode (after the robot has been reset)."""
+
+    @abc.abstractmethod
+    def object_state(self, view: SimView) -> np.ndarray:
+        """The privileged object state in the observation, (object_state_dim,)."""
+
+    @abc.abstractmethod
+    def success(self, view: SimView) -> bool:
+        """The task's success detector."""
+
+    @abc.abstractmethod
+    def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
+        """A fresh scripted expert for one episode."""
+
+
+class ScriptedExpert(abc.ABC):
+    """A privileged-state controller that solves its task: action = expert(view)."""
+
+    @abc.abstractmethod
+    def __call__(self, view: SimView) -> np.ndarray:
+        """The 7-D action (delta pose in [-1, 1]^6, gripper command) for the current state."""

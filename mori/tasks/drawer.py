@@ -1,0 +1,341 @@
+"""Place Block in Drawer: open the drawer, put the block in it, close the drawer.
+
+Scene (world = robot base, +x ahead): a cabinet on the floor at x in [0.50, 0.70] with a
+drawer that slides toward the robot (joint ``drawer_slide``, 0 closed, -0.14 fully open) and a
+bar handle 5 cm in front of its face; a 4 cm block lies on the cabinet's top, its centre
+uniformly in a 5 cm x 5 cm square, its yaw uniform in [-pi/4, pi/4).
+
+Success: the block's centre is inside the drawer's box (in the drawer's frame, below its rim)
+and the drawer is closed (opening < 1 cm).
+
+The scripted expert hooks its closed fingers behind the handle bar and pulls the drawer open,
+grasps the block from above (yaw aligned with its faces), drops it into the open drawer, and
+pushes the bar back to close it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from mori.control.trajectory import WorkspaceBox
+from mori.tasks.base import ScriptedExpert, SimView, Task
+
+CABINET_FRONT_X = 0.50
+CABINET_DEPTH = 0.20
+CABINET_HALF_Y = 0.12
+CABINET_HEIGHT = 0.14
+WALL = 0.01
+DRAWER_Z = 0.01
+"""Height of the drawer body's origin (its bottom) above the floor, m."""
+DRAWER_DEPTH = 0.18
+DRAWER_HALF_Y = 0.105
+DRAWER_WALL = 0.008
+DRAWER_RIM = 0.10
+"""Height of the drawer's walls above its bottom, m."""
+DRAWER_OPEN = 0.14
+HANDLE_OUT = 0.05
+"""Distance of the handle bar's axis in front of the drawer's face, m."""
+HANDLE_Z = 0.05
+"""Handle bar height above the drawer's origin, m."""
+BAR_HALF = 0.006
+BLOCK_HALF = 0.02
+BLOCK_CENTER = (0.60, 0.0)
+BLOCK_AREA = 0.05
+"""Side of the square the block's centre is drawn from, m."""
+CLOSED_TOL = 0.01
+SAFE_Z = 0.22
+"""TCP height at which the hand clears the drawer and the cabinet, m."""
+
+
+def _box(body, name, center, half, rgba, **kw):
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=list(center),
+        size=list(half),
+        rgba=list(rgba),
+        **kw,
+    )
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+class DrawerTask(Task):
+    name = "drawer"
+    max_steps = 300
+    workspace = WorkspaceBox(low=(0.28, -0.25, 0.03), high=(0.75, 0.25, 0.5))
+    object_state_dim = 3 + 4 + 1 + 3
+
+    def add_to_scene(self, spec: mujoco.MjSpec) -> None:
+        wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
+        cab = spec.worldbody.add_body(name="cabinet", pos=[CABINET_FRONT_X, 0.0, 0.0])
+        d, hy, h = CABINET_DEPTH, CABINET_HALF_Y, CABINET_HEIGHT
+        _box(cab, "cabinet_bottom", (d / 2, 0, WALL / 2), (d / 2, hy, WALL / 2), wood)
+        _box(cab, "cabinet_top", (d / 2, 0, h - WALL / 2), (d / 2, hy, WALL / 2), wood)
+        _box(cab, "cabinet_back", (d - WALL / 2, 0, h / 2), (WALL / 2, hy, h / 2), wood)
+        for side, y in (("left", hy - WALL / 2), ("right", -hy + WALL / 2)):
+            _box(cab, f"cabinet_{side}", (d / 2, y, h / 2), (d / 2, WALL / 2, h / 2), wood)
+        drawer = spec.worldbody.add_body(name="drawer", pos=[CABINET_FRONT_X, 0.0, DRAWER_Z])
+        drawer.add_joint(
+            name="drawer_slide",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[1.0, 0.0, 0.0],
+            range=[-DRAWER_OPEN, 0.0],
+            damping=5.0,
+            frictionloss=0.5,
+            armature=0.05,
+        )
+        w, dd, dy, rim = DRAWER_WALL, DRAWER_DEPTH, DRAWER_HALF_Y, DRAWER_RIM
+        _box(drawer, "drawer_bottom", (dd / 2, 0, w / 2), (dd / 2, dy, w / 2), wood, mass=0.3)
+        _box(
+            drawer,
+            "drawer_front",
+            (w / 2, 0, rim / 2 + 0.005),
+            (w / 2, dy, rim / 2 + 0.005),
+            wood,
+            mass=0.1,
+        )
+        _box(drawer, "drawer_back", (dd - w / 2, 0, rim / 2), (w / 2, dy, rim / 2), wood, mass=0.1)
+        for side, y in (("left", dy - w / 2), ("right", -dy + w / 2)):
+            _box(
+                drawer,
+                f"drawer_{side}",
+                (dd / 2, y, rim / 2),
+                (dd / 2, w / 2, rim / 2),
+                wood,
+                mass=0.1,
+            )
+        _box(
+            drawer,
+            "handle_bar",
+            (-HANDLE_OUT, 0, HANDLE_Z),
+            (BAR_HALF, 0.05, BAR_HALF),
+            dark,
+            mass=0.02,
+        )
+        for side, y in (("left", 0.05), ("right", -0.05)):
+            _box(
+                drawer,
+                f"handle_post_{side}",
+                (-HANDLE_OUT / 2, y, HANDLE_Z),
+                (HANDLE_OUT / 2, BAR_HALF, BAR_HALF),
+                dark,
+                mass=0.01,
+            )
+        block = spec.worldbody.add_body(
+            name="block", pos=[*BLOCK_CENTER, CABINET_HEIGHT + BLOCK_HALF]
+        )
+        block.add_freejoint(name="block_free")
+        _box(
+            block,
+            "block_geom",
+            (0, 0, 0),
+            (BLOCK_HALF,) * 3,
+            (0.8, 0.2, 0.2, 1.0),
+            mass=0.05,
+            condim=4,
+            friction=[1.0, 0.01, 0.001],
+        )
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        self._slide = model.joint("drawer_slide")
+        self._slide_qadr = int(model.jnt_qposadr[self._slide.id])
+        self._block = model.body("block")
+        self._block_qadr = int(model.jnt_qposadr[model.joint("block_free").id])
+        self._drawer_body = model.body("drawer").id
+        self._bar = model.geom("handle_bar").id
+
+    def randomize(self, model, data, rng: np.random.Generator) -> None:
+        data.qpos[self._slide_qadr] = 0.0
+        x = BLOCK_CENTER[0] + rng.uniform(-BLOCK_AREA / 2, BLOCK_AREA / 2)
+        y = BLOCK_CENTER[1] + rng.uniform(-BLOCK_AREA / 2, BLOCK_AREA / 2)
+        yaw = rng.uniform(-math.pi / 4, math.pi / 4)
+        a = self._block_qadr
+        data.qpos[a : a + 3] = (x, y, CABINET_HEIGHT + BLOCK_HALF + 0.001)
+        data.qpos[a + 3 : a + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        data.qvel[:] = 0.0
+
+    # -- state --
+
+    def opening(self, data) -> float:
+        """How far the drawer is open, m (>= 0)."""
+        return float(-data.qpos[self._slide_qadr])
+
+    def block_pose(self, data) -> tuple[np.ndarray, np.ndarray]:
+        a = self._block_qadr
+        return data.qpos[a : a + 3].copy(), data.qpos[a + 3 : a + 7].copy()
+
+    def bar_pos(self, data) -> np.ndarray:
+        return data.geom_xpos[self._bar].copy()
+
+    def object_state(self, view: SimView) -> np.ndarray:
+        p, q = self.block_pose(view.data)
+        return np.r_[p, q[1:], q[0], self.opening(view.data), self.bar_pos(view.data)]
+
+    def block_in_drawer(self, data) -> bool:
+        p, _ = self.block_pose(data)
+        origin = np.array([CABINET_FRONT_X - self.opening(data), 0.0, DRAWER_Z])
+        x, y, z = p - origin
+        w = DRAWER_WALL
+        return bool(w < x < DRAWER_DEPTH - w and abs(y) < DRAWER_HALF_Y - w and w < z < DRAWER_RIM)
+
+    def success(self, view: SimView) -> bool:
+        return self.block_in_drawer(view.data) and self.opening(view.data) < CLOSED_TOL
+
+    def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
+        return DrawerExpert(self, rng, noise)
+
+
+class DrawerExpert(ScriptedExpert):
+    """A waypoint state machine on privileged state (see the module docstring)."""
+
+    POS_TOL = 0.006
+    TRANSLATION_PER_UNIT = 0.02
+    ROTATION_PER_UNIT = 0.1
+
+    def __init__(self, task: DrawerTask, rng: np.random.Generator, noise: float) -> None:
+        self.task, self.rng, self.noise = task, rng, noise
+        self.phase = 0
+        self.wait = 0
+        self.yaw = 0.0
+        self.R_down = np.diag([1.0, -1.0, -1.0])
+
+    def _toward(self, view: SimView, target, yaw: float, grip: float) -> np.ndarray:
+        a = np.zeros(7)
+        a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / self.TRANSLATION_PER_UNIT, -1, 1)
+        R_goal = (
+            np.array(
+                [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]
+            )
+            @ self.R_down
+        )
+        err = _log3(R_goal @ view.tcp_rot.T)
+        a[3:6] = np.clip(err / self.ROTATION_PER_UNIT, -1, 1)
+        a[6] = grip
+        if self.noise > 0:
+            a[:6] += self.rng.normal(0.0, self.noise, 6)
+        return np.clip(a, -1, 1)
+
+    def _at(self, view: SimView, target, tol: float | None = None) -> bool:
+        return bool(np.linalg.norm(np.asarray(target) - view.tcp_pos) < (tol or self.POS_TOL))
+
+    def __call__(self, view: SimView) -> np.ndarray:
+        t, data = self.task, view.data
+        bar = t.bar_pos(data)
+        block_p, block_q = t.block_pose(data)
+        opening = t.opening(data)
+        hook_x = bar[0] + BAR_HALF + 0.014  # between the bar and the drawer face
+        push_x = bar[0] - BAR_HALF - 0.012  # in front of the bar
+        close, open_ = -1.0, 1.0
+        while True:
+            ph = self.phase
+            if ph == 0:  # above the gap behind the bar, fingers closed
+                target = (hook_x, 0.0, bar[2] + 0.08)
+                if self._at(view, target, 0.01):
+                    self.phase = 1
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 1:  # down into the gap
+                target = (hook_x, 0.0, bar[2])
+                if self._at(view, target):
+                    self.phase = 2
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 2:  # pull the drawer open
+                if opening > DRAWER_OPEN - 0.02:
+                    self.phase = 3
+                    continue
+                target = (hook_x - 0.03, 0.0, bar[2])
+                return self._toward(view, target, 0.0, close)
+            if ph == 3:  # up and away from the handle
+                target = (view.tcp_pos[0], 0.0, bar[2] + 0.12)
+                if view.tcp_pos[2] > bar[2] + 0.1:
+                    self.phase = 4
+                    yaw = 2.0 * math.atan2(block_q[3], block_q[0])
+                    self.yaw = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 4:  # above the block, open, yaw aligned
+                target = (block_p[0], block_p[1], block_p[2] + 0.1)
+                if (
+                    self._at(view, target, 0.008)
+                    and abs(yaw_of(view.tcp_rot @ self.R_down.T) - self.yaw) < 0.05
+                ):
+                    self.phase = 5
+                    continue
+                return self._toward(view, target, self.yaw, open_)
+            if ph == 5:  # down around the block
+                target = (block_p[0], block_p[1], block_p[2] + 0.002)
+                if self._at(view, target, 0.006):
+                    self.phase, self.wait = 6, 0
+                    continue
+                return self._toward(view, target, self.yaw, open_)
+            if ph == 6:  # close on it
+                self.wait += 1
+                if self.wait > 8:
+                    self.phase = 7
+                    continue
+                return self._toward(
+                    view, (block_p[0], block_p[1], view.tcp_pos[2]), self.yaw, close
+                )
+            if ph == 7:  # lift
+                target = (view.tcp_pos[0], view.tcp_pos[1], CABINET_HEIGHT + 0.12)
+                if view.tcp_pos[2] > CABINET_HEIGHT + 0.1:
+                    self.phase = 8
+                    continue
+                return self._toward(view, target, self.yaw, close)
+            drop_x = CABINET_FRONT_X - opening + 0.07
+            if ph == 8:  # above the open drawer
+                target = (drop_x, 0.0, CABINET_HEIGHT + 0.1)
+                if self._at(view, target, 0.01):
+                    self.phase = 9
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 9:  # lower into it
+                target = (drop_x, 0.0, DRAWER_Z + 0.06)
+                if self._at(view, target, 0.008):
+                    self.phase, self.wait = 10, 0
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 10:  # let go
+                self.wait += 1
+                if self.wait > 6:
+                    self.phase = 11
+                    continue
+                return self._toward(view, view.tcp_pos, 0.0, open_)
+            if ph == 11:  # straight up, well clear of the drawer's walls
+                target = (view.tcp_pos[0], 0.0, SAFE_Z)
+                if view.tcp_pos[2] > SAFE_Z - 0.02:
+                    self.phase = 12
+                    continue
+                return self._toward(view, target, 0.0, open_)
+            if ph == 12:  # over to the front of the bar at that height, fingers closed
+                target = (push_x, 0.0, SAFE_Z)
+                if self._at(view, target, 0.01):
+                    self.phase = 13
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 13:  # down in front of the bar
+                target = (push_x, 0.0, bar[2])
+                if self._at(view, target):
+                    self.phase = 14
+                    continue
+                return self._toward(view, target, 0.0, close)
+            if ph == 14:  # push it shut
+                if opening < 0.002:
+                    self.phase = 15
+                    continue
+                return self._toward(view, (push_x + 0.03, 0.0, bar[2]), 0.0, close)
+            # retreat
+            return self._toward(view, (push_x - 0.05, 0.0, bar[2] + 0.1), 0.0, close)
+
+
+def _log3(R: np.ndarray) -> np.ndarray:
+    import pinocchio as pin
+
+    return pin.log3(R)

@@ -1,0 +1,142 @@
+"""The FR3 environment and the Place Block in Drawer task on the simulated arm."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from mori.demos import load_demos, record, save_demos
+from mori.env import Fr3Env
+from mori.tasks.drawer import (
+    BLOCK_AREA,
+    BLOCK_CENTER,
+    BLOCK_HALF,
+    CABINET_FRONT_X,
+    DRAWER_Z,
+    DrawerTask,
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = Fr3Env(DrawerTask())
+    yield e
+    e.close()
+
+
+def _run(env, policy, seed):
+    obs, _ = env.reset(seed=seed)
+    while True:
+        obs, _, term, trunc, info = env.step(policy(env, obs))
+        if term or trunc:
+            return info
+
+
+def test_scripted_expert_solves_at_least_95_percent_of_20_seeded_episodes(env):
+    wins = 0
+    for seed in range(20):
+        expert = env.task.expert(np.random.default_rng(seed))
+        info = _run(env, lambda e, o, ex=expert: ex(e.view()), seed)
+        wins += info["is_success"]
+    assert wins >= 19
+
+
+def test_random_policy_solves_at_most_5_percent(env):
+    rng = np.random.default_rng(0)
+    wins = sum(
+        _run(env, lambda e, o: rng.uniform(-1, 1, 7).astype(np.float32), seed)["is_success"]
+        for seed in range(20)
+    )
+    assert wins <= 1
+
+
+def _place(env, block_xyz, opening, yaw=0.0):
+    task, m, d = env.task, env.driver.model, env.driver.data
+    env.reset(seed=0)
+    d.qpos[task._slide_qadr] = -opening
+    a = task._block_qadr
+    d.qpos[a : a + 3] = block_xyz
+    d.qpos[a + 3 : a + 7] = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))
+    mujoco.mj_forward(m, d)
+    return env.view()
+
+
+def test_success_detector_on_hand_made_states(env):
+    task = env.task
+    inside_closed = (CABINET_FRONT_X + 0.09, 0.0, DRAWER_Z + 0.008 + BLOCK_HALF)
+    assert task.success(_place(env, inside_closed, 0.0))
+    # Inside but the drawer still open by 5 cm.
+    assert not task.success(_place(env, (CABINET_FRONT_X - 0.05 + 0.09, 0, 0.04), 0.05))
+    # Drawer closed, block on top of the cabinet.
+    assert not task.success(_place(env, (0.6, 0.0, 0.16), 0.0))
+    # Drawer closed, block on the floor in front of it.
+    assert not task.success(_place(env, (0.4, 0.0, BLOCK_HALF), 0.0))
+
+
+def test_reset_randomisation_covers_the_stated_ranges(env):
+    xs, ys, yaws = [], [], []
+    for seed in range(60):
+        env.reset(seed=seed)
+        p, q = env.task.block_pose(env.driver.data)
+        xs.append(p[0])
+        ys.append(p[1])
+        yaws.append(2 * math.atan2(q[3], q[0]))
+        assert env.task.opening(env.driver.data) < 1e-3
+    half = BLOCK_AREA / 2
+    for values, centre in ((xs, BLOCK_CENTER[0]), (ys, BLOCK_CENTER[1])):
+        v = np.array(values) - centre
+        assert np.all(np.abs(v) <= half + 2e-3)  # settling may nudge it by a hair
+        assert v.min() < -0.7 * half and v.max() > 0.7 * half
+    assert min(yaws) < -0.6 and max(yaws) > 0.6 and np.all(np.abs(yaws) <= math.pi / 4 + 0.02)
+
+
+def test_environment_is_deterministic_for_a_seed(env):
+    def rollout():
+        rng = np.random.default_rng(5)
+        obs, _ = env.reset(seed=42)
+        out = [obs["object"].copy()]
+        for _ in range(15):
+            obs, *_ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+            out.append(np.r_[obs["tcp_pos"], obs["object"]])
+        return out
+
+    a, b = rollout(), rollout()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_gymnasium_env_checker_passes(env):
+    check_env(env, skip_render_check=True)
+
+
+def test_non_finite_action_is_refused_and_never_moves_the_arm(env):
+    env.reset(seed=1)
+    p0 = env.view().tcp_pos.copy()
+    before = env.controller.counters.refused_targets
+    obs, _, term, _, info = env.step(np.full(7, np.nan, np.float32))
+    assert env.controller.counters.refused_targets == before + 1
+    assert np.linalg.norm(obs["tcp_pos"] - p0) < 2e-3
+    assert not term and info["end"] is None
+
+
+def _expert_policy(env):
+    def make(seed):
+        expert = env.task.expert(np.random.default_rng(seed))
+        return lambda e, o: expert(e.view())
+
+    return make
+
+
+def test_demonstrations_round_trip_through_the_file_format(env, tmp_path):
+    episodes, _ = record(env, None, 1, seed=3, make_policy=_expert_policy(env))
+    path = save_demos(tmp_path / "d.npz", episodes, env=env, name="mori/drawer")
+    meta, loaded = load_demos(path)
+    assert meta["env"] == "mori/drawer" and len(loaded) == 1
+    assert len(loaded[0]) == len(episodes[0])
+    for a, b in zip(episodes[0], loaded[0], strict=True):
+        np.testing.assert_array_equal(a.action, b.action)
+        for k in a.obs:
+            np.testing.assert_array_equal(a.obs[k], b.obs[k])
+    assert loaded[0][-1].terminated and loaded[0][-1].reward == 1.0

@@ -1,0 +1,75 @@
+"""`mori demos record` and `mori bench env`."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mori.demos import record, save_demos
+from mori.env import Fr3Env
+from mori.tasks import make_task
+
+
+def record_demos(task: str, n: int, out: Path, *, seed: int = 0, noise: float = 0.0) -> dict:
+    env = Fr3Env(make_task(task))
+
+    def make_policy(ep_seed: int):
+        expert = env.task.expert(np.random.default_rng(ep_seed), noise=noise)
+        return lambda e, obs: expert(e.view())
+
+    t0 = time.perf_counter()
+    episodes, attempts = record(env, None, n, seed=seed, make_policy=make_policy)
+    path = save_demos(out, episodes, env=env, name=f"mori/{task}")
+    env.close()
+    return {
+        "out": str(path),
+        "episodes": len(episodes),
+        "attempts": attempts,
+        "transitions": sum(len(e) for e in episodes),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def bench_env(task: str, *, steps: int = 300, seed: int = 0) -> dict:
+    env = Fr3Env(make_task(task))
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    done = 0
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+        done += 1
+        if term or trunc:
+            env.reset()
+    rate = done / (time.perf_counter() - t0)
+    env.close()
+    return {"task": task, "env_steps_per_s": round(rate, 1), "render_ms": _render_ms(task)}
+
+
+def _render_ms(task: str) -> float | None:
+    """One 128x128 offscreen frame, ms; None where no GL backend can be had."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+
+        from mori.drivers.mujoco_scene import build_scene
+
+        model = build_scene([make_task(task).add_to_scene])
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        renderer = mujoco.Renderer(model, 128, 128)
+    except Exception:  # no EGL/OSMesa on this machine: report it, do not fail the bench
+        return None
+    try:
+        renderer.update_scene(data)
+        renderer.render()
+        t0 = time.perf_counter()
+        for _ in range(20):
+            renderer.update_scene(data)
+            renderer.render()
+        return round((time.perf_counter() - t0) / 20 * 1e3, 2)
+    finally:
+        renderer.close()
