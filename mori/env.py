@@ -9,7 +9,9 @@ Observation (a Dict of Boxes, base frame, SI units):
 - ``tcp_pos`` (3,) m; ``tcp_quat`` (4,) xyzw; ``tcp_vel`` (6,) [v; omega] m/s, rad/s;
 - ``gripper_width`` (1,) m;
 - ``wrench`` (6,) N, Nm: the external wrench at the TCP estimated from tau_ext;
-- ``object`` (k,) the task's privileged object state (simulation only).
+- ``object`` (k,) the task's privileged object state (simulation only);
+- one ``(128, 128, 3)`` uint8 image per configured camera (``cameras=("wrist", "side")``),
+  rendered offscreen (set ``MUJOCO_GL=egl`` or ``osmesa`` before MuJoCo is imported).
 
 Episodes end on success (terminated), the task's step limit (truncated) or a safety stop
 (terminated); ``info["end"]`` says which, ``info["is_success"]`` whether it succeeded.
@@ -17,6 +19,7 @@ Episodes end on success (terminated), the task's step limit (truncated) or a saf
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -27,7 +30,37 @@ from mori.control.controller import CartesianController, ControllerConfig
 from mori.description import fr3
 from mori.drivers.mujoco_driver import MujocoDriver
 from mori.drivers.mujoco_scene import build_scene
+from mori.errors import ConfigError
 from mori.tasks.base import SimView, Task
+
+CAMERAS = ("wrist", "side")
+
+
+def _look_at(pos, target) -> list[float]:
+    """MuJoCo ``xyaxes`` of a camera at ``pos`` looking at ``target`` with world z up."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return [*x, *y]
+
+
+def add_cameras(spec: mujoco.MjSpec) -> None:
+    """A wrist camera on the hand looking past the fingers, and a side camera on the scene."""
+    hand = spec.body(f"{fr3.PREFIX}hand")
+    # Camera frames look along their -z: flip the hand's z, tilt 20 degrees toward the fingers.
+    tilt = np.deg2rad(20.0)
+    hand.add_camera(
+        name="wrist",
+        pos=[0.08, 0.0, 0.02],
+        xyaxes=[0.0, -1.0, 0.0, -np.cos(tilt), 0.0, -np.sin(tilt)],
+        fovy=70.0,
+    )
+    spec.worldbody.add_camera(
+        name="side", pos=[0.5, -0.5, 0.4], xyaxes=_look_at([0.5, -0.5, 0.4], [0.5, 0.0, 0.1])
+    )
+
 
 GRIPPER_OPEN_WIDTH = fr3.GRIPPER_MAX_WIDTH
 GRIPPER_CLOSED_WIDTH = 0.0
@@ -51,9 +84,20 @@ class Fr3Env(gym.Env):
         controller: ControllerConfig | None = None,
         policy_hz: float = 10.0,
         settle_ticks: int = 100,
+        cameras: tuple[str, ...] = (),
+        image_size: int = 128,
+        success_classifier: Callable[[dict], bool] | None = None,
     ) -> None:
+        """``success_classifier`` (e.g. a trained :class:`mori.reward.SuccessClassifier`)
+        replaces the task's detector as the reward and the success signal, as on the real arm;
+        ``info["detector_success"]`` still reports the detector's verdict in simulation."""
         self.task = task
-        model = build_scene([task.add_to_scene])
+        self.success_classifier = success_classifier
+        unknown = set(cameras) - set(CAMERAS)
+        if unknown:
+            raise ConfigError(f"unknown cameras {sorted(unknown)}; known: {sorted(CAMERAS)}")
+        self.cameras = tuple(cameras)
+        model = build_scene([task.add_to_scene, add_cameras])
         task.bind(model)
         self.driver = MujocoDriver(model)
         cfg = controller or ControllerConfig(workspace=task.workspace)
@@ -71,7 +115,14 @@ class Fr3Env(gym.Env):
                 "gripper_width": box(0.0, 0.1, (1,), np.float32),
                 "wrench": box(-inf, inf, (6,), np.float32),
                 "object": box(-inf, inf, (k,), np.float32),
+                **{
+                    f"image_{c}": box(0, 255, (image_size, image_size, 3), np.uint8)
+                    for c in self.cameras
+                },
             }
+        )
+        self._renderer = (
+            mujoco.Renderer(self.driver.model, image_size, image_size) if self.cameras else None
         )
         self.action_space = box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
@@ -90,7 +141,7 @@ class Fr3Env(gym.Env):
         self.controller.reset(state.q, state.dq, state.time)
         self._run_ticks(self.settle_ticks)
         self._steps = 0
-        return self._observation(), {"is_success": False, "end": None}
+        return self._observation(), {"is_success": False, "end": None, "detector_success": False}
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -108,21 +159,32 @@ class Fr3Env(gym.Env):
         self._run_ticks(self.ticks_per_step)
         self._steps += 1
         view = self.view()
-        success = self.task.success(view)
+        detector = self.task.success(view)
         safety = self.controller.counters.bad_states + self.driver.refused_torques > bad_before
         obs = self._observation()
+        success = detector if self.success_classifier is None else self.success_classifier(obs)
         if not all(np.all(np.isfinite(v)) for v in obs.values()):
             safety = True
         end = "success" if success else "safety_stop" if safety else None
         truncated = end is None and self._steps >= self.task.max_steps
         if truncated:
             end = "time_limit"
-        info: dict[str, Any] = {"is_success": success, "end": end}
+        info: dict[str, Any] = {"is_success": success, "end": end, "detector_success": detector}
         return obs, float(success), success or safety, truncated, info
 
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self.controller.close()
         self.driver.close()
+
+    def render_camera(self, name: str) -> np.ndarray:
+        """The current (H, W, 3) uint8 frame of camera ``name``."""
+        if self._renderer is None:
+            raise ConfigError("this environment was made without cameras")
+        self._renderer.update_scene(self.driver.data, camera=name)
+        return self._renderer.render().copy()
 
     # -- helpers --
 
@@ -150,4 +212,5 @@ class Fr3Env(gym.Env):
             "gripper_width": np.array([s.gripper_width], np.float32),
             "wrench": wrench.astype(np.float32),
             "object": self.task.object_state(self.view()).astype(np.float32),
+            **{f"image_{c}": self.render_camera(c) for c in self.cameras},
         }

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -6,3 +8,7 @@ import pytest
 def rng() -> np.random.Generator:
     """A seeded generator: every random test is deterministic."""
     return np.random.default_rng(12345)
+
+
+# Offscreen rendering for the camera tests: EGL (Mesa) unless the environment chose.
+os.environ.setdefault("MUJOCO_GL", "egl")

@@ -140,3 +140,46 @@ def test_demonstrations_round_trip_through_the_file_format(env, tmp_path):
         for k in a.obs:
             np.testing.assert_array_equal(a.obs[k], b.obs[k])
     assert loaded[0][-1].terminated and loaded[0][-1].reward == 1.0
+
+
+def test_cameras_render_the_scene_into_the_observation():
+    env = Fr3Env(DrawerTask(), cameras=("wrist", "side"))
+    try:
+        obs, _ = env.reset(seed=0)
+        assert env.observation_space.contains(obs)
+        for name in ("image_wrist", "image_side"):
+            img = obs[name]
+            assert img.shape == (128, 128, 3) and img.dtype == np.uint8
+            assert img.std() > 10  # a scene, not a blank frame
+        # The wrist camera moves with the hand: after a move down its frame changes.
+        before = obs["image_wrist"].astype(int)
+        for _ in range(5):
+            obs, *_ = env.step(np.array([0, 0, -1, 0, 0, 0, 1], np.float32))
+        assert np.abs(obs["image_wrist"].astype(int) - before).mean() > 2
+    finally:
+        env.close()
+
+
+def test_learned_success_classifier_on_simulated_data(env, tmp_path):
+    from mori.reward import ClassifierConfig, SuccessClassifier, frames_from_rollouts
+
+    make = _expert_policy(env)
+    frames, labels = frames_from_rollouts(env, make, 4, seed=100)
+    assert 20 < labels.sum() < len(labels) - 100
+    clf = SuccessClassifier(ClassifierConfig(steps=800))
+    assert clf.fit(frames, labels)["accuracy"] > 0.97
+    clf.save(tmp_path / "clf.npz")
+    clf = SuccessClassifier.load(tmp_path / "clf.npz")
+    # Held-out episodes, labelled by the detector: the classifier agrees on nearly every frame.
+    test_frames, test_labels = frames_from_rollouts(env, make, 2, seed=300)
+    predicted = clf.prob_batch(test_frames) > 0.5
+    assert np.mean(predicted == (test_labels > 0.5)) > 0.95
+    assert predicted[test_labels > 0.5].mean() > 0.8
+    # And it can stand in for the detector as the environment's success signal.
+    learned = Fr3Env(DrawerTask(), success_classifier=clf)
+    try:
+        expert = learned.task.expert(np.random.default_rng(301))
+        info = _run(learned, lambda e, o: expert(e.view()), 301)
+        assert info["is_success"] and info["detector_success"]
+    finally:
+        learned.close()

@@ -40,6 +40,41 @@ def _cmd_demos_record(args: argparse.Namespace) -> int:
     return 0 if result["episodes"] == args.n else 1
 
 
+def _cmd_reward_train(args: argparse.Namespace) -> int:
+    from mori.reward import (
+        ClassifierConfig,
+        SuccessClassifier,
+        frames_from_demos,
+        frames_from_rollouts,
+    )
+
+    if args.demos:
+        frames, labels = frames_from_demos(args.demos)
+    else:
+        import numpy as np
+
+        from mori.env import Fr3Env
+        from mori.tasks import make_task
+
+        env = Fr3Env(make_task(args.task))
+
+        def make_policy(seed: int):
+            expert = env.task.expert(np.random.default_rng(seed))
+            return lambda e, obs: expert(e.view())
+
+        frames, labels = frames_from_rollouts(env, make_policy, args.episodes, seed=args.seed)
+        env.close()
+    clf = SuccessClassifier(ClassifierConfig(keys=tuple(args.keys), steps=args.steps))
+    metrics = clf.fit(frames, labels)
+    clf.save(args.out)
+    print(
+        json.dumps(
+            {"out": str(args.out), "frames": len(frames), "successes": int(labels.sum()), **metrics}
+        )
+    )
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "control":
         from mori.tools import bench_control
@@ -99,6 +134,27 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     rec.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
     rec.set_defaults(func=_cmd_demos_record)
+
+    reward = sub.add_parser("reward", help="the learned success classifier")
+    reward_sub = reward.add_subparsers(dest="reward_command", required=True)
+    fit = reward_sub.add_parser(
+        "train",
+        help="train it from recorded demonstration files (--demos) or from simulated rollouts "
+        "of a task's scripted expert labelled by the task's detector (--task)",
+    )
+    fit.add_argument("--demos", type=Path, nargs="+", help=".npz demo files")
+    fit.add_argument("--task", default="drawer", help="task for simulated rollouts")
+    fit.add_argument("--episodes", type=int, default=10, help="simulated rollouts")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the first rollout")
+    fit.add_argument("--out", type=Path, required=True, help="output classifier file (.npz)")
+    fit.add_argument(
+        "--keys",
+        nargs="+",
+        default=["tcp_pos", "gripper_width", "object"],
+        help="observation keys to read (image_* keys go through a CNN)",
+    )
+    fit.add_argument("--steps", type=int, default=1500, help="training steps")
+    fit.set_defaults(func=_cmd_reward_train)
     return parser
 
 

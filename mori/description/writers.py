@@ -101,7 +101,7 @@ def mjcf_text() -> str:
         f'{indent}    <geom name="{p}hand_collision" type="box" pos="0 0 {fr3.HAND_BOX_Z!r}" '
         f'size="{_f(fr3.HAND_BOX_HALF)}"/>',
         f'{indent}    <site name="{fr3.TCP_FRAME}" pos="0 0 {fr3.TCP_Z!r}" size="0.005" '
-        'group="2" rgba="1 0 0 1"/>',
+        'group="4" rgba="1 0 0 1"/>',
     ]
     pad_y = fr3.FINGER_PAD_HALF[1]
     for k, (side, yaw) in enumerate((("leftfinger", 0.0), ("rightfinger", fr3.PI))):

@@ -46,7 +46,7 @@
                       <body name="fr3_hand" quat="0.9238795325112867 0.0 0.0 -0.3826834323650898" gravcomp="1">
                         <inertial pos="-3.76e-05 0.0119128 0.020726" mass="0.6544" fullinertia="0.00186 0.0003 0.00174 0.0 0.0 -2e-05"/>
                         <geom name="fr3_hand_collision" type="box" pos="0 0 0.03" size="0.025 0.095 0.03"/>
-                        <site name="fr3_hand_tcp" pos="0 0 0.1034" size="0.005" group="2" rgba="1 0 0 1"/>
+                        <site name="fr3_hand_tcp" pos="0 0 0.1034" size="0.005" group="4" rgba="1 0 0 1"/>
                         <body name="fr3_leftfinger" pos="0 0 0.0584" quat="1.0 0.0 0.0 0.0" gravcomp="1">
                           <inertial pos="0.0 0.01528 0.02197" mass="0.0291" fullinertia="8.49e-06 8.53e-06 1.77e-06 0.0 0.0 -1.06e-06"/>
                           <joint name="fr3_finger_joint1" type="slide" axis="0 1 0" range="0.0 0.04" damping="15.0"/>

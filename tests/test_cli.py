@@ -1,0 +1,70 @@
+"""Smoke runs of every `mori` subcommand with tiny budgets."""
+
+import json
+
+import pytest
+
+from mori.tools.cli import build_parser, main
+
+
+def _json(capsys):
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_help_of_every_subcommand(capsys):
+    parser = build_parser()
+    for argv in (
+        ["--help"],
+        ["demo", "--help"],
+        ["bench", "--help"],
+        ["demos", "record", "--help"],
+        ["reward", "train", "--help"],
+    ):
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args(argv)
+        assert e.value.code == 0
+    assert "usage" in capsys.readouterr().out
+
+
+def test_demo_settles_on_every_waypoint(capsys):
+    assert main(["demo", "--json"]) == 0
+    report = _json(capsys)
+    assert len(report) == 4 and all(
+        r["settle_s"] is not None and r["settle_s"] < 1.5 for r in report
+    )
+    assert all(r["dtau_peak_Nm"] <= 0.5 for r in report)
+
+
+def test_bench_control_reports_its_keys(capsys):
+    assert main(["bench", "control", "--json", "--sim-ticks", "300", "--duration", "0.2"]) == 0
+    out = _json(capsys)
+    for key in (
+        "tick_us_p50",
+        "tick_us_p99",
+        "tick_us_max",
+        "qp_us_p50",
+        "qp_us_p99",
+        "qp_fallbacks",
+        "sim_rtf",
+        "period_err_us_p99",
+    ):
+        assert key in out
+    assert out["qp_fallbacks"] == 0 and out["sim_rtf"] > 0
+
+
+def test_bench_learner_reports_its_keys(capsys):
+    assert main(["bench", "learner", "--json", "--scan", "2", "--calls", "1"]) == 0
+    out = _json(capsys)
+    assert out["updates_per_s"] > 0 and out["act_us_p99"] > 0 and out["jit_s"] > 0
+    assert out["last_metrics_finite"]
+
+
+def test_bench_env_record_and_reward(capsys, tmp_path):
+    assert main(["bench", "env", "--json", "--steps", "5"]) == 0
+    assert _json(capsys)["env_steps_per_s"] > 0
+    out = tmp_path / "demos.npz"
+    assert main(["demos", "record", "--task", "drawer", "--n", "1", "--out", str(out)]) == 0
+    assert _json(capsys)["episodes"] == 1
+    clf = tmp_path / "clf.npz"
+    assert main(["reward", "train", "--demos", str(out), "--steps", "20", "--out", str(clf)]) == 0
+    assert _json(capsys)["successes"] == 1 and clf.exists()
