@@ -292,4 +292,30 @@ def warm_up() -> None:
     torque_box(z7, z7, 0.5, np.zeros(7), np.zeros(7))
     clip_into(z7, z7, z7, np.zeros(7))
     all_finite(z14)
+    box_optimum_if_feasible(z7, z7, z7, M, z14, z14, np.zeros(7))
     _warm = True
+
+
+@numba.njit(cache=True)
+def box_optimum_if_feasible(
+    tau_imp: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    Minv: np.ndarray,
+    lvec: np.ndarray,
+    uvec: np.ndarray,
+    out: np.ndarray,
+) -> bool:
+    """Write clip(tau_imp, lo, hi) to ``out``; True if it satisfies every joint-limit row with
+    zero slack, in which case it is the exact optimum of the whole QP (it minimises the
+    objective over the box alone and is feasible for the rest at no slack cost)."""
+    n = tau_imp.shape[0]
+    for j in range(n):
+        out[j] = min(hi[j], max(lo[j], tau_imp[j]))
+    for j in range(n):
+        y = 0.0
+        for i in range(n):
+            y += Minv[j, i] * out[i]
+        if y < lvec[j] or y > uvec[j]:
+            return False
+    return True

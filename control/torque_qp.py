@@ -60,6 +60,11 @@ class TorqueQpConfig:
     """OSQP wall-time bound per solve, s."""
     eps: float = 1e-5
     """OSQP absolute and relative tolerance."""
+    always_solve: bool = False
+    """Call OSQP even when the box projection of tau_imp is already optimal. By default a
+    tick first checks whether clip(tau_imp) satisfies every joint-limit row with zero slack;
+    if so it is the exact optimum (the minimiser over the box, feasible for the rest at no
+    cost) and OSQP is not needed. Away from joint limits that is most ticks."""
 
     def __post_init__(self) -> None:
         if len(self.tau_max) != N or not all(np.isfinite(t) and t > 0 for t in self.tau_max):
@@ -105,6 +110,9 @@ class QpStats:
     """Counters of the QP since construction."""
 
     solves: int = 0
+    """Ticks the QP was solved (by OSQP or by the box-optimality check)."""
+    box_optimal: int = 0
+    """Ticks where the box projection was provably optimal and OSQP was not called."""
     fallbacks: int = 0
     fallback_reasons: dict[str, int] = field(default_factory=dict)
     last_status: str = "unsolved"
@@ -231,6 +239,12 @@ class TorqueQp:
             self.u,
             self.Ax,
         )
+        if not cfg.always_solve and kernels.box_optimum_if_feasible(
+            tau_imp, lo, hi, Minv, self.l, self.u, self.tau
+        ):
+            stats.box_optimal += 1
+            self.solution_slack[:] = 0.0
+            return self.tau
         native = self._native
         native.update_data_vec(q=self.q, l=self.l, u=self.u)
         native.update_data_mat(P_x=None, P_i=None, A_x=self.Ax, A_i=None)

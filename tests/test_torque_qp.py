@@ -118,3 +118,22 @@ def test_non_finite_input_falls_back_and_is_counted():
     assert np.all(np.isfinite(tau))
     assert np.all(np.abs(tau - tau_prev) <= qp.config.dtau_max_per_tick)
     assert qp.stats.fallback_reasons == {"non_finite_input": 1}
+
+
+def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
+    model = Fr3Model()
+    fast, full = TorqueQp(), TorqueQp(TorqueQpConfig(always_solve=True))
+    compared = 0
+    for _ in range(2000):
+        q, dq, tau_imp, tau_prev = _random_instance(rng, model)
+        tau_imp *= 0.05  # mostly inside the box: both branches get exercised
+        shortcuts, falls = fast.stats.box_optimal, full.stats.fallbacks
+        a = fast.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq).copy()
+        b = full.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
+        # Where the shortcut claimed optimality, OSQP (when it converged) finds the same torque.
+        if fast.stats.box_optimal > shortcuts and full.stats.fallbacks == falls:
+            np.testing.assert_allclose(a, b, atol=2e-3)
+            compared += 1
+    assert compared > 150
+    assert 0 < fast.stats.box_optimal < fast.stats.solves
+    assert full.stats.box_optimal == 0

@@ -15,8 +15,9 @@ import time
 
 import numpy as np
 
-from mori.control.controller import CartesianController
+from mori.control.controller import CartesianController, ControllerConfig
 from mori.control.loop import RateLoop, realtime_section
+from mori.control.torque_qp import TorqueQpConfig
 from mori.drivers.mujoco_driver import MujocoDriver
 
 
@@ -28,11 +29,13 @@ def _percentiles(values_us: np.ndarray, prefix: str) -> dict[str, float]:
     }
 
 
-def run(*, sim_ticks: int = 10_000, duration_s: float = 10.0, seed: int = 0) -> dict:
+def run(
+    *, sim_ticks: int = 10_000, duration_s: float = 10.0, seed: int = 0, always_solve: bool = False
+) -> dict:
     """Run both parts; returns the JSON-able result."""
     rng = np.random.default_rng(seed)
     driver = MujocoDriver()
-    controller = CartesianController()
+    controller = CartesianController(ControllerConfig(qp=TorqueQpConfig(always_solve=always_solve)))
     state = driver.read()
     controller.reset(state.q, state.dq, state.time)
     decimation = round(0.1 / driver.dt)
@@ -74,6 +77,10 @@ def run(*, sim_ticks: int = 10_000, duration_s: float = 10.0, seed: int = 0) -> 
         **_percentiles(tick_ns / 1e3, "tick_us"),
         **{k: v for k, v in _percentiles(qp_s * 1e6, "qp_us").items() if not k.endswith("max")},
         "qp_fallbacks": controller.qp.stats.fallbacks,
+        "qp_box_optimal_ratio": round(
+            controller.qp.stats.box_optimal / max(1, controller.qp.stats.solves), 3
+        ),
+        "qp_always_solve": always_solve,
         "qp_fallback_reasons": dict(controller.qp.stats.fallback_reasons),
         "sim_rtf": round(sim_rtf, 2),
         "period_err_us_p50": round(float(np.percentile(period_err, 50)), 2),

@@ -80,7 +80,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_control
 
         result = bench_control.run(
-            sim_ticks=args.sim_ticks, duration_s=args.duration, seed=args.seed
+            sim_ticks=args.sim_ticks,
+            duration_s=args.duration,
+            seed=args.seed,
+            always_solve=args.always_solve,
         )
     elif args.what == "env":
         from mori.tools import env_commands
@@ -118,6 +121,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--duration", type=float, default=10.0, help="control: seconds of the paced 1 kHz loop"
+    )
+    bench.add_argument(
+        "--always-solve",
+        action="store_true",
+        help="control: call OSQP every tick, even when the clipped torque is provably optimal",
     )
     bench.add_argument("--scan", type=int, default=10, help="learner: updates per jitted call")
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
