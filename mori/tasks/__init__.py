@@ -5,8 +5,9 @@ from __future__ import annotations
 from mori.errors import ConfigError
 from mori.tasks.base import ScriptedExpert, SimView, Task
 from mori.tasks.drawer import DrawerTask
+from mori.tasks.sockets import SocketsTask
 
-TASKS: dict[str, type[Task]] = {"drawer": DrawerTask}
+TASKS: dict[str, type[Task]] = {"drawer": DrawerTask, "sockets": SocketsTask}
 
 
 def make_task(name: str) -> Task:

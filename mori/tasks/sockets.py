@@ -1,0 +1,266 @@
+"""Insert Two Sockets: a two-pin and a three-pin plug, each into its fixed socket.
+
+Scene: two holders on the left (y > 0) each holding a plug, its pins hanging in a wide pocket,
+the plug's position uniformly within +-1 cm of its nominal place (a random direction and size);
+two fixed sockets on the right (y < 0) with square 6 mm holes for the 4 mm square pins, 1 mm of
+clearance on every side, 20 mm deep (the 18 mm pins seat with the body on the face).
+
+Success: both plugs seated: each plug's body within 2 mm of its socket's top face, its pins over
+their holes (1.5 mm), i.e. inserted to depth.
+
+The scripted expert takes the plugs one after the other: grasp from above, lift, align the plug
+(its privileged pose, not the hand's) over the socket, descend to just above the holes, correct
+the alignment, then press down slowly until seated; release and lift.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import mujoco
+import numpy as np
+
+from mori.control.trajectory import WorkspaceBox
+from mori.tasks.base import ScriptedExpert, SimView, Task
+
+PIN_HALF = 0.002
+"""Half side of a square pin, m (4 mm pins)."""
+HOLE_HALF = 0.003
+"""Half side of a socket hole, m (6 mm: 1 mm clearance per side)."""
+PIN_LENGTH = 0.018
+HOLE_DEPTH = 0.02
+BODY_HALF = (0.012, 0.015, 0.015)
+PLUGS = {
+    "plug2": ((0.0, -0.008), (0.0, 0.008)),
+    "plug3": ((0.006, -0.008), (0.006, 0.008), (-0.008, 0.0)),
+}
+"""Pin (x, y) offsets of each plug in its body frame, m."""
+HOLDERS = {"plug2": (0.45, 0.16), "plug3": (0.55, 0.16)}
+SOCKETS = {"plug2": (0.45, -0.16), "plug3": (0.55, -0.16)}
+TOP_Z = 0.06
+"""Height of the holders' and sockets' top faces, m."""
+POCKET_HALF = 0.024
+POSITION_ERROR = 0.01
+SEATED_TOL = 0.002
+ALIGN_TOL = 0.0015
+
+
+def _box(body, name, center, half, rgba, **kw):
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=list(center),
+        size=list(half),
+        rgba=list(rgba),
+        **kw,
+    )
+
+
+def _plate_with_holes(body, prefix: str, half: float, holes, top: float, depth: float, rgba):
+    """A square plate (side 2 half, top face at ``top``) with square holes ``depth`` deep, as a
+    grid of boxes around the holes, over a floor plate."""
+    xs = sorted({-half, half, *(x + s * HOLE_HALF for x, _ in holes for s in (-1, 1))})
+    ys = sorted({-half, half, *(y + s * HOLE_HALF for _, y in holes for s in (-1, 1))})
+    n = 0
+    for x0, x1 in itertools.pairwise(xs):
+        for y0, y1 in itertools.pairwise(ys):
+            cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+            if any(abs(cx - hx) < HOLE_HALF and abs(cy - hy) < HOLE_HALF for hx, hy in holes):
+                continue
+            _box(
+                body,
+                f"{prefix}_cell{n}",
+                (cx, cy, top - depth / 2),
+                (0.5 * (x1 - x0), 0.5 * (y1 - y0), depth / 2),
+                rgba,
+            )
+            n += 1
+    floor = top - depth
+    _box(body, f"{prefix}_floor", (0, 0, floor / 2), (half, half, floor / 2), rgba)
+
+
+class SocketsTask(Task):
+    name = "sockets"
+    max_steps = 400
+    workspace = WorkspaceBox(low=(0.3, -0.3, 0.02), high=(0.7, 0.3, 0.5))
+    object_state_dim = 2 * 3
+
+    def add_to_scene(self, spec: mujoco.MjSpec) -> None:
+        grey, white, blue = (0.5, 0.5, 0.5, 1.0), (0.9, 0.9, 0.85, 1.0), (0.2, 0.3, 0.8, 1.0)
+        for name, pins in PLUGS.items():
+            hx, hy = HOLDERS[name]
+            holder = spec.worldbody.add_body(name=f"{name}_holder", pos=[hx, hy, 0.0])
+            # A frame around a wide pocket whose floor carries the plug on its pin tips.
+            w, h = 0.045, POCKET_HALF
+            floor = TOP_Z - PIN_LENGTH
+            _box(holder, f"{name}_holder_floor", (0, 0, floor / 2), (h, h, floor / 2), grey)
+            for i, (cx, cy, sx, sy) in enumerate(
+                ((0, h + (w - h) / 2, w, (w - h) / 2), (0, -h - (w - h) / 2, w, (w - h) / 2),
+                 (h + (w - h) / 2, 0, (w - h) / 2, h), (-h - (w - h) / 2, 0, (w - h) / 2, h))
+            ):  # fmt: skip
+                _box(
+                    holder, f"{name}_holder_rim{i}", (cx, cy, TOP_Z / 2), (sx, sy, TOP_Z / 2), grey
+                )
+            sx, sy = SOCKETS[name]
+            socket = spec.worldbody.add_body(name=f"{name}_socket", pos=[sx, sy, 0.0])
+            _plate_with_holes(socket, f"{name}_socket", 0.03, pins, TOP_Z, HOLE_DEPTH, white)
+            plug = spec.worldbody.add_body(name=name, pos=[hx, hy, TOP_Z + BODY_HALF[2]])
+            plug.add_freejoint(name=f"{name}_free")
+            _box(plug, f"{name}_body", (0, 0, 0), BODY_HALF, blue, mass=0.04, condim=4,
+                 friction=[1.2, 0.01, 0.001])  # fmt: skip
+            for i, (px, py) in enumerate(pins):
+                _box(
+                    plug,
+                    f"{name}_pin{i}",
+                    (px, py, -BODY_HALF[2] - PIN_LENGTH / 2),
+                    (PIN_HALF, PIN_HALF, PIN_LENGTH / 2),
+                    (0.8, 0.7, 0.2, 1.0),
+                    mass=0.002,
+                    friction=[0.3, 0.005, 0.0001],
+                )
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        self._qadr = {n: int(model.jnt_qposadr[model.joint(f"{n}_free").id]) for n in PLUGS}
+
+    def randomize(self, model, data, rng: np.random.Generator) -> None:
+        for name, a in self._qadr.items():
+            angle = rng.uniform(0, 2 * math.pi)
+            r = POSITION_ERROR * math.sqrt(rng.uniform())
+            hx, hy = HOLDERS[name]
+            data.qpos[a : a + 3] = (
+                hx + r * math.cos(angle),
+                hy + r * math.sin(angle),
+                TOP_Z + BODY_HALF[2] + 1e-4,
+            )
+            data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
+        data.qvel[:] = 0.0
+
+    def plug_pos(self, data, name: str) -> np.ndarray:
+        a = self._qadr[name]
+        return data.qpos[a : a + 3].copy()
+
+    def seated(self, data, name: str) -> bool:
+        p = self.plug_pos(data, name)
+        sx, sy = SOCKETS[name]
+        depth_ok = abs(p[2] - (TOP_Z + BODY_HALF[2])) < SEATED_TOL
+        return bool(depth_ok and math.hypot(p[0] - sx, p[1] - sy) < ALIGN_TOL)
+
+    def object_state(self, view: SimView) -> np.ndarray:
+        return np.concatenate([self.plug_pos(view.data, n) for n in PLUGS])
+
+    def success(self, view: SimView) -> bool:
+        return all(self.seated(view.data, n) for n in PLUGS)
+
+    def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
+        return SocketsExpert(self, rng, noise)
+
+
+class SocketsExpert(ScriptedExpert):
+    """Per plug: above it, down, grasp, lift, over the socket, align, insert, release, lift."""
+
+    TRANSLATION_PER_UNIT = 0.02
+    ROTATION_PER_UNIT = 0.1
+    LIFT_Z = 0.2
+
+    def __init__(self, task: SocketsTask, rng: np.random.Generator, noise: float) -> None:
+        self.task, self.rng, self.noise = task, rng, noise
+        self.order = list(PLUGS)
+        self.plug = 0
+        self.phase = 0
+        self.wait = 0
+        self.offset = np.zeros(3)
+        """TCP minus plug position, measured after the grasp."""
+        self.R_down = np.diag([1.0, -1.0, -1.0])
+
+    def _toward(self, view: SimView, target, grip: float, per_unit: float | None = None):
+        import pinocchio as pin
+
+        a = np.zeros(7)
+        step = per_unit or self.TRANSLATION_PER_UNIT
+        a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / step, -1, 1)
+        if per_unit is not None:
+            a[:3] *= per_unit / self.TRANSLATION_PER_UNIT
+        a[3:6] = np.clip(pin.log3(self.R_down @ view.tcp_rot.T) / self.ROTATION_PER_UNIT, -1, 1)
+        a[6] = grip
+        if self.noise > 0:
+            a[:6] += self.rng.normal(0.0, self.noise, 6)
+        return np.clip(a, -1, 1)
+
+    def __call__(self, view: SimView) -> np.ndarray:
+        close, open_ = -1.0, 1.0
+        while True:
+            if self.plug >= len(self.order):
+                return self._toward(view, (0.5, 0.0, 0.3), open_)
+            name = self.order[self.plug]
+            plug = self.task.plug_pos(view.data, name)
+            sx, sy = SOCKETS[name]
+            grasp_z = plug[2] + 0.004
+            ph = self.phase
+            if ph == 0:  # above the plug
+                target = (plug[0], plug[1], self.LIFT_Z)
+                if np.linalg.norm(np.asarray(target) - view.tcp_pos) < 0.01:
+                    self.phase = 1
+                    continue
+                return self._toward(view, target, open_)
+            if ph == 1:  # down to the body
+                target = (plug[0], plug[1], grasp_z)
+                if np.linalg.norm(np.asarray(target) - view.tcp_pos) < 0.004:
+                    self.phase, self.wait = 2, 0
+                    continue
+                return self._toward(view, target, open_)
+            if ph == 2:  # grasp
+                self.wait += 1
+                if self.wait > 8:
+                    self.offset = view.tcp_pos - plug
+                    self.phase = 3
+                    continue
+                return self._toward(view, (plug[0], plug[1], grasp_z), close)
+            if ph == 3:  # lift
+                target = (view.tcp_pos[0], view.tcp_pos[1], self.LIFT_Z)
+                if view.tcp_pos[2] > self.LIFT_Z - 0.01:
+                    self.phase = 4
+                    continue
+                return self._toward(view, target, close)
+            # From here on, targets are for the plug; the TCP goes where the plug must go plus
+            # the grasp offset, corrected by where the plug actually is.
+            correction = view.tcp_pos - plug - self.offset
+            hover = TOP_Z + BODY_HALF[2] + PIN_LENGTH + 0.004
+            seated = TOP_Z + BODY_HALF[2] - 0.001
+            if ph == 4:  # over the socket
+                target = np.array([sx, sy, self.LIFT_Z]) + self.offset + correction
+                if math.hypot(plug[0] - sx, plug[1] - sy) < 0.003:
+                    self.phase = 5
+                    continue
+                return self._toward(view, target, close)
+            if ph == 5:  # down to just above the holes
+                target = np.array([sx, sy, hover]) + self.offset + correction
+                if plug[2] < hover + 0.002:
+                    self.phase = 6
+                    continue
+                return self._toward(view, target, close)
+            if ph == 6:  # fine alignment
+                target = np.array([sx, sy, hover]) + self.offset + correction
+                if math.hypot(plug[0] - sx, plug[1] - sy) < 0.0006:
+                    self.phase = 7
+                    continue
+                return self._toward(view, target, close, per_unit=0.004)
+            if ph == 7:  # press in, slowly, keeping the alignment
+                target = np.array([sx, sy, seated]) + self.offset + correction
+                if self.task.seated(view.data, name):
+                    self.phase, self.wait = 8, 0
+                    continue
+                return self._toward(view, target, close, per_unit=0.005)
+            if ph == 8:  # release
+                self.wait += 1
+                if self.wait > 6:
+                    self.phase = 9
+                    continue
+                return self._toward(view, view.tcp_pos, open_)
+            if ph == 9:  # lift away
+                target = (view.tcp_pos[0], view.tcp_pos[1], self.LIFT_Z)
+                if view.tcp_pos[2] > self.LIFT_Z - 0.01:
+                    self.plug += 1
+                    self.phase = 0
+                    continue
+                return self._toward(view, target, open_)

@@ -1,0 +1,119 @@
+"""Insert Two Sockets: the expert, the detector, the 1 mm clearance, randomisation."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from mori.env import Fr3Env
+from mori.tasks.sockets import (
+    BODY_HALF,
+    HOLDERS,
+    PIN_LENGTH,
+    PLUGS,
+    POSITION_ERROR,
+    SOCKETS,
+    TOP_Z,
+    SocketsTask,
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = Fr3Env(SocketsTask())
+    yield e
+    e.close()
+
+
+def _run(env, policy, seed):
+    obs, _ = env.reset(seed=seed)
+    while True:
+        obs, _, term, trunc, info = env.step(policy(env, obs))
+        if term or trunc:
+            return info
+
+
+def test_scripted_expert_solves_at_least_95_percent_of_20_seeded_episodes(env):
+    wins = 0
+    for seed in range(20):
+        expert = env.task.expert(np.random.default_rng(seed))
+        wins += _run(env, lambda e, o, ex=expert: ex(e.view()), seed)["is_success"]
+    assert wins >= 19
+
+
+def test_random_policy_solves_at_most_5_percent(env):
+    rng = np.random.default_rng(1)
+    wins = sum(
+        _run(env, lambda e, o: rng.uniform(-1, 1, 7).astype(np.float32), seed)["is_success"]
+        for seed in range(20)
+    )
+    assert wins <= 1
+
+
+def _drop(env, name, dx, dy, height=0.004):
+    """Put plug ``name`` over its socket offset by (dx, dy), pins ``height`` above the face,
+    the arm out of the way, and let it fall for 0.5 s."""
+    task, m, d = env.task, env.driver.model, env.driver.data
+    env.reset(seed=0)
+    sx, sy = SOCKETS[name]
+    a = task._qadr[name]
+    d.qpos[a : a + 3] = (sx + dx, sy + dy, TOP_Z + BODY_HALF[2] + PIN_LENGTH + height)
+    d.qpos[a + 3 : a + 7] = (1, 0, 0, 0)
+    d.qvel[:] = 0
+    mujoco.mj_forward(m, d)
+    for _ in range(500):
+        mujoco.mj_step(m, d)
+    return task.plug_pos(d, name)
+
+
+@pytest.mark.parametrize("name", list(PLUGS))
+def test_the_clearance_admits_aligned_pins_and_stops_misaligned_ones(env, name):
+    # Aligned within the 1 mm clearance: the plug drops in and seats.
+    p = _drop(env, name, 0.0006, -0.0004)
+    assert p[2] == pytest.approx(TOP_Z + BODY_HALF[2], abs=1.5e-3)
+    # Seated centred, a side push moves the pins by the clearance (1 mm) and no more.
+    _drop(env, name, 0.0, 0.0)
+    m, d = env.driver.model, env.driver.data
+    body, pin = m.body(name).id, m.geom(f"{name}_pin0").id
+    start = d.geom_xpos[pin].copy()
+    shift = 0.0
+    d.xfrc_applied[body, :3] = (-3.0, 0.0, -1.0)
+    for _ in range(300):
+        mujoco.mj_step(m, d)
+        shift = max(shift, abs(d.geom_xpos[pin][0] - start[0]))
+    d.xfrc_applied[body] = 0.0
+    assert shift < 0.0015  # the walls hold: no more than the 1 mm clearance (+ contact softness)
+    # 6 mm off, no pin over its hole: the pins land on the face, no tunnelling through it.
+    p = _drop(env, name, 0.006, 0.0)
+    assert p[2] > TOP_Z + BODY_HALF[2] + PIN_LENGTH - 1e-3
+
+
+def test_success_detector_on_hand_made_states(env):
+    task, m, d = env.task, env.driver.model, env.driver.data
+    env.reset(seed=0)
+
+    def place(offsets):
+        for name, (dx, dy, dz) in offsets.items():
+            sx, sy = SOCKETS[name]
+            a = task._qadr[name]
+            d.qpos[a : a + 3] = (sx + dx, sy + dy, TOP_Z + BODY_HALF[2] + dz)
+        mujoco.mj_forward(m, d)
+        return task.success(env.view())
+
+    assert place({"plug2": (0, 0, 0), "plug3": (0.0005, 0, 0.0005)})
+    assert not place({"plug2": (0, 0, 0), "plug3": (0, 0, 0.005)})  # one not to depth
+    assert not place({"plug2": (0.004, 0, 0), "plug3": (0, 0, 0)})  # one beside its socket
+
+
+def test_reset_randomisation_covers_the_stated_ranges(env):
+    offsets = []
+    for seed in range(40):
+        env.reset(seed=seed)
+        for name in PLUGS:
+            p = env.task.plug_pos(env.driver.data, name)
+            hx, hy = HOLDERS[name]
+            offsets.append(math.hypot(p[0] - hx, p[1] - hy))
+            assert p[2] == pytest.approx(TOP_Z + BODY_HALF[2], abs=1e-3)  # resting, upright
+    offsets = np.array(offsets)
+    assert offsets.max() <= POSITION_ERROR + 5e-4 and offsets.max() > 0.8 * POSITION_ERROR
