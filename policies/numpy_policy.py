@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 LN_EPS = 1e-6  # flax.linen.LayerNorm's default
@@ -61,6 +62,48 @@ class _MLP:
         return x
 
 
+@numba.njit(cache=True)
+def _ln_relu(h: np.ndarray, scale: np.ndarray, shift: np.ndarray) -> None:
+    n = h.shape[0]
+    mu = 0.0
+    for i in range(n):
+        mu += h[i]
+    mu /= n
+    var = 0.0
+    for i in range(n):
+        h[i] -= mu
+        var += h[i] * h[i]
+    inv = 1.0 / math.sqrt(var / n + LN_EPS)
+    for i in range(n):
+        v = h[i] * inv * scale[i] + shift[i]
+        h[i] = v if v > 0.0 else 0.0
+
+
+@numba.njit(cache=True)
+def _mlp2(x, W0, b0, s0, t0, W1, b1, s1, t1, Wo, bo):
+    """Two Dense -> LayerNorm -> ReLU blocks and a linear output, compiled."""
+    h = np.dot(x, W0) + b0
+    _ln_relu(h, s0, t0)
+    h = np.dot(h, W1) + b1
+    _ln_relu(h, s1, t1)
+    return np.dot(h, Wo) + bo
+
+
+class CompiledMLP:
+    """:class:`_MLP` with exactly two hidden layers and an output, in one compiled call."""
+
+    def __init__(self, mlp: _MLP, out: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        if len(mlp.layers) != 2 or (mlp.out is None and out is None):
+            raise ValueError("CompiledMLP needs two hidden layers and an output layer")
+        (W0, b0, s0, t0), (W1, b1, s1, t1) = mlp.layers
+        Wo, bo = out if out is not None else mlp.out
+        c = np.ascontiguousarray
+        self.args = tuple(c(a) for a in (W0, b0, s0, t0, W1, b1, s1, t1, Wo, bo))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return _mlp2(x, *self.args)
+
+
 @dataclass
 class NumpyAction:
     action: np.ndarray
@@ -91,6 +134,21 @@ class NumpyMoRIPolicy:
         self.actor_torso = _MLP(p["actor"]["MLP_0"])
         self.actor_mean = (p["actor"]["Dense_0"]["kernel"], p["actor"]["Dense_0"]["bias"])
         self.gripper = _MLP(p["gripper"]["MLP_0"])
+        self._compiled = None
+        if all(
+            len(m.layers) == 2 for m in (self.gate, self.bc_torso, self.actor_torso, self.gripper)
+        ):
+            # One compiled call per network: the hidden layers' LayerNorm and ReLU cost a dozen
+            # numpy calls each otherwise (~170 us for the whole action instead of ~60).
+            self._compiled = (
+                CompiledMLP(self.gate),
+                CompiledMLP(self.bc_torso, (self.bc_kernel, self.bc_bias)),
+                CompiledMLP(self.actor_torso, self.actor_mean),
+                CompiledMLP(self.gripper),
+            )
+            obs_dim = self._compiled[0].args[0].shape[0]
+            for k in (0, 1):  # compile (or load from the cache) both branches now, not in a tick
+                self._call_compiled(np.zeros(obs_dim, np.float32), force_expert=k)
 
     def bc_action(self, obs: np.ndarray) -> np.ndarray:
         h = self.bc_torso(obs)
@@ -103,6 +161,8 @@ class NumpyMoRIPolicy:
 
     def __call__(self, obs: np.ndarray) -> NumpyAction:
         obs = np.asarray(obs, dtype=np.float32)
+        if self._compiled is not None:
+            return self._call_compiled(obs)
         logits = self.gate(obs)
         # Two-way softmax: w_bc = sigmoid(l_bc - l_rl).
         w_bc = 1.0 / (1.0 + math.exp(float(logits[1]) - float(logits[0])))
@@ -111,3 +171,16 @@ class NumpyMoRIPolicy:
         action = self.bc_action(obs) if use_bc else self.rl_action(obs)
         grip = int(np.argmax(self.gripper(obs)))
         return NumpyAction(action, grip, 0 if use_bc else 1, float(w[0]), float(w[1]))
+
+    def _call_compiled(self, obs: np.ndarray, force_expert: int | None = None) -> NumpyAction:
+        gate, bc, actor, gripper = self._compiled
+        logits = gate(obs)
+        w_bc = 1.0 / (1.0 + math.exp(float(logits[1]) - float(logits[0])))
+        use_bc = w_bc > 1.0 - w_bc if force_expert is None else force_expert == 0
+        if use_bc:
+            out = np.tanh(bc(obs)).reshape(self.heads, self.action_dim)
+            action = out.sum(axis=0) / self.heads
+        else:
+            action = np.tanh(actor(obs))
+        grip = int(np.argmax(gripper(obs)))
+        return NumpyAction(action, grip, 0 if use_bc else 1, w_bc, 1.0 - w_bc)
