@@ -183,3 +183,23 @@ def test_learned_success_classifier_on_simulated_data(env, tmp_path):
         assert info["is_success"] and info["detector_success"]
     finally:
         learned.close()
+
+
+def test_physics_is_stable_block_dropped_on_the_cabinet_and_into_the_drawer(env):
+    # Dropped from 20 cm, the block neither tunnels through the top plate nor bounces away,
+    # and the scene comes to rest (no exploding contacts at the 1 ms step).
+    m, d = env.driver.model, env.driver.data
+    for drop_xy, rest_z in (
+        ((0.6, 0.0), 0.14 + BLOCK_HALF),
+        ((0.44, 0.0), DRAWER_Z + 0.008 + BLOCK_HALF),
+    ):
+        env.reset(seed=0)
+        d.qpos[env.task._slide_qadr] = -0.14 if drop_xy[0] < CABINET_FRONT_X else 0.0
+        a = env.task._block_qadr
+        d.qpos[a : a + 3] = (*drop_xy, rest_z + 0.2)
+        d.qvel[:] = 0.0
+        for _ in range(1500):
+            mujoco.mj_step(m, d)
+        p, _ = env.task.block_pose(d)
+        assert p[2] == pytest.approx(rest_z, abs=2e-3)
+        assert np.abs(d.qvel).max() < 0.05
