@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from helpers import expert_wins, random_wins, run_episode
 from mori.demos import load_demos, record, save_demos
 from mori.env import Fr3Env
 from mori.tasks.drawer import (
@@ -26,30 +27,12 @@ def env():
     e.close()
 
 
-def _run(env, policy, seed):
-    obs, _ = env.reset(seed=seed)
-    while True:
-        obs, _, term, trunc, info = env.step(policy(env, obs))
-        if term or trunc:
-            return info
-
-
 def test_scripted_expert_solves_at_least_95_percent_of_20_seeded_episodes(env):
-    wins = 0
-    for seed in range(20):
-        expert = env.task.expert(np.random.default_rng(seed))
-        info = _run(env, lambda e, o, ex=expert: ex(e.view()), seed)
-        wins += info["is_success"]
-    assert wins >= 19
+    assert expert_wins(env, range(20)) >= 19
 
 
 def test_random_policy_solves_at_most_5_percent(env):
-    rng = np.random.default_rng(0)
-    wins = sum(
-        _run(env, lambda e, o: rng.uniform(-1, 1, 7).astype(np.float32), seed)["is_success"]
-        for seed in range(20)
-    )
-    assert wins <= 1
+    assert random_wins(env, range(20), rng_seed=0) <= 1
 
 
 def _place(env, block_xyz, opening, yaw=0.0):
@@ -179,7 +162,7 @@ def test_learned_success_classifier_on_simulated_data(env, tmp_path):
     learned = Fr3Env(DrawerTask(), success_classifier=clf)
     try:
         expert = learned.task.expert(np.random.default_rng(301))
-        info = _run(learned, lambda e, o: expert(e.view()), 301)
+        info = run_episode(learned, lambda e, o: expert(e.view()), 301)
         assert info["is_success"] and info["detector_success"]
     finally:
         learned.close()

@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from helpers import expert_wins, random_wins
 from mori.env import Fr3Env
 from mori.tasks.sockets import (
     BODY_HALF,
@@ -26,29 +27,12 @@ def env():
     e.close()
 
 
-def _run(env, policy, seed):
-    obs, _ = env.reset(seed=seed)
-    while True:
-        obs, _, term, trunc, info = env.step(policy(env, obs))
-        if term or trunc:
-            return info
-
-
 def test_scripted_expert_solves_at_least_95_percent_of_20_seeded_episodes(env):
-    wins = 0
-    for seed in range(20):
-        expert = env.task.expert(np.random.default_rng(seed))
-        wins += _run(env, lambda e, o, ex=expert: ex(e.view()), seed)["is_success"]
-    assert wins >= 19
+    assert expert_wins(env, range(20)) >= 19
 
 
 def test_random_policy_solves_at_most_5_percent(env):
-    rng = np.random.default_rng(1)
-    wins = sum(
-        _run(env, lambda e, o: rng.uniform(-1, 1, 7).astype(np.float32), seed)["is_success"]
-        for seed in range(20)
-    )
-    assert wins <= 1
+    assert random_wins(env, range(20), rng_seed=1) <= 1
 
 
 def _drop(env, name, dx, dy, height=0.004):

@@ -22,6 +22,7 @@ import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
 from mori.tasks.base import ScriptedExpert, SimView, Task
+from mori.tasks.base import add_box_geom as _box
 
 CABINET_FRONT_X = 0.50
 CABINET_DEPTH = 0.20
@@ -48,17 +49,6 @@ BLOCK_AREA = 0.05
 CLOSED_TOL = 0.01
 SAFE_Z = 0.22
 """TCP height at which the hand clears the drawer and the cabinet, m."""
-
-
-def _box(body, name, center, half, rgba, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(center),
-        size=list(half),
-        rgba=list(rgba),
-        **kw,
-    )
 
 
 def yaw_of(R: np.ndarray) -> float:

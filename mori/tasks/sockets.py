@@ -23,6 +23,7 @@ import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
 from mori.tasks.base import ScriptedExpert, SimView, Task
+from mori.tasks.base import add_box_geom as _box
 
 PIN_HALF = 0.002
 """Half side of a square pin, m (4 mm pins)."""
@@ -44,17 +45,6 @@ POCKET_HALF = 0.024
 POSITION_ERROR = 0.01
 SEATED_TOL = 0.002
 ALIGN_TOL = 0.0015
-
-
-def _box(body, name, center, half, rgba, **kw):
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(center),
-        size=list(half),
-        rgba=list(rgba),
-        **kw,
-    )
 
 
 def _plate_with_holes(body, prefix: str, half: float, holes, top: float, depth: float, rgba):
