@@ -35,6 +35,12 @@ def test_demo_settles_on_every_waypoint(capsys):
     assert all(r["dtau_peak_Nm"] <= 0.5 for r in report)
 
 
+def test_demo_of_a_task(capsys):
+    assert main(["demo", "--task", "sockets", "--episodes", "1", "--json"]) == 0
+    (row,) = _json(capsys)
+    assert row["success"] and row["end"] == "success"
+
+
 def test_bench_control_reports_its_keys(capsys):
     assert main(["bench", "control", "--json", "--sim-ticks", "300", "--duration", "0.2"]) == 0
     out = _json(capsys)

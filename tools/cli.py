@@ -16,6 +16,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def _cmd_demo(args: argparse.Namespace) -> int:
     from mori.tools import demo
 
+    if args.task is not None:
+        report = demo.run_task(args.task, episodes=args.episodes, seed=args.seed)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for row in report:
+                print(
+                    f"{row['task']} episode {row['episode']}: "
+                    f"{'success' if row['success'] else 'failure'} ({row['end']}) after "
+                    f"{row['steps']} steps ({row['sim_s']} s simulated, {row['wall_s']} s wall)"
+                )
+        return 0 if all(r["success"] for r in report) else 1
     report = demo.run(size=args.size)
     if args.json:
         print(json.dumps(report))
@@ -107,8 +119,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="the simulated FR3 tracing a square of targets")
+    demo = sub.add_parser(
+        "demo", help="the simulated FR3 tracing a square of targets, or solving a task"
+    )
     demo.add_argument("--size", type=float, default=0.1, help="side of the square, m")
+    demo.add_argument(
+        "--task", default=None, help="run a task's scripted expert instead (drawer, sockets)"
+    )
+    demo.add_argument("--episodes", type=int, default=3, help="task: episodes to run")
+    demo.add_argument("--seed", type=int, default=0, help="task: seed of the first episode")
     demo.add_argument("--json", action="store_true", help="print one JSON list")
     demo.set_defaults(func=_cmd_demo)
 

@@ -74,3 +74,40 @@ def run(*, size: float = 0.1, timeout_s: float = 3.0) -> list[dict]:
     controller.close()
     driver.close()
     return report
+
+
+def run_task(task: str, *, episodes: int = 3, seed: int = 0, noise: float = 0.0) -> list[dict]:
+    """Episodes of a task's scripted expert on the simulated FR3: outcome, length, time."""
+    import time
+
+    from mori.env import Fr3Env
+    from mori.tasks import make_task
+
+    env = Fr3Env(make_task(task))
+    report = []
+    try:
+        for i in range(episodes):
+            t0 = time.perf_counter()
+            expert = env.task.expert(np.random.default_rng(seed + i), noise=noise)
+            env.reset(seed=seed + i)
+            steps = 0
+            while True:
+                _, _, term, trunc, info = env.step(expert(env.view()))
+                steps += 1
+                if term or trunc:
+                    break
+            report.append(
+                {
+                    "task": task,
+                    "episode": i,
+                    "success": bool(info["is_success"]),
+                    "end": info["end"],
+                    "steps": steps,
+                    "sim_s": round(steps / 10.0, 1),
+                    "wall_s": round(time.perf_counter() - t0, 2),
+                    "qp_fallbacks": env.controller.qp.stats.fallbacks,
+                }
+            )
+    finally:
+        env.close()
+    return report
