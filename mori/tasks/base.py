@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 
 from mori.control.trajectory import WorkspaceBox
 
@@ -22,6 +24,39 @@ class SimView:
     tcp_rot: np.ndarray
     """TCP orientation, (3, 3)."""
     gripper_width: float
+
+
+ACTION_TRANSLATION = 0.02
+"""m per unit of the default ActionScale (the experts' actions assume it)."""
+ACTION_ROTATION = 0.1
+"""rad per unit of the default ActionScale."""
+R_DOWN = np.diag([1.0, -1.0, -1.0])
+"""The TCP pointing down, fingers closing along the world y axis (the home orientation)."""
+
+
+def toward(
+    view: SimView,
+    target,
+    *,
+    grip: float,
+    yaw: float = 0.0,
+    max_step: float = ACTION_TRANSLATION,
+    rng: np.random.Generator | None = None,
+    noise: float = 0.0,
+) -> np.ndarray:
+    """The 7-D action that moves the TCP toward ``target`` by at most ``max_step`` per step,
+    turns it to point down at ``yaw`` about the world z axis, and commands the gripper."""
+    a = np.zeros(7)
+    a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / max_step, -1, 1) * (
+        max_step / ACTION_TRANSLATION
+    )
+    c, s = math.cos(yaw), math.sin(yaw)
+    R_goal = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R_DOWN
+    a[3:6] = np.clip(pin.log3(R_goal @ view.tcp_rot.T) / ACTION_ROTATION, -1, 1)
+    a[6] = grip
+    if noise > 0 and rng is not None:
+        a[:6] += rng.normal(0.0, noise, 6)
+    return np.clip(a, -1, 1)
 
 
 def add_box_geom(body, name: str, center, half, rgba, **kw) -> None:

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
-from mori.tasks.base import ScriptedExpert, SimView, Task
+from mori.tasks.base import R_DOWN, ScriptedExpert, SimView, Task, toward
 from mori.tasks.base import add_box_geom as _box
 
 CABINET_FRONT_X = 0.50
@@ -185,31 +185,15 @@ class DrawerExpert(ScriptedExpert):
     """A waypoint state machine on privileged state (see the module docstring)."""
 
     POS_TOL = 0.006
-    TRANSLATION_PER_UNIT = 0.02
-    ROTATION_PER_UNIT = 0.1
 
     def __init__(self, task: DrawerTask, rng: np.random.Generator, noise: float) -> None:
         self.task, self.rng, self.noise = task, rng, noise
         self.phase = 0
         self.wait = 0
         self.yaw = 0.0
-        self.R_down = np.diag([1.0, -1.0, -1.0])
 
     def _toward(self, view: SimView, target, yaw: float, grip: float) -> np.ndarray:
-        a = np.zeros(7)
-        a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / self.TRANSLATION_PER_UNIT, -1, 1)
-        R_goal = (
-            np.array(
-                [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]
-            )
-            @ self.R_down
-        )
-        err = _log3(R_goal @ view.tcp_rot.T)
-        a[3:6] = np.clip(err / self.ROTATION_PER_UNIT, -1, 1)
-        a[6] = grip
-        if self.noise > 0:
-            a[:6] += self.rng.normal(0.0, self.noise, 6)
-        return np.clip(a, -1, 1)
+        return toward(view, target, grip=grip, yaw=yaw, rng=self.rng, noise=self.noise)
 
     def _at(self, view: SimView, target, tol: float | None = None) -> bool:
         return bool(np.linalg.norm(np.asarray(target) - view.tcp_pos) < (tol or self.POS_TOL))
@@ -254,7 +238,7 @@ class DrawerExpert(ScriptedExpert):
                 target = (block_p[0], block_p[1], block_p[2] + 0.1)
                 if (
                     self._at(view, target, 0.008)
-                    and abs(yaw_of(view.tcp_rot @ self.R_down.T) - self.yaw) < 0.05
+                    and abs(yaw_of(view.tcp_rot @ R_DOWN.T) - self.yaw) < 0.05
                 ):
                     self.phase = 5
                     continue
@@ -323,9 +307,3 @@ class DrawerExpert(ScriptedExpert):
                 return self._toward(view, (push_x + 0.03, 0.0, bar[2]), 0.0, close)
             # retreat
             return self._toward(view, (push_x - 0.05, 0.0, bar[2] + 0.1), 0.0, close)
-
-
-def _log3(R: np.ndarray) -> np.ndarray:
-    import pinocchio as pin
-
-    return pin.log3(R)

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
-from mori.tasks.base import ScriptedExpert, SimView, Task
+from mori.tasks.base import ACTION_TRANSLATION, ScriptedExpert, SimView, Task, toward
 from mori.tasks.base import add_box_geom as _box
 
 PIN_HALF = 0.002
@@ -149,8 +149,6 @@ class SocketsTask(Task):
 class SocketsExpert(ScriptedExpert):
     """Per plug: above it, down, grasp, lift, over the socket, align, insert, release, lift."""
 
-    TRANSLATION_PER_UNIT = 0.02
-    ROTATION_PER_UNIT = 0.1
     LIFT_Z = 0.2
 
     def __init__(self, task: SocketsTask, rng: np.random.Generator, noise: float) -> None:
@@ -161,21 +159,10 @@ class SocketsExpert(ScriptedExpert):
         self.wait = 0
         self.offset = np.zeros(3)
         """TCP minus plug position, measured after the grasp."""
-        self.R_down = np.diag([1.0, -1.0, -1.0])
 
     def _toward(self, view: SimView, target, grip: float, per_unit: float | None = None):
-        import pinocchio as pin
-
-        a = np.zeros(7)
-        step = per_unit or self.TRANSLATION_PER_UNIT
-        a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / step, -1, 1)
-        if per_unit is not None:
-            a[:3] *= per_unit / self.TRANSLATION_PER_UNIT
-        a[3:6] = np.clip(pin.log3(self.R_down @ view.tcp_rot.T) / self.ROTATION_PER_UNIT, -1, 1)
-        a[6] = grip
-        if self.noise > 0:
-            a[:6] += self.rng.normal(0.0, self.noise, 6)
-        return np.clip(a, -1, 1)
+        step = per_unit if per_unit is not None else ACTION_TRANSLATION
+        return toward(view, target, grip=grip, max_step=step, rng=self.rng, noise=self.noise)
 
     def __call__(self, view: SimView) -> np.ndarray:
         close, open_ = -1.0, 1.0
