@@ -87,6 +87,20 @@ def _cholesky_solve6(L: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
 
 
 @numba.njit(cache=True)
+def _gram6(A: np.ndarray, B: np.ndarray, lam: float, out: np.ndarray) -> None:
+    """out = A B^T + lam I for (6, 7) A and B whose product is symmetric (J J^T, J M^-1 J^T):
+    the lower triangle is computed and mirrored."""
+    for i in range(6):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(7):
+                s += A[i, k] * B[j, k]
+            out[i, j] = s
+            out[j, i] = s
+        out[i, i] += lam
+
+
+@numba.njit(cache=True)
 def impedance(
     p: np.ndarray,
     R: np.ndarray,
@@ -136,14 +150,7 @@ def impedance(
                     s += J[i, k] * Minv[k, j]
                 JMinv[i, j] = s
         Li = work[51:87].reshape(6, 6)
-        for i in range(6):
-            for j in range(i + 1):
-                s = 0.0
-                for k in range(7):
-                    s += JMinv[i, k] * J[j, k]
-                Li[i, j] = s
-                Li[j, i] = s
-            Li[i, i] += lam
+        _gram6(JMinv, J, lam, Li)
         L = work[87:123].reshape(6, 6)
         if _cholesky6(Li, L):
             e_i = work[123:129]
@@ -173,14 +180,7 @@ def impedance(
             tau_n[k] = k_n * (q_n[k] - q[k]) - d_n * dq[k]
         # N tau_n = tau_n - J^T (J J^T + lam I)^-1 J tau_n
         JJt = work[148:184].reshape(6, 6)
-        for i in range(6):
-            for j in range(i + 1):
-                s = 0.0
-                for k in range(7):
-                    s += J[i, k] * J[j, k]
-                JJt[i, j] = s
-                JJt[j, i] = s
-            JJt[i, i] += lam
+        _gram6(J, J, lam, JJt)
         Jt = work[184:190]
         for i in range(6):
             s = 0.0

@@ -51,6 +51,18 @@ def build_scene(additions: Sequence[SceneAddition] = ()) -> mujoco.MjModel:
     return build_spec(additions).compile()
 
 
+def add_box_geom(body, name: str, center, half, rgba, **kw) -> None:
+    """A box geom on an MjSpec body (centre and half sizes in the body frame, m)."""
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=list(center),
+        size=list(half),
+        rgba=list(rgba),
+        **kw,
+    )
+
+
 def add_box(
     name: str,
     pos: Sequence[float],
@@ -66,12 +78,13 @@ def add_box(
         body = spec.worldbody.add_body(name=name, pos=list(pos))
         if free:
             body.add_freejoint(name=f"{name}_free")
-        body.add_geom(
-            name=f"{name}_geom",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=list(half_size),
+        add_box_geom(
+            body,
+            f"{name}_geom",
+            (0.0, 0.0, 0.0),
+            half_size,
+            rgba,
             mass=mass,
-            rgba=list(rgba),
             contype=1,
             conaffinity=1,
             condim=4,

@@ -130,14 +130,17 @@ def test_act_combines_the_switch_and_the_gripper(agent):
 def test_numpy_policy_matches_the_jax_policy(agent):
     state = agent.init(jax.random.PRNGKey(4))
     state, _ = agent.offline_update(state, _batch(7))
-    policy = NumpyMoRIPolicy(state.params)
+    compiled = NumpyMoRIPolicy(state.params)
+    plain = NumpyMoRIPolicy(state.params)
+    plain._compiled = None  # the NumPy path that serves nets of other depths
     for i in range(20):
         obs = np.random.default_rng(i).normal(size=OBS).astype(np.float32)
         ref = agent.act(state.params, jnp.asarray(obs), jax.random.PRNGKey(0))
-        mine = policy(obs)
-        np.testing.assert_allclose(mine.action, ref.action, atol=1e-5)
-        assert mine.expert == int(ref.expert) and mine.gripper == int(ref.gripper)
-        assert mine.w_bc == pytest.approx(float(ref.weights[0]), abs=1e-6)
+        for policy in (compiled, plain):
+            mine = policy(obs)
+            np.testing.assert_allclose(mine.action, ref.action, atol=1e-5)
+            assert mine.expert == int(ref.expert) and mine.gripper == int(ref.gripper)
+            assert mine.w_bc == pytest.approx(float(ref.weights[0]), abs=1e-6)
 
 
 def test_camera_encoder_learns_from_the_critic_only():

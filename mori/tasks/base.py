@@ -59,18 +59,6 @@ def toward(
     return np.clip(a, -1, 1)
 
 
-def add_box_geom(body, name: str, center, half, rgba, **kw) -> None:
-    """A box geom on an MjSpec body (center and half sizes in the body frame, m)."""
-    body.add_geom(
-        name=name,
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=list(center),
-        size=list(half),
-        rgba=list(rgba),
-        **kw,
-    )
-
-
 class Task(abc.ABC):
     """A manipulation task on the simulated FR3."""
 

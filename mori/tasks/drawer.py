@@ -21,8 +21,8 @@ import mujoco
 import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
+from mori.drivers.mujoco_scene import add_box_geom as _box
 from mori.tasks.base import R_DOWN, ScriptedExpert, SimView, Task, toward
-from mori.tasks.base import add_box_geom as _box
 
 CABINET_FRONT_X = 0.50
 CABINET_DEPTH = 0.20

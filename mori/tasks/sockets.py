@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 
 from mori.control.trajectory import WorkspaceBox
+from mori.drivers.mujoco_scene import add_box_geom as _box
 from mori.tasks.base import ACTION_TRANSLATION, ScriptedExpert, SimView, Task, toward
-from mori.tasks.base import add_box_geom as _box
 
 PIN_HALF = 0.002
 """Half side of a square pin, m (4 mm pins)."""
