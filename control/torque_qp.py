@@ -32,6 +32,8 @@ from mori.errors import ConfigError
 N = ARM_DOF
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+_TIME_LIMIT = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,8 @@ class QpStats:
     """Ticks the QP was solved (by OSQP or by the box-optimality check)."""
     box_optimal: int = 0
     """Ticks where the box projection was provably optimal and OSQP was not called."""
+    inexact: int = 0
+    """Ticks OSQP hit its iteration or time bound and its (finite) iterate was used."""
     fallbacks: int = 0
     fallback_reasons: dict[str, int] = field(default_factory=dict)
     last_status: str = "unsolved"
@@ -252,12 +256,20 @@ class TorqueQp:
         info = native.info
         status = info.status_val
         stats.last_iter = info.iter
+        solution = native.solution.x
         if status != _SOLVED and status != _SOLVED_INACCURATE:
             stats.last_status = info.status
+            if (status == _MAX_ITER or status == _TIME_LIMIT) and kernels.all_finite(solution):
+                # A bounded ADMM run stops near the optimum: its iterate keeps most of the
+                # joint-limit rows, which clip(tau_imp) would ignore (measured: a hand pressed
+                # into a table then flung the arm past its velocity limits).
+                stats.inexact += 1
+                self.solution_slack = solution[N:]
+                kernels.clip_into(solution[:N], lo, hi, self.tau)
+                return self.tau
             stats.count_fallback(str(info.status).replace(" ", "_"))
             kernels.clip_into(tau_imp, lo, hi, self.tau)
             return self.tau
-        solution = native.solution.x
         self.solution_slack = solution[N:]
         if not kernels.all_finite(solution):
             stats.count_fallback("non_finite_solution")

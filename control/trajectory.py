@@ -65,6 +65,12 @@ class WorkspaceBox:
 
     low: tuple[float, float, float] = (0.25, -0.35, 0.02)
     high: tuple[float, float, float] = (0.75, 0.35, 0.65)
+    nominal_rotation: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0)
+    """Row-major 3x3 TCP orientation the target's orientation is bounded around (pointing
+    down, the home orientation)."""
+    max_rotation: float = 1.0
+    """Largest rotation of the target away from ``nominal_rotation``, rad: a policy exploring
+    with random rotations would otherwise wind the hand into the joint limits."""
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.low, float), np.asarray(self.high, float)
@@ -72,6 +78,11 @@ class WorkspaceBox:
             raise ConfigError(
                 f"workspace box needs low < high per axis, got {self.low}, {self.high}"
             )
+        R0 = np.asarray(self.nominal_rotation, float)
+        if R0.shape != (9,) or not np.allclose(R0.reshape(3, 3) @ R0.reshape(3, 3).T, np.eye(3)):
+            raise ConfigError("nominal_rotation must be a row-major 3x3 rotation matrix")
+        if not 0.0 < self.max_rotation <= np.pi:
+            raise ConfigError(f"max_rotation must be in (0, pi], got {self.max_rotation}")
 
     def contains(self, p: np.ndarray) -> bool:
         return bool(np.all(p >= self.low) and np.all(p <= self.high))
@@ -99,6 +110,7 @@ class DeltaPoseTargets:
         self.box = box or WorkspaceBox()
         self._low = np.asarray(self.box.low, float)
         self._high = np.asarray(self.box.high, float)
+        self._R0 = np.asarray(self.box.nominal_rotation, float).reshape(3, 3)
         self.p = np.zeros(3)
         self.R = np.eye(3)
         self.accepted = 0
@@ -113,7 +125,8 @@ class DeltaPoseTargets:
         """Move the target by ``action[:6]`` (clipped to [-1, 1]); False if refused.
 
         The position is clipped to the workspace box and to ``max_lead_translation`` of the
-        measured TCP; the orientation to ``max_lead_rotation`` of the measured one.
+        measured TCP; the orientation to the box's ``max_rotation`` about its nominal
+        orientation and to ``max_lead_rotation`` of the measured one.
         """
         a = np.asarray(action, dtype=float)
         if a.shape[0] < 6 or not np.all(np.isfinite(a[:6])):
@@ -125,6 +138,10 @@ class DeltaPoseTargets:
         np.clip(p, p_measured - s.max_lead_translation, p_measured + s.max_lead_translation, out=p)
         np.clip(p, self._low, self._high, out=self.p)
         R = pin.exp3(s.rotation * a[3:6]) @ self.R
+        away = pin.log3(self._R0.T @ R)
+        angle = float(np.linalg.norm(away))
+        if angle > self.box.max_rotation:
+            R = self._R0 @ pin.exp3(away * (self.box.max_rotation / angle))
         lead = pin.log3(R @ R_measured.T)
         angle = float(np.linalg.norm(lead))
         if angle > s.max_lead_rotation:

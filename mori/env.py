@@ -186,6 +186,10 @@ class Fr3Env(gym.Env):
         self._renderer.update_scene(self.driver.data, camera=name)
         return self._renderer.render().copy()
 
+    def clock(self) -> float:
+        """The environment's time: the simulated time, s."""
+        return float(self.driver.data.time)
+
     # -- helpers --
 
     def _run_ticks(self, n: int) -> None:

@@ -319,12 +319,14 @@ class MoRILearner:
             )
             human = intervene(obs, proposed) if intervene is not None else None
             executed = proposed if human is None else np.asarray(human, np.float32)
+            next_obs, reward, terminated, truncated, info = self.env.step(executed)
+            if info.get("intervened"):  # the environment's own channel: a spacemouse
+                human = executed = np.asarray(info["executed_action"], np.float32)
             if human is None:
                 policy_steps += 1
                 rl_steps += expert == 1
             else:
                 interventions += 1
-            next_obs, reward, terminated, truncated, info = self.env.step(executed)
             total += float(reward)
             transitions.append(
                 self.transition(

@@ -137,3 +137,21 @@ def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
     assert compared > 150
     assert 0 < fast.stats.box_optimal < fast.stats.solves
     assert full.stats.box_optimal == 0
+
+
+def test_a_bounded_solve_uses_the_iterate_not_the_clip(rng):
+    # With the iteration bound at its smallest OSQP stops early; its iterate, not
+    # clip(tau_imp), is used, and it is counted as inexact rather than as a fallback.
+    model, qp = Fr3Model(), TorqueQp(TorqueQpConfig(max_iter=5, always_solve=True))
+    q = fr3.Q_HOME.copy()
+    q[0] = fr3.Q_MAX[0] - 0.02
+    dq = np.zeros(7)
+    dq[0] = 1.0
+    model.update(q, dq)
+    tau_imp = np.zeros(7)
+    tau_imp[0] = 20.0
+    tau_prev = np.zeros(7)
+    tau = qp.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
+    assert qp.stats.inexact == 1 and qp.stats.fallbacks == 0
+    assert np.all(np.abs(tau - tau_prev) <= qp.config.dtau_max_per_tick)
+    assert tau[0] < qp.config.dtau_max_per_tick  # the clip would have pushed +0.5 Nm

@@ -109,3 +109,19 @@ def test_non_finite_actions_never_move_the_target():
     np.testing.assert_array_equal(targets.p, p0)
     np.testing.assert_array_equal(targets.R, R0)
     assert targets.refused_non_finite == 3
+
+
+def test_random_rotations_stay_within_the_boxed_cone_about_the_nominal_orientation(rng):
+    box = WorkspaceBox(max_rotation=0.6)
+    targets = DeltaPoseTargets(ActionScale(), box)
+    R_nominal = np.asarray(box.nominal_rotation).reshape(3, 3)
+    p0 = np.array([0.45, 0.0, 0.3])
+    targets.reset(p0, R_nominal)
+    worst = 0.0
+    for _ in range(2000):
+        # The measured pose follows the target, so the lead limit never binds here.
+        targets.apply(rng.uniform(-1, 1, 6), p0, targets.R.copy())
+        worst = max(worst, float(np.linalg.norm(pin.log3(R_nominal.T @ targets.R))))
+    assert 0.59 < worst <= 0.6 + 1e-9
+    with pytest.raises(ConfigError):
+        WorkspaceBox(nominal_rotation=(1.0,) * 9)

@@ -105,6 +105,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_learner
 
         result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
+    elif args.what == "intervention":
+        from mori.tools import bench_intervention
+
+        result = bench_intervention.run(trials=args.trials, seed=args.seed)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -112,6 +116,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     else:
         for key, value in result.items():
             print(f"{key}: {value}")
+    return 0
+
+
+def _cmd_spacemouse(args: argparse.Namespace) -> int:
+    from mori.drivers.spacemouse import HidSpacemouse
+    from mori.net.zenoh_session import open_session
+    from mori.tools.spacemouse_node import SpacemouseNodeConfig, run_node
+
+    config = SpacemouseNodeConfig(
+        name=args.name, rate_hz=args.rate, axes=tuple(args.axes), scale=args.scale
+    )
+    mouse = HidSpacemouse(args.device)  # a missing device raises a DriverError that says why
+    session = open_session(listen=args.port, config_file=args.zenoh_config)
+    print(f"publishing {mouse.path} on mori/spacemouse/{args.name}/twist at {args.rate} Hz")
+    try:
+        result = run_node(mouse, session, config, duration_s=args.duration)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        mouse.close()
+        session.close()
+    print(json.dumps(result))
     return 0
 
 
@@ -132,7 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_cmd_demo)
 
     bench = sub.add_parser("bench", help="measure a part of the stack")
-    bench.add_argument("what", choices=["control", "learner", "env"], help="which part to measure")
+    bench.add_argument(
+        "what", choices=["control", "learner", "env", "intervention"], help="which part to measure"
+    )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--seed", type=int, default=0, help="seed of the target stream")
     bench.add_argument(
@@ -150,7 +178,34 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.add_argument("--task", default="drawer", help="env: the task")
     bench.add_argument("--steps", type=int, default=300, help="env: policy steps timed")
+    bench.add_argument(
+        "--trials", type=int, default=20, help="intervention: takeovers timed at 10 Hz"
+    )
     bench.set_defaults(func=_cmd_bench)
+
+    from mori.net.zenoh_session import SPACEMOUSE_PORT
+    from mori.tools.spacemouse_node import DEFAULT_AXES
+
+    sm = sub.add_parser("spacemouse", help="publish a SpaceMouse over Zenoh (interventions)")
+    sm.add_argument("--device", default=None, help="hidraw node (default: the first found)")
+    sm.add_argument("--name", default="default", help="key: mori/spacemouse/<name>/twist")
+    sm.add_argument("--rate", type=float, default=100.0, help="publish rate, Hz")
+    sm.add_argument(
+        "--axes",
+        type=int,
+        nargs=6,
+        default=list(DEFAULT_AXES),
+        help="base axis i = sign * device axis |k|, 1-based (default: user facing the robot)",
+    )
+    sm.add_argument("--scale", type=float, default=1.0, help="twist per unit deflection")
+    sm.add_argument(
+        "--port", type=int, default=SPACEMOUSE_PORT, help="listen on tcp/127.0.0.1:PORT"
+    )
+    sm.add_argument(
+        "--zenoh-config", type=Path, default=None, help="a Zenoh JSON5 file instead (deployments)"
+    )
+    sm.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    sm.set_defaults(func=_cmd_spacemouse)
 
     demos = sub.add_parser("demos", help="record demonstrations")
     demos_sub = demos.add_subparsers(dest="demos_command", required=True)
@@ -186,8 +241,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mori.errors import MoriError
+
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except MoriError as exc:  # a clear message, not a traceback, for what the user can fix
+        print(f"mori {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -305,5 +305,8 @@ class DrawerExpert(ScriptedExpert):
                     self.phase = 15
                     continue
                 return self._toward(view, (push_x + 0.03, 0.0, bar[2]), 0.0, close)
+            if opening >= CLOSED_TOL:  # pulled open again (by a policy it handed over to)
+                self.phase = 13
+                continue
             # retreat
             return self._toward(view, (push_x - 0.05, 0.0, bar[2] + 0.1), 0.0, close)

@@ -1,0 +1,229 @@
+"""Human interventions: a spacemouse stream over Zenoh takes over the policy's action.
+
+The receiver polls a Zenoh ring channel (no Python callbacks on Zenoh threads), decodes and
+validates every message (:mod:`mori.net.codec`) and keeps the newest accepted one. The switch
+turns that into an intervention: input above the dead-band (or a gripper button) starts one, it
+lasts while input continues and for ``hold_s`` after it stops, and it ends at once when the
+stream is lost (no accepted message for ``stream_timeout_s``). The gymnasium wrapper executes the
+human's action instead of the policy's while an intervention is active and reports, per step,
+``info["intervened"]``, ``info["executed_action"]``, ``info["policy_action"]`` and
+``info["intervention_event"]`` (a start or end, for the episode log).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+
+from mori.errors import ConfigError
+from mori.net.codec import (
+    BUTTON_CLOSE,
+    BUTTON_OPEN,
+    DecodeError,
+    SpacemouseMsg,
+    decode_spacemouse,
+    spacemouse_key,
+)
+
+REJECT_REASONS = ("malformed", "version", "nonfinite", "range", "stale", "replayed")
+
+
+@dataclass(frozen=True)
+class InterventionConfig:
+    name: str = "default"
+    """Spacemouse name: the key expression is ``mori/spacemouse/<name>/twist``."""
+    deadband: float = 0.05
+    """Twist components at or below this are zero; input is active when one is above it."""
+    hold_s: float = 0.3
+    """The intervention continues this long (environment clock) after input stops."""
+    stream_timeout_s: float = 0.25
+    """No accepted message for this long (wall clock): the publisher is gone, the intervention
+    ends at once."""
+    max_age_s: float | None = 0.5
+    """A message stamped longer ago than this (receiver's Unix clock) is stale and refused;
+    None turns the check off (publisher and receiver clocks not synchronised)."""
+    translation_gain: float = 1.0
+    """Action units per unit of twist (1 = full deflection commands the largest step)."""
+    rotation_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.deadband < 1.0:
+            raise ConfigError(f"deadband must be in [0, 1), got {self.deadband}")
+        if self.hold_s < 0 or self.stream_timeout_s <= 0:
+            raise ConfigError("hold_s >= 0 and stream_timeout_s > 0 are required")
+        if self.max_age_s is not None and self.max_age_s <= 0:
+            raise ConfigError("max_age_s must be positive or None")
+
+
+class SpacemouseReceiver:
+    """Polls, validates and counts spacemouse messages; keeps the newest accepted one."""
+
+    def __init__(
+        self, session: zenoh.Session, config: InterventionConfig, *, capacity: int = 256
+    ) -> None:
+        self.config = config
+        self._sub = session.declare_subscriber(
+            spacemouse_key(config.name), zenoh.handlers.RingChannel(capacity)
+        )
+        self.counters: dict[str, int] = {
+            "accepted": 0,
+            **dict.fromkeys(REJECT_REASONS, 0),
+            "gaps": 0,
+            "late": 0,
+        }
+        self.latest: SpacemouseMsg | None = None
+        self.latest_received = -np.inf
+        """time.monotonic() when ``latest`` was accepted."""
+        self._last_seq: dict[int, int] = {}
+
+    def accept(self, data: bytes, now_unix: float | None = None) -> SpacemouseMsg | None:
+        """Validate one payload; returns it if accepted, else counts the reason."""
+        try:
+            msg = decode_spacemouse(data)
+        except DecodeError as exc:
+            self.counters[exc.reason] += 1
+            return None
+        age = (time.time() if now_unix is None else now_unix) - msg.stamp
+        if self.config.max_age_s is not None and abs(age) > self.config.max_age_s:
+            self.counters["stale"] += 1
+            return None
+        last = self._last_seq.get(msg.source)
+        if last is not None and msg.seq <= last:
+            self.counters["replayed"] += 1
+            return None
+        if last is not None:
+            self.counters["gaps"] += msg.seq - last - 1
+        self._last_seq[msg.source] = msg.seq
+        self.counters["accepted"] += 1
+        self.latest, self.latest_received = msg, time.monotonic()
+        return msg
+
+    def poll(self, *, until: tuple[int, int] | None = None, timeout_s: float = 1.0) -> None:
+        """Drain the channel. With ``until=(source, seq)``, first wait (up to ``timeout_s``) for
+        that message to arrive: a simulated publisher in the same loop uses it so simulated
+        time does not run ahead of the transport."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            sample = self._sub.try_recv()
+            while sample is not None:
+                self.accept(sample.payload.to_bytes())
+                sample = self._sub.try_recv()
+            if until is None or self._last_seq.get(until[0], -1) >= until[1]:
+                return
+            if time.monotonic() > deadline:
+                self.counters["late"] += 1
+                return
+            time.sleep(0)
+
+    def live(self) -> bool:
+        return time.monotonic() - self.latest_received <= self.config.stream_timeout_s
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def twist_to_action(msg: SpacemouseMsg, config: InterventionConfig) -> np.ndarray:
+    """The 7-D environment action a spacemouse message commands (dead-band applied)."""
+    t = msg.twist_array
+    t[np.abs(t) <= config.deadband] = 0.0
+    a = np.zeros(7)
+    a[:3] = np.clip(config.translation_gain * t[:3], -1, 1)
+    a[3:6] = np.clip(config.rotation_gain * t[3:], -1, 1)
+    close, open_ = bool(msg.buttons & BUTTON_CLOSE), bool(msg.buttons & BUTTON_OPEN)
+    a[6] = -1.0 if close and not open_ else 1.0 if open_ and not close else 0.0
+    return a
+
+
+def input_active(msg: SpacemouseMsg, config: InterventionConfig) -> bool:
+    return bool(msg.buttons) or bool(np.any(np.abs(msg.twist_array) > config.deadband))
+
+
+@dataclass
+class InterventionSwitch:
+    """When the human's action replaces the policy's (see the module docstring)."""
+
+    config: InterventionConfig
+    active: bool = False
+    last_input: float = -np.inf
+    started: int = 0
+    steps: int = 0
+
+    def update(self, receiver: SpacemouseReceiver, now: float) -> tuple[np.ndarray | None, str]:
+        """(the human's action or None, event): event is "start", "end:<why>" or ""."""
+        msg, live = receiver.latest, receiver.live()
+        was, why = self.active, ""
+        if msg is not None and live and input_active(msg, self.config):
+            self.last_input = now
+            self.active = True
+        elif not live:
+            self.active, why = False, "stream_lost"
+        elif now - self.last_input > self.config.hold_s:
+            self.active, why = False, "released"
+        event = ""
+        if self.active and not was:
+            self.started += 1
+            event = "start"
+        elif was and not self.active:
+            event = f"end:{why}"
+        if not self.active:
+            return None, event
+        self.steps += 1
+        return twist_to_action(msg, self.config), event
+
+    def reset(self) -> None:
+        self.active, self.last_input = False, -np.inf
+
+
+class InterventionWrapper(gym.Wrapper):
+    """Executes the spacemouse's action instead of the policy's while a human intervenes.
+
+    ``human`` is an optional simulated person (:class:`mori.sim_human.SimulatedHuman`) that
+    publishes through the same Zenoh channel before each step; ``clock`` is the environment's
+    time (simulated time in simulation; defaults to ``env.unwrapped.clock`` if it has one).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        receiver: SpacemouseReceiver,
+        *,
+        human: Any | None = None,
+        clock: Callable[[], float] | None = None,
+    ) -> None:
+        super().__init__(env)
+        self.receiver = receiver
+        self.switch = InterventionSwitch(receiver.config)
+        self.human = human
+        self.clock = clock or getattr(env.unwrapped, "clock", time.monotonic)
+        self._step = 0
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.switch.reset()
+        self._step = 0
+        if self.human is not None:
+            self.human.reset(self.env.unwrapped, seed=kwargs.get("seed"))
+        return obs, info
+
+    def step(self, action):
+        proposal = np.asarray(action, dtype=np.float32)
+        until = None
+        if self.human is not None:
+            until = self.human.publish(self.env.unwrapped, proposal)
+        self.receiver.poll(until=until)
+        human_action, event = self.switch.update(self.receiver, self.clock())
+        executed = proposal if human_action is None else human_action.astype(np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        info["intervened"] = human_action is not None
+        info["executed_action"] = executed
+        info["policy_action"] = proposal
+        info["intervention_event"] = event
+        info["step"] = self._step
+        self._step += 1
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,1 @@
+"""Zenoh transport: session configuration and the wire codec of every mori message."""

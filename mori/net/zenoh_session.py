@@ -1,0 +1,52 @@
+"""Opening Zenoh sessions: loopback-only by default, a JSON5 file for real deployments.
+
+Defaults never scout: multicast scouting and gossip are off and every endpoint is explicit, so
+a session only talks to the peers it is told about. Deployments across machines pass a Zenoh
+JSON5 configuration file (see the README's "Zenoh" section for an authenticated example).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import zenoh
+
+from mori.errors import ConfigError
+
+SPACEMOUSE_PORT = 7448
+"""Default loopback port the spacemouse node listens on."""
+
+
+def loopback_config(*, listen: int | None = None, connect: int | None = None) -> dict:
+    """A peer configuration that listens and/or connects on ``tcp/127.0.0.1:PORT`` only."""
+    return {
+        "mode": "peer",
+        "listen": {"endpoints": [] if listen is None else [f"tcp/127.0.0.1:{listen}"]},
+        "connect": {"endpoints": [] if connect is None else [f"tcp/127.0.0.1:{connect}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+
+
+def open_session(
+    *, listen: int | None = None, connect: int | None = None, config_file: Path | None = None
+) -> zenoh.Session:
+    """A Zenoh session from ``config_file`` if given, else the loopback configuration."""
+    if config_file is not None:
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own error type for a bad file
+            raise ConfigError(f"cannot read Zenoh configuration {config_file}: {exc}") from exc
+    else:
+        config = zenoh.Config.from_json5(
+            json.dumps(loopback_config(listen=listen, connect=connect))
+        )
+    return zenoh.open(config)
+
+
+def free_port() -> int:
+    """An unused TCP port on 127.0.0.1 (for tests and benchmarks)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -1,0 +1,197 @@
+"""A simulated person at the spacemouse, for simulation: watches, takes over, lets go.
+
+It is built on the task's scripted expert, which it asks every step "what would I do" to
+compare the robot against. It takes over when a person would:
+
+- **stuck**: the TCP moved less than ``stuck_distance`` over the last ``stuck_steps`` steps
+  while the expert would do something else (move, or open or close the gripper);
+- **drifting**: for ``drift_steps`` consecutive steps the policy's commanded translation
+  points away from the expert's (cosine below ``drift_cos``, both moves non-trivial);
+- **tilting**: the hand points more than ``max_tilt`` away from straight down (every task
+  here works from above);
+- **leaving the workspace**: the TCP is within ``workspace_margin`` of the task's workspace
+  box and the policy pushes outward.
+
+While it intervenes it publishes the expert's action as spacemouse messages through Zenoh,
+exactly as :mod:`mori.tools.spacemouse_node` does for a real device, and it lets go once the
+expert has advanced ``release_phases`` phases (the sub-goal the policy failed at is done), or
+after ``max_takeover_steps``. After letting go it watches ``cooldown_steps`` steps before it
+may take over again. When not intervening it publishes an idle (zero) twist, as a device at
+rest does, so the stream stays live.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from mori.errors import ConfigError
+from mori.intervention import InterventionConfig
+from mori.net.codec import BUTTON_CLOSE, BUTTON_OPEN, SpacemouseMsg, spacemouse_key
+
+
+@dataclass(frozen=True)
+class SimulatedHumanConfig:
+    stuck_steps: int = 10
+    stuck_distance: float = 0.005
+    """m the TCP must move over ``stuck_steps`` steps not to count as stuck."""
+    drift_steps: int = 3
+    drift_cos: float = 0.0
+    min_move: float = 0.25
+    """Action units (norm of the translation part) below which a move is not judged."""
+    workspace_margin: float = 0.01
+    max_tilt: float = 0.3
+    """rad the hand may tilt away from pointing down before the person steps in."""
+    release_phases: int = 2
+    min_takeover_steps: int = 3
+    max_takeover_steps: int = 60
+    cooldown_steps: int = 2
+    expert_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        if min(self.stuck_steps, self.drift_steps, self.release_phases) < 1:
+            raise ConfigError("stuck_steps, drift_steps and release_phases must be >= 1")
+        if self.max_takeover_steps < self.min_takeover_steps:
+            raise ConfigError("max_takeover_steps must be >= min_takeover_steps")
+
+
+class SimulatedHuman:
+    """Decides, per step, whether to intervene, and publishes the spacemouse stream."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: SimulatedHumanConfig | None = None,
+        intervention: InterventionConfig | None = None,
+        *,
+        seed: int = 0,
+    ) -> None:
+        self.config = config = config or SimulatedHumanConfig()
+        self.intervention = intervention = intervention or InterventionConfig()
+        self._pub = session.declare_publisher(spacemouse_key(intervention.name))
+        self._rng = np.random.default_rng(seed)
+        self.source = int(self._rng.integers(1, 2**32))
+        self.seq = 0
+        self.takeovers = 0
+        """Times it took over, over its lifetime."""
+        self.reasons: dict[str, int] = {"stuck": 0, "drift": 0, "tilt": 0, "workspace": 0}
+        self._expert = None
+
+    def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
+        """Wait until a subscriber matches (routes propagate asynchronously)."""
+        deadline = time.monotonic() + timeout_s
+        while not self._pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    def reset(self, env, seed: int | None = None) -> None:
+        """A new episode: a fresh expert (seeded from the episode seed), nothing in view."""
+        rng = np.random.default_rng(self._rng.integers(2**63) if seed is None else seed)
+        self._expert = env.task.expert(rng, noise=self.config.expert_noise)
+        ws = env.task.workspace
+        self._workspace = (np.asarray(ws.low, float), np.asarray(ws.high, float))
+        self._tcp_history: list[np.ndarray] = []
+        self._drift = 0
+        self.active = False
+        self._taken_at_phase = 0
+        self._takeover_steps = 0
+        self._cooldown = 0
+        self.last_reason = ""
+
+    def _should_take_over(self, view, expert_action: np.ndarray, proposal: np.ndarray) -> str:
+        cfg = self.config
+        hist = self._tcp_history
+        expert_move, policy_move = expert_action[:3], proposal[:3]
+        expert_moves = np.linalg.norm(expert_move) > cfg.min_move
+        disagree = np.max(np.abs(expert_action - proposal)) > cfg.min_move
+        if (
+            disagree
+            and len(hist) > cfg.stuck_steps
+            and np.linalg.norm(hist[-1] - hist[-1 - cfg.stuck_steps]) < cfg.stuck_distance
+        ):
+            return "stuck"
+        if expert_moves and np.linalg.norm(policy_move) > cfg.min_move:
+            cos = float(
+                expert_move
+                @ policy_move
+                / (np.linalg.norm(expert_move) * np.linalg.norm(policy_move))
+            )
+            self._drift = self._drift + 1 if cos < cfg.drift_cos else 0
+        else:
+            self._drift = 0
+        if self._drift >= cfg.drift_steps:
+            return "drift"
+        # The approach axis (TCP z) against world -z: every task here works from above.
+        if -view.tcp_rot[2, 2] < np.cos(cfg.max_tilt):
+            return "tilt"
+        lo, hi = self._workspace
+        p = view.tcp_pos
+        near_lo = (p - lo < cfg.workspace_margin) & (policy_move < 0)
+        near_hi = (hi - p < cfg.workspace_margin) & (policy_move > 0)
+        return "workspace" if np.any(near_lo | near_hi) else ""
+
+    def decide(self, env, proposal: np.ndarray) -> np.ndarray | None:
+        """The action the person commands now, or None while only watching."""
+        cfg = self.config
+        view = env.view()
+        # While only watching, ask a copy: the expert's timers (wait while closing) must not
+        # run on steps it does not command.
+        expert = self._expert if self.active else copy.copy(self._expert)
+        expert_action = expert(view)
+        phase = getattr(self._expert, "phase", 0)
+        self._tcp_history.append(view.tcp_pos.copy())
+        del self._tcp_history[: -cfg.stuck_steps - 2]
+        if self.active:
+            self._takeover_steps += 1
+            done = phase - self._taken_at_phase >= cfg.release_phases
+            if (done and self._takeover_steps >= cfg.min_takeover_steps) or (
+                self._takeover_steps >= cfg.max_takeover_steps
+            ):
+                self.active, self._cooldown = False, cfg.cooldown_steps
+                self._tcp_history.clear()
+                self._drift = 0
+                return None
+            return expert_action
+        if self._cooldown > 0:
+            self._cooldown -= 1
+            return None
+        reason = self._should_take_over(view, expert_action, np.asarray(proposal, float))
+        if not reason:
+            return None
+        self._expert = expert
+        self.active, self.last_reason = True, reason
+        self.reasons[reason] += 1
+        self.takeovers += 1
+        self._taken_at_phase, self._takeover_steps = phase, 0
+        return expert_action
+
+    def message(self, action: np.ndarray | None) -> SpacemouseMsg:
+        """The spacemouse message that commands ``action`` (None: the device at rest)."""
+        twist = np.zeros(6)
+        buttons = 0
+        if action is not None:
+            ic = self.intervention
+            twist[:3] = action[:3] / ic.translation_gain
+            twist[3:] = action[3:6] / ic.rotation_gain
+            twist = np.clip(twist, -1.0, 1.0).astype(np.float32)
+            # A person pressing a button: close or open; the hold band releases both.
+            buttons = BUTTON_CLOSE if action[6] <= -0.5 else BUTTON_OPEN if action[6] >= 0.5 else 0
+        self.seq += 1
+        return SpacemouseMsg(
+            tuple(float(v) for v in twist), buttons, self.source, self.seq, time.time()
+        )
+
+    def publish(self, env, proposal: np.ndarray) -> tuple[int, int]:
+        """Decide and publish one message; returns (source, seq) for the receiver to await."""
+        msg = self.message(self.decide(env, proposal))
+        self._pub.put(msg.encode())
+        return self.source, msg.seq
+
+    def close(self) -> None:
+        self._pub.undeclare()

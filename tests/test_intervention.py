@@ -1,0 +1,210 @@
+"""Spacemouse interventions over two real Zenoh sessions on loopback."""
+
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mori.drivers.spacemouse import HidSpacemouse
+from mori.env import Fr3Env
+from mori.intervention import (
+    InterventionConfig,
+    InterventionSwitch,
+    InterventionWrapper,
+    SpacemouseReceiver,
+)
+from mori.net.codec import (
+    BUTTON_CLOSE,
+    BUTTON_OPEN,
+    DecodeError,
+    SpacemouseMsg,
+    decode_spacemouse,
+    spacemouse_key,
+)
+from mori.net.zenoh_session import free_port, open_session
+from mori.tasks import make_task
+from mori.tools.spacemouse_node import SpacemouseNodeConfig, run_node
+
+# Pins the v1 wire format: a change here breaks every deployed spacemouse node.
+GOLDEN = SpacemouseMsg((0.5, -0.25, 1.0, 0.0, -1.0, 0.125), BUTTON_CLOSE, 0xDEADBEEF, 7, 1.5e9)
+GOLDEN_HEX = (
+    "534d0101efbeadde0700000000000000000000c00b5ad641"
+    "0000003f000080be0000803f00000000000080bf0000003e"
+)
+
+
+def test_the_codec_matches_its_golden_bytes_and_refuses_bad_messages():
+    assert GOLDEN.encode().hex() == GOLDEN_HEX
+    assert decode_spacemouse(bytes.fromhex(GOLDEN_HEX)) == GOLDEN
+    good = GOLDEN.encode()
+    bad = {
+        "malformed": [good[:-1], good + b"\0", b"\0\0" + good[2:]],
+        "version": [good[:2] + b"\x02" + good[3:]],
+        "nonfinite": [GOLDEN.__class__((np.nan, 0, 0, 0, 0, 0), 0, 1, 1, 1.0).encode()],
+        "range": [
+            GOLDEN.__class__((1.01, 0, 0, 0, 0, 0), 0, 1, 1, 1.0).encode(),
+            good[:3] + b"\x04" + good[4:],
+        ],
+    }
+    for reason, payloads in bad.items():
+        for payload in payloads:
+            with pytest.raises(DecodeError) as err:
+                decode_spacemouse(payload)
+            assert err.value.reason == reason
+
+
+class _Link:
+    """A publisher session and a receiver session on loopback, routes established."""
+
+    def __init__(self) -> None:
+        config = InterventionConfig()
+        port = free_port()
+        self.pub_session = open_session(listen=port)
+        self.sub_session = open_session(connect=port)
+        self.receiver = SpacemouseReceiver(self.sub_session, config)
+        self.pub = self.pub_session.declare_publisher(spacemouse_key(config.name))
+        deadline = time.monotonic() + 5
+        while not self.pub.matching_status.matching:
+            assert time.monotonic() < deadline, "no route to the subscriber"
+            time.sleep(0.001)
+        self.seq = 0
+
+    def send(self, twist=(0, 0, 0, 0, 0, 0), buttons=0, *, seq=None, stamp=None, raw=None):
+        if raw is None:
+            self.seq = self.seq + 1 if seq is None else seq
+            msg = SpacemouseMsg(
+                tuple(map(float, twist)),
+                buttons,
+                42,
+                self.seq,
+                time.time() if stamp is None else stamp,
+            )
+            raw = msg.encode()
+        self.pub.put(raw)
+        return (42, self.seq)
+
+    def close(self):
+        self.receiver.close()
+        self.pub.undeclare()
+        self.sub_session.close()
+        self.pub_session.close()
+
+
+@pytest.fixture
+def link():
+    lk = _Link()
+    yield lk
+    lk.close()
+
+
+def _wait_counted(receiver, key, value, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while receiver.counters[key] < value:
+        assert time.monotonic() < deadline, f"{key} stayed at {receiver.counters[key]}"
+        receiver.poll()
+        time.sleep(0.001)
+
+
+def test_a_stream_takes_over_within_one_policy_step_and_the_buttons_drive_the_gripper(link):
+    env = InterventionWrapper(Fr3Env(make_task("drawer")), link.receiver)
+    try:
+        env.reset(seed=0)
+        policy = np.array([0.3, 0, 0, 0, 0, 0, 1.0], np.float32)
+        _, _, _, _, info = env.step(policy)
+        assert not info["intervened"]
+        np.testing.assert_array_equal(info["executed_action"], policy)
+        # Published before the next step: that step executes it.
+        _wait_counted(link.receiver, "accepted", 0)
+        until = link.send((0.0, 0.6, 0.0, 0.0, 0.0, -0.02), BUTTON_CLOSE)
+        link.receiver.poll(until=until)
+        _, _, _, _, info = env.step(policy)
+        assert info["intervened"] and info["intervention_event"] == "start"
+        # The dead-band zeroes the tiny rotation; the close button commands -1.
+        np.testing.assert_allclose(info["executed_action"], [0, 0.6, 0, 0, 0, 0, -1], atol=1e-6)
+        np.testing.assert_array_equal(info["policy_action"], policy)
+        link.receiver.poll(until=link.send((0, 0, 0, 0, 0, 0), BUTTON_OPEN))
+        _, _, _, _, info = env.step(policy)
+        assert info["intervened"] and info["executed_action"][6] == 1.0
+    finally:
+        env.close()
+
+
+def test_release_after_the_hold_time_and_a_lost_stream_ends_at_once(link):
+    cfg = link.receiver.config
+    switch = InterventionSwitch(cfg)
+    link.receiver.poll(until=link.send((0.5, 0, 0, 0, 0, 0)))
+    action, event = switch.update(link.receiver, now=10.0)
+    assert event == "start" and action[0] == pytest.approx(0.5)
+    # Input stops (the device at rest): held for hold_s of environment time, then released.
+    link.receiver.poll(until=link.send())
+    for now in (10.1, 10.0 + 0.99 * cfg.hold_s):
+        action, event = switch.update(link.receiver, now=now)
+        assert action is not None and event == "" and not np.any(action)
+    action, event = switch.update(link.receiver, now=10.0 + cfg.hold_s + 0.1)
+    assert action is None and event == "end:released"
+    # A publisher that vanishes mid-intervention: the intervention ends without the hold.
+    link.receiver.poll(until=link.send((0, 0, -0.7, 0, 0, 0)))
+    assert switch.update(link.receiver, now=20.0)[1] == "start"
+    link.pub.undeclare()
+    link.pub = link.pub_session.declare_publisher("mori/unused")
+    time.sleep(cfg.stream_timeout_s + 0.05)
+    link.receiver.poll()
+    action, event = switch.update(link.receiver, now=20.01)
+    assert action is None and event == "end:stream_lost"
+
+
+def test_malformed_stale_out_of_range_and_replayed_messages_are_counted_never_executed(link):
+    switch = InterventionSwitch(link.receiver.config)
+    link.receiver.poll(until=link.send((0, 0, 0, 0, 0, 0), seq=100))
+    link.send(raw=b"\x00" * 7)
+    link.send(raw=SpacemouseMsg((0.9, 0, 0, 0, 0, 0), 0, 42, 101, time.time()).encode()[:-4])
+    link.send((0.9, 0, 0, 0, 0, 0), seq=102, stamp=time.time() - 5.0)
+    raw = bytearray(SpacemouseMsg((0.9, 0, 0, 0, 0, 0), 0, 42, 103, time.time()).encode())
+    raw[24:28] = struct.pack("<f", 3.0)
+    link.send(raw=bytes(raw))
+    raw[24:28] = struct.pack("<f", float("nan"))
+    link.send(raw=bytes(raw))
+    link.send((0.9, 0, 0, 0, 0, 0), seq=100)  # a replay of an old sequence number
+    for key, n in (("malformed", 2), ("stale", 1), ("range", 1), ("nonfinite", 1), ("replayed", 1)):
+        _wait_counted(link.receiver, key, n)
+    assert link.receiver.counters["accepted"] == 1
+    action, event = switch.update(link.receiver, now=0.0)
+    assert action is None and event == ""  # only the idle message got through
+
+
+def test_the_spacemouse_node_publishes_device_reports_at_its_rate():
+    """The node's real loop over a socket pair that delivers HID reports one per read."""
+    port = free_port()
+    node_session = open_session(listen=port)
+    sub_session = open_session(connect=port)
+    receiver = SpacemouseReceiver(sub_session, InterventionConfig())
+    dev, host = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    mouse = HidSpacemouse(fd=dev.fileno())
+    # Device frame: push forward (y = -350, away from the user) and press the left button.
+    host.send(b"\x01" + struct.pack("<6h", 0, -350, 0, 0, 0, 175))
+    host.send(b"\x03\x01\x00")
+    result = {}
+    thread = threading.Thread(
+        target=lambda: result.update(
+            run_node(mouse, node_session, SpacemouseNodeConfig(rate_hz=100), duration_s=1.0)
+        )
+    )
+    thread.start()
+    thread.join()
+    receiver.poll()
+    try:
+        assert result["rate_hz"] >= 50 and result["reports"] == 2
+        assert receiver.counters["accepted"] >= 40  # routes take a moment to appear
+        msg = receiver.latest
+        # Away from the user is base -x; device yaw +0.5 (z down) is base -0.5 about z.
+        np.testing.assert_allclose(msg.twist, [-1.0, 0, 0, 0, 0, -0.5], atol=1e-6)
+        assert msg.buttons == BUTTON_CLOSE
+    finally:
+        receiver.close()
+        host.close()
+        dev.close()
+        sub_session.close()
+        node_session.close()

@@ -1,0 +1,69 @@
+"""The simulated human rescues a policy that does nothing, through Zenoh, on the FR3 tasks."""
+
+import numpy as np
+import pytest
+
+from mori.buffers import HUMAN, MoRIBuffers, Transition
+from mori.env import Fr3Env
+from mori.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
+from mori.learner import SpaceAdapter
+from mori.net.zenoh_session import free_port, open_session
+from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
+from mori.tasks import make_task
+
+
+@pytest.mark.parametrize("task", ["drawer", "sockets"])
+def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonstrations(task):
+    port = free_port()
+    human_session, env_session = open_session(listen=port), open_session(connect=port)
+    config = InterventionConfig()
+    receiver = SpacemouseReceiver(env_session, config)
+    human = SimulatedHuman(human_session, SimulatedHumanConfig(), config, seed=0)
+    assert human.wait_for_subscriber()
+    env = InterventionWrapper(Fr3Env(make_task(task)), receiver, human=human)
+    spaces = SpaceAdapter(env.observation_space, env.action_space, -1)
+    buffers = MoRIBuffers(spaces.obs_dim, spaces.action_dim)
+    try:
+        obs, _ = env.reset(seed=1)
+        idle = np.zeros(7, np.float32)  # the deliberately bad policy: it never moves
+        episode, events = [], []
+        while True:
+            next_obs, reward, terminated, truncated, info = env.step(idle)
+            episode.append(
+                Transition(
+                    spaces.state(obs),
+                    spaces.normalize(info["executed_action"]),
+                    reward,
+                    spaces.state(next_obs),
+                    terminated,
+                    intervened=info["intervened"],
+                    expert=HUMAN if info["intervened"] else 0,
+                    policy_action=info["policy_action"] if info["intervened"] else None,
+                )
+            )
+            if info["intervention_event"]:
+                events.append(info["intervention_event"])
+            obs = next_obs
+            if terminated or truncated:
+                break
+        assert info["is_success"], f"{task}: the human did not rescue the episode"
+        marked = [t for t in episode if t.intervened]
+        # Alone the idle policy never succeeds; every takeover began with the policy stuck.
+        assert human.takeovers >= 3 and human.reasons["stuck"] == human.takeovers
+        assert events.count("start") == human.takeovers
+        assert all(e in ("start", "end:released") for e in events)
+        assert 0 < len(marked) < len(episode)
+        for t in marked:
+            np.testing.assert_array_equal(t.policy_action, idle)  # the proposal is kept
+        buffers.add_online_episode(episode, success=True)
+        assert len(buffers.demo) == len(marked) == buffers.intervention_transitions
+        np.testing.assert_array_equal(
+            buffers.demo.action[: len(marked)], [t.action for t in marked]
+        )
+        assert receiver.counters["accepted"] == len(episode) and receiver.counters["late"] == 0
+    finally:
+        env.close()
+        human.close()
+        receiver.close()
+        env_session.close()
+        human_session.close()
