@@ -127,6 +127,8 @@ class Fr3Env(gym.Env):
         self.action_space = box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
         self._gripper_target = GRIPPER_OPEN_WIDTH
+        self._telemetry: Callable[[dict], None] | None = None
+        self._telemetry_every = 10
 
     # -- gymnasium API --
 
@@ -192,11 +194,36 @@ class Fr3Env(gym.Env):
 
     # -- helpers --
 
+    def set_telemetry(self, sink: Callable[[dict], None] | None, every: int = 10) -> None:
+        """Call ``sink`` every ``every`` controller ticks with the 1 kHz loop's state
+        (reference and measured TCP position, commanded torque, QP counters); None stops it."""
+        if every < 1:
+            raise ConfigError(f"telemetry decimation must be >= 1, got {every}")
+        self._telemetry, self._telemetry_every = sink, every
+
     def _run_ticks(self, n: int) -> None:
         drv, ctl = self.driver, self.controller
+        sink = self._telemetry
         for _ in range(n):
             s = drv.read()
-            drv.write(ctl.tick(s.time, s.q, s.dq))
+            tau = ctl.tick(s.time, s.q, s.dq)
+            drv.write(tau)
+            if sink is not None and ctl.counters.ticks % self._telemetry_every == 0:
+                qp = ctl.qp.stats
+                sink(
+                    {
+                        "t": s.time,
+                        "p_ref": ctl.smoother.p_ref.copy(),
+                        "p_meas": ctl.model.p_tcp.copy(),
+                        "tau": tau.copy(),
+                        "qp": {
+                            "status": qp.last_status,
+                            "box_optimal": qp.box_optimal,
+                            "inexact": qp.inexact,
+                            "fallbacks": qp.fallbacks,
+                        },
+                    }
+                )
 
     def view(self) -> SimView:
         p, R = self.driver.tcp_pose()

@@ -21,6 +21,7 @@ import numpy as np
 
 from mori.buffers import HUMAN, MoRIBuffers, Transition
 from mori.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.errors import ConfigError
 from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
 from mori.policies.gripper import command_to_mode, mode_to_command
@@ -44,8 +45,12 @@ class LearnerConfig:
     update_every: int = 10
     """Environment steps between update calls (updates are scanned in one call)."""
     seed: int = 0
+    control_log_every: int = 0
+    """Episode logs get the 1 kHz controller's telemetry every this many ticks (0: none)."""
 
     def __post_init__(self) -> None:
+        if self.control_log_every < 0:
+            raise ConfigError("control_log_every must be >= 0")
         if self.batch_size < 2 or self.offline_iterations < 0 or self.update_every < 1:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
         if self.updates_per_step < 0:
@@ -304,13 +309,29 @@ class MoRILearner:
         seed: int | None = None,
         on_step: Callable[[dict], None] | None = None,
         force_expert: int | None = None,
+        log: EpisodeLog | None = None,
     ) -> EpisodeResult:
-        """One episode; with ``train`` it goes to the buffers and updates run as it goes."""
+        """One episode; with ``train`` it goes to the buffers and updates run as it goes.
+        With ``log`` every step, expert switch and intervention goes to that MCAP log."""
         cfg = self.config
         if seed is None and train:
             # Seeded per training episode, so a resumed run replays the same scenes.
             seed = cfg.seed * 1_000_003 + self.counters["episodes"]
         obs, _ = self.env.reset(seed=seed)
+        recorder = None
+        telemetry = getattr(self.env.unwrapped, "set_telemetry", None)
+        if log is not None:
+            recorder = EpisodeRecorder(log)
+            if telemetry is not None and self.config.control_log_every:
+                telemetry(lambda m: log.write("/mori/control", m), self.config.control_log_every)
+            recorder.start(
+                seed=seed,
+                train=train,
+                deterministic=deterministic,
+                updates=self.counters["updates"],
+                episode=self.counters["episodes"],
+                **initial_state(self.env),
+            )
         transitions: list[Transition] = []
         success, total, interventions, rl_steps, policy_steps = False, 0.0, 0, 0, 0
         while True:
@@ -342,6 +363,26 @@ class MoRILearner:
             )
             if on_step is not None:
                 on_step({"obs": obs, "action": executed, "expert": expert, "act": out})
+            if recorder is not None:
+                recorder.step(
+                    obs,
+                    next_obs,
+                    {
+                        "t": float(getattr(self.env.unwrapped, "clock", lambda: 0.0)()),
+                        "action": executed,
+                        "proposal": proposed,
+                        "expert": EXPERT_NAMES[HUMAN if human is not None else expert],
+                        "w_bc": float(out.weights[0]),
+                        "w_rl": float(out.weights[1]),
+                        "sigma_bc": float(out.sigma_bc),
+                        "sigma_rl": float(out.sigma_rl),
+                        "q_bc": float(out.q_bc),
+                        "q_rl": float(out.q_rl),
+                        "reward": float(reward),
+                        "intervened": human is not None,
+                    },
+                    info.get("intervention_event", ""),
+                )
             if train:
                 self.counters["env_steps"] += 1
                 self._pending_updates += cfg.updates_per_step
@@ -353,6 +394,10 @@ class MoRILearner:
             if terminated or truncated:
                 success = self.success_fn(float(reward), bool(terminated), info)
                 break
+        if recorder is not None:
+            recorder.end(success=success, end=info.get("end"), interventions=interventions)
+            if telemetry is not None:
+                telemetry(None)
         if train:
             self.buffers.add_online_episode(transitions, success)
             self.counters["episodes"] += 1

@@ -154,6 +154,10 @@ class ActOutput:
     rl_action: jax.Array
     sigma_bc: jax.Array
     sigma_rl: jax.Array
+    q_bc: jax.Array
+    """(...,) the critic's clipped double-Q (ensemble minimum) of the BC expert's action."""
+    q_rl: jax.Array
+    """(...,) the same for the RL expert's action."""
 
 
 def hard_switch(weights: jax.Array, bc_action: jax.Array, rl_action: jax.Array):
@@ -262,6 +266,11 @@ class MoRIAgent:
             grip = jax.random.categorical(k_g, logits, axis=-1)
         weights = self.gate.apply({"params": params["gate"]}, feat)
         action, expert = hard_switch(weights, bc_action, rl_action)
+        both = jnp.stack([bc_action, rl_action])
+        critic = self.critic.apply(
+            {"params": params["critic"]}, jnp.broadcast_to(feat, (2, *feat.shape)), both
+        )
+        q = jnp.min(critic, axis=0)  # (2, ...): Q of the BC action, of the RL action
         return ActOutput(
             action=action,
             gripper=grip,
@@ -271,6 +280,8 @@ class MoRIAgent:
             rl_action=rl_action,
             sigma_bc=sigma_bc_of(heads),
             sigma_rl=sigma_rl_of(mean, log_std),
+            q_bc=q[0],
+            q_rl=q[1],
         )
 
     def q_values(self, params, obs, action, images=None) -> jax.Array:

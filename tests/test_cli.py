@@ -1,6 +1,7 @@
 """Smoke runs of every `mori` subcommand with tiny budgets."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -19,6 +20,9 @@ def test_help_of_every_subcommand(capsys):
         ["bench", "--help"],
         ["demos", "record", "--help"],
         ["reward", "train", "--help"],
+        ["spacemouse", "--help"],
+        ["replay", "--help"],
+        ["analyze", "switches", "--help"],
     ):
         with pytest.raises(SystemExit) as e:
             parser.parse_args(argv)
@@ -74,3 +78,22 @@ def test_bench_env_record_and_reward(capsys, tmp_path):
     clf = tmp_path / "clf.npz"
     assert main(["reward", "train", "--demos", str(out), "--steps", "20", "--out", str(clf)]) == 0
     assert _json(capsys)["successes"] == 1 and clf.exists()
+
+
+GOLDEN_LOG = Path(__file__).parent / "data" / "golden_episode.mcap"
+
+
+def test_replay_summary_and_switch_analysis_of_a_log(capsys, tmp_path):
+    assert main(["replay", "--summary", str(GOLDEN_LOG), "--json"]) == 0
+    summary = _json(capsys)
+    assert summary["steps"] == 7 and summary["switches"] == 2 and summary["complete"]
+    assert main(["analyze", "switches", str(GOLDEN_LOG), "--plots", str(tmp_path), "--json"]) == 0
+    result = _json(capsys)
+    assert result["switch_jump_m"]["all"]["n"] == 2
+    assert (tmp_path / "golden_episode.png").exists()
+
+
+def test_a_missing_spacemouse_is_a_clear_error_not_a_traceback(capsys, tmp_path):
+    assert main(["spacemouse", "--device", str(tmp_path / "hidraw9"), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot open the SpaceMouse" in err and "hidraw9" in err

@@ -141,6 +141,44 @@ def _cmd_spacemouse(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from mori.tools import log_tools
+
+    result = log_tools.summarize(args.file) if args.summary else log_tools.replay(args.file)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from mori.tools import log_tools
+
+    result = log_tools.analyze_switches(args.files)
+    if args.plots is not None:
+        result["plots"] = [
+            str(log_tools.plot_episode(f, args.plots / f"{f.stem}.png")) for f in args.files
+        ]
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    for name, st in result["switch_jump_m"].items():
+        if st["n"]:
+            print(
+                f"switch jump {name}: n={st['n']} mean={st['mean']:.4f} m "
+                f"std={st['std']:.4f} max={st['max']:.4f}"
+            )
+        else:
+            print(f"switch jump {name}: no switches")
+    for ckpt, ratio in result["rl_ratio_by_checkpoint"].items():
+        print(f"RL-expert ratio at {ckpt} updates: {ratio:.3f}")
+    for plot in result.get("plots", []):
+        print(f"plot: {plot}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -206,6 +244,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sm.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sm.set_defaults(func=_cmd_spacemouse)
+
+    rp = sub.add_parser("replay", help="re-execute a logged episode in the simulator")
+    rp.add_argument("file", type=Path, help="an episode's .mcap log")
+    rp.add_argument("--summary", action="store_true", help="only print what the log holds")
+    rp.add_argument("--json", action="store_true", help="print one JSON object")
+    rp.set_defaults(func=_cmd_replay)
+
+    an = sub.add_parser("analyze", help="analyse episode logs")
+    an_sub = an.add_subparsers(dest="analyze_command", required=True)
+    sw = an_sub.add_parser(
+        "switches", help="end-effector jump at expert switches, RL-expert ratio, plots"
+    )
+    sw.add_argument("files", type=Path, nargs="+", help="episode .mcap logs")
+    sw.add_argument("--plots", type=Path, default=None, help="folder for per-episode PNGs")
+    sw.add_argument("--json", action="store_true", help="print one JSON object")
+    sw.set_defaults(func=_cmd_analyze)
 
     demos = sub.add_parser("demos", help="record demonstrations")
     demos_sub = demos.add_subparsers(dest="demos_command", required=True)

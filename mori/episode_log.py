@@ -1,0 +1,327 @@
+"""MCAP episode logs: every policy step, expert switch and intervention, crash-safe.
+
+One file per episode, written with the official ``mcap`` library by a writer thread (callers
+only enqueue), flushed to disk every ``flush_s`` (a chunk per flush), so a killed run loses at
+most the last ``flush_s`` of an episode; :func:`read_log` reads a truncated file up to the cut.
+
+Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
+
+- ``/mori/episode``: ``kind`` "start" (task, seed, checkpoint, initial qpos/qvel) and "end"
+  (success, steps, end reason);
+- ``/mori/step``: per policy step ``step``, ``t`` (environment time, s), ``tcp_pos``,
+  ``tcp_quat`` (xyzw), ``gripper_width``, ``object``, ``action`` (executed, env units),
+  ``proposal`` (the policy's), ``expert`` ("bc", "rl" or "human"), ``w_bc``, ``w_rl``,
+  ``sigma_bc``, ``sigma_rl``, ``q_bc``, ``q_rl`` (the critic's clipped double-Q of each
+  expert's action), ``reward``, ``intervened``;
+- ``/mori/switch``: ``from``, ``to``, ``step``, ``tcp_before``, ``tcp_after``: the policy's
+  acting expert changed between two consecutive autonomous steps; positions around the step the
+  new expert acted;
+- ``/mori/intervention``: ``kind`` "start" or "end", ``reason``, ``step``, ``tcp_pos``;
+- ``/mori/control``: decimated 1 kHz telemetry ``t``, ``p_ref``, ``p_meas``, ``tau``, ``qp``;
+- ``/mori/tcp``: the TCP pose as ``foxglove.PoseInFrame`` (frame ``fr3_link0``), so Foxglove
+  draws the arm's path.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import struct
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+FORMAT_VERSION = 1
+BASE_FRAME = "fr3_link0"
+
+_VEC = {"type": "array", "items": {"type": "number"}}
+_NUM = {"type": "number"}
+SCHEMAS: dict[str, tuple[str, dict]] = {
+    "/mori/episode": (
+        "mori.Episode",
+        {"type": "object", "properties": {"kind": {"type": "string"}}},
+    ),
+    "/mori/step": (
+        "mori.Step",
+        {
+            "type": "object",
+            "properties": {
+                "step": {"type": "integer"},
+                "t": _NUM,
+                "tcp_pos": _VEC,
+                "tcp_quat": _VEC,
+                "gripper_width": _NUM,
+                "object": _VEC,
+                "action": _VEC,
+                "proposal": _VEC,
+                "expert": {"type": "string", "enum": ["bc", "rl", "human"]},
+                **{k: _NUM for k in ("w_bc", "w_rl", "sigma_bc", "sigma_rl", "q_bc", "q_rl")},
+                "reward": _NUM,
+                "intervened": {"type": "boolean"},
+            },
+        },
+    ),
+    "/mori/switch": (
+        "mori.Switch",
+        {
+            "type": "object",
+            "properties": {
+                "from": {"type": "string"},
+                "to": {"type": "string"},
+                "step": {"type": "integer"},
+                "tcp_before": _VEC,
+                "tcp_after": _VEC,
+            },
+        },
+    ),
+    "/mori/intervention": (
+        "mori.Intervention",
+        {
+            "type": "object",
+            "properties": {
+                "kind": {"type": "string"},
+                "reason": {"type": "string"},
+                "step": {"type": "integer"},
+                "tcp_pos": _VEC,
+            },
+        },
+    ),
+    "/mori/control": (
+        "mori.Control",
+        {
+            "type": "object",
+            "properties": {"t": _NUM, "p_ref": _VEC, "p_meas": _VEC, "tau": _VEC, "qp": {}},
+        },
+    ),
+    "/mori/tcp": (
+        "foxglove.PoseInFrame",
+        {
+            "type": "object",
+            "properties": {
+                "timestamp": {
+                    "type": "object",
+                    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+                },
+                "frame_id": {"type": "string"},
+                "pose": {
+                    "type": "object",
+                    "properties": {
+                        "position": {
+                            "type": "object",
+                            "properties": {"x": _NUM, "y": _NUM, "z": _NUM},
+                        },
+                        "orientation": {
+                            "type": "object",
+                            "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM},
+                        },
+                    },
+                },
+            },
+        },
+    ),
+}
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready: arrays to lists, numpy scalars to Python numbers."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+class EpisodeLog:
+    """Writes one episode's MCAP file from a background thread."""
+
+    def __init__(self, path: Path, *, flush_s: float = 0.5, chunk_size: int = 256 * 1024):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="mori", library=f"mori episode log v{FORMAT_VERSION}")
+        self._channels: dict[str, int] = {}
+        for topic, (name, schema) in SCHEMAS.items():
+            sid = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._flush_s = flush_s
+        self._seq = 0
+        self.written = 0
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def write(self, topic: str, message: dict, *, log_time_ns: int | None = None) -> None:
+        """Enqueue one message (cheap: JSON encoding happens here, compression in the thread)."""
+        if topic not in self._channels:
+            raise KeyError(f"unknown topic {topic!r}; known: {sorted(self._channels)}")
+        payload = json.dumps({"v": FORMAT_VERSION, **_plain(message)}).encode()
+        t = time.time_ns() if log_time_ns is None else log_time_ns
+        self._queue.put((self._channels[topic], t, payload))
+
+    def pose(self, p: np.ndarray, quat_xyzw: np.ndarray, *, log_time_ns: int | None = None):
+        t = time.time_ns() if log_time_ns is None else log_time_ns
+        x, y, z, w = (float(v) for v in quat_xyzw)
+        self.write(
+            "/mori/tcp",
+            {
+                "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+                "frame_id": BASE_FRAME,
+                "pose": {
+                    "position": dict(zip("xyz", (float(v) for v in p), strict=True)),
+                    "orientation": {"x": x, "y": y, "z": z, "w": w},
+                },
+            },
+            log_time_ns=t,
+        )
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            try:
+                item = self._queue.get(timeout=self._flush_s / 2)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                break
+            if item:
+                channel, t, payload = item
+                self._writer.add_message(
+                    channel_id=channel, log_time=t, publish_time=t, data=payload, sequence=self._seq
+                )
+                self._seq += 1
+                self.written += 1
+            if time.monotonic() - last_flush >= self._flush_s:
+                self._writer.flush()
+                last_flush = time.monotonic()
+        self._writer.finish()
+        self._file.close()
+
+    def close(self) -> None:
+        """Write everything queued, the summary and the footer."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+
+    def __enter__(self) -> EpisodeLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def iter_log(path: Path) -> Iterator[tuple[str, int, dict]]:
+    """(topic, log_time_ns, message) in file order; stops quietly where a file was cut."""
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f, record_size_limit=None)
+        try:
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                yield channel.topic, message.log_time, json.loads(message.data)
+        except (McapError, EOFError, ValueError, OSError, struct.error, zstandard.ZstdError):
+            return  # a truncated tail: everything in complete chunks was read
+
+
+def read_log(path: Path) -> dict[str, list[dict]]:
+    """Every message by topic (a truncated file reads up to its last complete chunk)."""
+    out: dict[str, list[dict]] = {topic: [] for topic in SCHEMAS}
+    for topic, _t, message in iter_log(path):
+        out.setdefault(topic, []).append(message)
+    return out
+
+
+EXPERT_NAMES = {-1: "human", 0: "bc", 1: "rl"}
+
+
+class EpisodeRecorder:
+    """Turns the steps of one episode into log messages: steps, switches, interventions."""
+
+    def __init__(self, log: EpisodeLog) -> None:
+        self.log = log
+        self.steps = 0
+        self._last_expert: str | None = None
+        self._intervening = False
+        self.switches: list[dict] = []
+
+    def start(self, **meta: Any) -> None:
+        self.log.write("/mori/episode", {"kind": "start", **meta})
+
+    def step(self, obs: dict, next_obs: dict, record: dict, event: str = "") -> None:
+        """``record``: the step's fields (see the module docstring) except the pose ones."""
+        tcp, quat = _pose(obs)
+        tcp_next, quat_next = _pose(next_obs)
+        step = self.steps
+        intervened = bool(record["intervened"])
+        if not event and intervened != self._intervening:
+            event = "start" if intervened else "end:released"
+        if event:
+            kind, _, reason = event.partition(":")
+            self.log.write(
+                "/mori/intervention",
+                {"kind": kind, "reason": reason, "step": step, "tcp_pos": tcp},
+            )
+            self._intervening = kind == "start"
+        expert = record["expert"]
+        if expert != "human":
+            if self._last_expert is not None and expert != self._last_expert:
+                switch = {
+                    "from": self._last_expert,
+                    "to": expert,
+                    "step": step,
+                    "tcp_before": tcp,
+                    "tcp_after": tcp_next,
+                }
+                self.switches.append(switch)
+                self.log.write("/mori/switch", switch)
+            self._last_expert = expert
+        else:
+            self._last_expert = None  # switches count between consecutive autonomous steps
+        extra = {}
+        if isinstance(obs, dict):
+            extra = {
+                "gripper_width": float(np.asarray(obs.get("gripper_width", [0.0]))[0]),
+                "object": np.asarray(obs.get("object", []), float),
+            }
+        self.log.write(
+            "/mori/step", {"step": step, "tcp_pos": tcp, "tcp_quat": quat, **extra, **record}
+        )
+        self.log.pose(tcp_next, quat_next)
+        self.steps += 1
+
+    def end(self, **summary: Any) -> None:
+        self.log.write("/mori/episode", {"kind": "end", "steps": self.steps, **summary})
+
+
+def _pose(obs) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(obs, dict) and "tcp_pos" in obs:
+        return np.asarray(obs["tcp_pos"], float), np.asarray(obs["tcp_quat"], float)
+    return np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def initial_state(env) -> dict:
+    """The simulator state right after reset (for replay), if the environment has one."""
+    driver = getattr(env.unwrapped, "driver", None)
+    data = getattr(driver, "data", None)
+    if data is None:
+        return {}
+    task = getattr(env.unwrapped, "task", None)
+    return {
+        "task": getattr(task, "name", ""),
+        "qpos": np.asarray(data.qpos).copy(),
+        "qvel": np.asarray(data.qvel).copy(),
+    }

@@ -1,0 +1,213 @@
+"""MCAP episode logs: round trip, a pinned golden file, crash safety, and the switch analysis."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mori.episode_log import SCHEMAS, EpisodeLog, EpisodeRecorder, _plain, read_log
+from mori.tools.log_tools import analyze_switches, plot_episode, replay, summarize
+
+GOLDEN = Path(__file__).parent / "data" / "golden_episode.mcap"
+
+
+def _obs(p):
+    return {
+        "tcp_pos": np.asarray(p, float),
+        "tcp_quat": np.array([1.0, 0, 0, 0]),
+        "gripper_width": np.array([0.08]),
+        "object": np.array([0.5, 0.0]),
+    }
+
+
+def _record(expert, intervened=False, **kw):
+    base = {
+        "t": 0.0,
+        "action": np.zeros(7),
+        "proposal": np.zeros(7),
+        "expert": expert,
+        "w_bc": 0.6,
+        "w_rl": 0.4,
+        "sigma_bc": 0.01,
+        "sigma_rl": 0.02,
+        "q_bc": 1.0,
+        "q_rl": 1.5,
+        "reward": 0.0,
+        "intervened": intervened,
+    }
+    return {**base, **kw}
+
+
+# A hand-made episode: bc, bc, rl (switch, 3 cm), human, human (intervention), rl, bc (switch).
+EXPERTS = ["bc", "bc", "rl", "human", "human", "rl", "bc"]
+PATH = [[0.4, 0, 0.3], [0.41, 0, 0.3], [0.42, 0, 0.3], [0.45, 0, 0.3], [0.46, 0, 0.3],
+        [0.47, 0, 0.3], [0.48, 0, 0.3], [0.48, 0.01, 0.3]]  # fmt: skip
+
+
+def write_episode(path: Path, *, fixed_time=False) -> EpisodeRecorder:
+    with EpisodeLog(path) as log:
+        rec = EpisodeRecorder(log)
+        rec.start(task="drawer", seed=3, updates=100)
+        for i, e in enumerate(EXPERTS):
+            rec.step(
+                _obs(PATH[i]),
+                _obs(PATH[i + 1]),
+                _record(e, intervened=e == "human", t=0.1 * i),
+            )
+        rec.end(success=True, end="success")
+    return rec
+
+
+def test_what_is_logged_is_what_is_read_back_on_every_topic(tmp_path):
+    rec = write_episode(tmp_path / "ep.mcap")
+    log = read_log(tmp_path / "ep.mcap")
+    assert set(log) == set(SCHEMAS)
+    steps = log["/mori/step"]
+    assert [s["expert"] for s in steps] == EXPERTS
+    np.testing.assert_allclose([s["tcp_pos"] for s in steps], PATH[:-1])
+    assert steps[2]["q_rl"] == 1.5 and steps[3]["intervened"]
+    read_back = [{k: v for k, v in m.items() if k != "v"} for m in log["/mori/switch"]]
+    assert json.dumps(read_back) == json.dumps(_plain(rec.switches))
+    assert [(s["from"], s["to"], s["step"]) for s in rec.switches] == [
+        ("bc", "rl", 2),
+        ("rl", "bc", 6),
+    ]
+    assert [(m["kind"], m["step"]) for m in log["/mori/intervention"]] == [
+        ("start", 3),
+        ("end", 5),
+    ]
+    poses = log["/mori/tcp"]
+    assert len(poses) == len(EXPERTS) and poses[0]["frame_id"] == "fr3_link0"
+    assert poses[-1]["pose"]["position"] == dict(zip("xyz", PATH[-1], strict=True))
+    assert [m["kind"] for m in log["/mori/episode"]] == ["start", "end"]
+    summary = summarize(tmp_path / "ep.mcap")
+    assert summary["interventions"] == 1 and summary["switches"] == 2 and summary["success"]
+
+
+def test_the_golden_file_pins_the_format(tmp_path):
+    """The committed file was written by this code at format v1; it must read the same."""
+    write_episode(tmp_path / "new.mcap")
+    golden, new = read_log(GOLDEN), read_log(tmp_path / "new.mcap")
+    for topic in SCHEMAS:
+        a, b = golden[topic], new[topic]
+        if topic == "/mori/tcp":  # wall-clock stamps differ
+            a = [m["pose"] for m in a]
+            b = [m["pose"] for m in b]
+        assert a == b, topic
+    from mcap.reader import make_reader
+
+    with open(GOLDEN, "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert names == {t: s[0] for t, s in SCHEMAS.items()}
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    from mori.episode_log import EpisodeLog
+    log = EpisodeLog(sys.argv[1], flush_s=0.2)
+    i = 0
+    while True:
+        log.write("/mori/step", {"step": i, "sent": time.monotonic()})
+        print(i, time.monotonic(), flush=True)
+        i += 1
+        time.sleep(0.01)
+    """
+)
+
+
+def test_a_killed_writer_loses_at_most_the_last_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    sent = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            i, t = line.split()
+            sent.append((int(i), float(t)))
+            if len(sent) > 5 and sent[-1][1] - sent[5][1] > 2.5:
+                break
+    finally:
+        kill_time = time.monotonic()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    steps = [m["step"] for m in read_log(path)["/mori/step"]]
+    must_have = [i for i, t in sent if t < kill_time - 1.0]
+    assert must_have and set(must_have) <= set(steps)
+    assert steps == list(range(len(steps)))  # in order, nothing invented
+
+
+def test_analyze_switches_matches_a_direct_computation(tmp_path):
+    files = []
+    for k in range(2):
+        write_episode(tmp_path / f"ep{k}.mcap")
+        files.append(tmp_path / f"ep{k}.mcap")
+    result = analyze_switches(files)
+    # Directly from PATH: bc->rl at step 2 moves 0.03 m, rl->bc at step 6 moves 0.01 m.
+    j = result["switch_jump_m"]
+    assert j["bc_to_rl"]["mean"] == pytest.approx(0.03) and j["bc_to_rl"]["n"] == 2
+    assert j["rl_to_bc"]["mean"] == pytest.approx(0.01) and j["rl_to_bc"]["n"] == 2
+    assert j["all"]["max"] == pytest.approx(0.03) and j["all"]["mean"] == pytest.approx(0.02)
+    assert result["rl_ratio_by_checkpoint"] == {"100": pytest.approx(2 / 5)}
+    png = plot_episode(files[0], tmp_path / "plots" / "ep0.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    json.dumps(result)
+
+
+def test_a_logged_learner_episode_on_the_fr3_analyses_like_the_episode_in_memory(tmp_path):
+    """A seeded (untrained, stochastic) MoRI episode on the drawer task: the log's switch
+    analysis equals a direct computation from the steps seen in memory."""
+    from mori.env import Fr3Env
+    from mori.learner import LearnerConfig, MoRILearner
+    from mori.policies.agent import MoRIConfig
+    from mori.tasks import make_task
+
+    env = Fr3Env(make_task("drawer"))
+    cfg = LearnerConfig(
+        agent=MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16)), seed=5, control_log_every=50
+    )
+    learner = MoRILearner(env, cfg)
+    seen = []
+    path = tmp_path / "ep.mcap"
+    try:
+        with EpisodeLog(path) as log:
+            result = learner.run_episode(
+                train=False, seed=2, on_step=lambda d: seen.append(d), log=log
+            )
+    finally:
+        env.close()
+    tcp = [d["obs"]["tcp_pos"].astype(float) for d in seen]
+    experts = [d["expert"] for d in seen]
+    direct = []
+    for k in range(1, len(seen) - 1):
+        if experts[k] != experts[k - 1]:
+            direct.append(float(np.linalg.norm(tcp[k + 1] - tcp[k])))
+    assert direct, "the seeded episode was expected to switch experts"
+    analysed = analyze_switches([path])
+    assert analysed["switch_jump_m"]["all"]["n"] == len(direct)
+    assert analysed["switch_jump_m"]["all"]["mean"] == pytest.approx(np.mean(direct), rel=1e-6)
+    assert analysed["switch_jump_m"]["all"]["max"] == pytest.approx(max(direct), rel=1e-6)
+    ratio = result.rl_steps / result.policy_steps
+    assert analysed["rl_ratio_by_checkpoint"] == {"0": pytest.approx(ratio)}
+    log = read_log(path)
+    assert len(log["/mori/step"]) == result.length
+    # 100 ticks per policy step, one telemetry message every 50.
+    assert len(log["/mori/control"]) == 2 * result.length
+    assert log["/mori/episode"][0]["task"] == "drawer"
+    # Re-executing the logged actions from the logged start reproduces the logged path.
+    replayed = replay(path)
+    assert replayed["initial_qpos_err"] == 0.0
+    assert replayed["max_tcp_deviation_m"] < 1e-6
+    assert replayed["steps"] == result.length

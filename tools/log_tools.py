@@ -1,0 +1,139 @@
+"""`mori replay` and `mori analyze switches`: what the episode logs say.
+
+``analyze_switches`` reads every ``/mori/switch`` event: the end-effector position change across
+the switch step (the paper reports 0.017 m with the BC regulariser, above 0.029 m without), split
+by direction; and, per checkpoint (the update count an episode started at), the ratio of policy
+steps the RL expert acted.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from mori.episode_log import read_log
+from mori.errors import ConfigError
+
+
+def _stats(xs: list[float]) -> dict:
+    if not xs:
+        return {"n": 0, "mean": None, "std": None, "max": None}
+    a = np.asarray(xs)
+    return {"n": len(xs), "mean": float(a.mean()), "std": float(a.std()), "max": float(a.max())}
+
+
+def switch_jumps(switches: list[dict]) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {"all": [], "bc_to_rl": [], "rl_to_bc": []}
+    for s in switches:
+        d = float(np.linalg.norm(np.subtract(s["tcp_after"], s["tcp_before"])))
+        out["all"].append(d)
+        out[f"{s['from']}_to_{s['to']}"].append(d)
+    return out
+
+
+def analyze_switches(files: list[Path]) -> dict:
+    switches: list[dict] = []
+    rl, policy = defaultdict(int), defaultdict(int)
+    episodes = 0
+    for f in files:
+        log = read_log(f)
+        start = next((m for m in log["/mori/episode"] if m["kind"] == "start"), {})
+        ckpt = int(start.get("updates", 0))
+        switches += log["/mori/switch"]
+        for step in log["/mori/step"]:
+            if step["expert"] != "human":
+                policy[ckpt] += 1
+                rl[ckpt] += step["expert"] == "rl"
+        episodes += 1
+    jumps = switch_jumps(switches)
+    return {
+        "files": episodes,
+        "switch_jump_m": {k: _stats(v) for k, v in jumps.items()},
+        "rl_ratio_by_checkpoint": {str(k): rl[k] / policy[k] for k in sorted(policy)},
+    }
+
+
+def plot_episode(file: Path, out: Path) -> Path:
+    """Q and variance of each expert over one episode, switches and interventions marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = read_log(file)
+    steps = log["/mori/step"]
+    if not steps:
+        raise ConfigError(f"{file} has no steps")
+    k = [s["step"] for s in steps]
+    fig, (ax_q, ax_s) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    ax_q.plot(k, [s["q_bc"] for s in steps], label="Q(s, a_bc)")
+    ax_q.plot(k, [s["q_rl"] for s in steps], label="Q(s, a_rl)")
+    ax_s.plot(k, [s["sigma_bc"] for s in steps], label="sigma_bc")
+    ax_s.plot(k, [s["sigma_rl"] for s in steps], label="sigma_rl")
+    for ax in (ax_q, ax_s):
+        for sw in log["/mori/switch"]:
+            ax.axvline(sw["step"], color="k", lw=0.6, ls="--")
+        human = [s["step"] for s in steps if s["intervened"]]
+        if human:
+            ax.scatter(human, np.full(len(human), ax.get_ylim()[0]), marker="|", c="r", s=30)
+        ax.legend(loc="upper right", fontsize=8)
+    ax_q.set_ylabel("Q")
+    ax_s.set_ylabel("variance")
+    ax_s.set_xlabel("policy step (dashed: expert switch, red: intervention)")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def summarize(file: Path) -> dict:
+    log = read_log(file)
+    start = next((m for m in log["/mori/episode"] if m["kind"] == "start"), {})
+    end = next((m for m in log["/mori/episode"] if m["kind"] == "end"), None)
+    steps = log["/mori/step"]
+    return {
+        "file": str(file),
+        "task": start.get("task"),
+        "seed": start.get("seed"),
+        "steps": len(steps),
+        "complete": end is not None,
+        "success": None if end is None else end.get("success"),
+        "interventions": sum(m["kind"] == "start" for m in log["/mori/intervention"]),
+        "switches": len(log["/mori/switch"]),
+        "rl_steps": sum(s["expert"] == "rl" for s in steps),
+        "human_steps": sum(s["intervened"] for s in steps),
+    }
+
+
+def replay(file: Path) -> dict:
+    """Re-execute the logged actions from the logged initial state in the simulator; report
+    how far the replayed TCP path departs from the logged one."""
+    from mori.env import Fr3Env
+    from mori.tasks import make_task
+
+    log = read_log(file)
+    start = next((m for m in log["/mori/episode"] if m["kind"] == "start"), None)
+    if start is None or not start.get("task"):
+        raise ConfigError(f"{file} has no simulated episode start to replay from")
+    env = Fr3Env(make_task(start["task"]))
+    try:
+        obs, _ = env.reset(seed=start["seed"])
+        qpos_err = float(np.max(np.abs(env.driver.data.qpos - np.asarray(start["qpos"]))))
+        steps = log["/mori/step"]
+        worst, info = 0.0, {}
+        for i, s in enumerate(steps):
+            worst = max(worst, float(np.linalg.norm(obs["tcp_pos"] - np.asarray(s["tcp_pos"]))))
+            obs, _, term, trunc, info = env.step(np.asarray(s["action"], np.float32))
+            if (term or trunc) and i < len(steps) - 1:
+                break
+        return {
+            **summarize(file),
+            "initial_qpos_err": qpos_err,
+            "max_tcp_deviation_m": worst,
+            "replayed_success": bool(info.get("is_success", False)),
+        }
+    finally:
+        env.close()
