@@ -112,29 +112,31 @@ class ReplayBuffer:
         return out
 
     def state_dict(self) -> dict[str, np.ndarray]:
+        """The filled rows only (a ring fills from row 0, so they are rows ``[:size]``)."""
+        n = self.size
         d = {
-            "obs": self.obs,
-            "action": self.action,
-            "reward": self.reward,
-            "next_obs": self.next_obs,
-            "done": self.done,
-            "intervened": self.intervened,
-            "expert": self.expert,
+            "obs": self.obs[:n],
+            "action": self.action[:n],
+            "reward": self.reward[:n],
+            "next_obs": self.next_obs[:n],
+            "done": self.done[:n],
+            "intervened": self.intervened[:n],
+            "expert": self.expert[:n],
             "meta": np.array([self.size, self.cursor, self.added, self.capacity]),
         }
         if self.images is not None:
-            d["images"], d["next_images"] = self.images, self.next_images
+            d["images"], d["next_images"] = self.images[:n], self.next_images[:n]
         return d
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
         size, cursor, added, capacity = (int(v) for v in d["meta"])
-        if capacity != self.capacity or d["obs"].shape != self.obs.shape:
+        if capacity != self.capacity or d["obs"].shape != (size, *self.obs.shape[1:]):
             raise ConfigError("checkpointed buffer does not match this buffer's shape")
         for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
-            getattr(self, key)[:] = d[key]
+            getattr(self, key)[:size] = d[key]
         if self.images is not None:
-            self.images[:] = d["images"]
-            self.next_images[:] = d["next_images"]
+            self.images[:size] = d["images"]
+            self.next_images[:size] = d["next_images"]
         self.size, self.cursor, self.added = size, cursor, added
 
 

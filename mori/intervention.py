@@ -201,23 +201,27 @@ class InterventionWrapper(gym.Wrapper):
         self.switch = InterventionSwitch(receiver.config)
         self.human = human
         self.clock = clock or getattr(env.unwrapped, "clock", time.monotonic)
+        self.enabled = True
+        """False: nobody may intervene (autonomous evaluation); the channel is not read."""
         self._step = 0
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self.switch.reset()
         self._step = 0
-        if self.human is not None:
+        if self.human is not None and self.enabled:
             self.human.reset(self.env.unwrapped, seed=kwargs.get("seed"))
         return obs, info
 
     def step(self, action):
         proposal = np.asarray(action, dtype=np.float32)
-        until = None
-        if self.human is not None:
-            until = self.human.publish(self.env.unwrapped, proposal)
-        self.receiver.poll(until=until)
-        human_action, event = self.switch.update(self.receiver, self.clock())
+        human_action, event = None, ""
+        if self.enabled:
+            until = None
+            if self.human is not None:
+                until = self.human.publish(self.env.unwrapped, proposal)
+            self.receiver.poll(until=until)
+            human_action, event = self.switch.update(self.receiver, self.clock())
         executed = proposal if human_action is None else human_action.astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info["intervened"] = human_action is not None

@@ -179,6 +179,66 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def resolve_train_config(args: argparse.Namespace):
+    """Preset, then --set overrides, then the dedicated flags, then --budget."""
+    import dataclasses
+
+    from mori import run_config
+
+    config = run_config.load(run_config.preset_path(args.preset))
+    for text in args.set or []:
+        config = run_config.apply(config, run_config.parse_override(text), where=f"--set {text}")
+    flags = {
+        "task": args.task,
+        "algo": args.algo,
+        "seed": args.seed,
+        "arm": args.arm,
+        "env_steps": args.env_steps,
+        "runs_dir": str(args.runs_dir) if args.runs_dir else None,
+    }
+    flags = {k: v for k, v in flags.items() if v is not None}
+    if args.no_human:
+        flags["human"] = False
+    if flags:
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, **flags))
+    if args.budget is not None:
+        config = config.scaled(args.budget)
+    return config
+
+
+def _print_report(report: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(report))
+        return
+    for key, value in report.items():
+        if isinstance(value, dict):
+            value = ", ".join(
+                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items()
+            )
+        elif isinstance(value, float):
+            value = f"{value:.3f}"
+        print(f"{key}: {value}")
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from mori import pipeline
+
+    if args.resume is not None:
+        config = pipeline.load_run(args.resume)
+        report = pipeline.train(config, args.resume, resume=True, progress=not args.json)
+    else:
+        report = pipeline.train(resolve_train_config(args), progress=not args.json)
+    _print_report(report, args.json)
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from mori import pipeline
+
+    _print_report(pipeline.evaluate_run(args.run, args.episodes), args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -244,6 +304,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sm.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sm.set_defaults(func=_cmd_spacemouse)
+
+    from mori.run_config import ALGOS
+
+    tr = sub.add_parser(
+        "train",
+        help="the MoRI procedure on a simulated task: demos, Stage I, Stage II with the "
+        "simulated human, evaluation, report (a run folder under runs/)",
+    )
+    tr.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
+    tr.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
+    tr.add_argument("--task", default=None, help="task (drawer, sockets)")
+    tr.add_argument("--algo", default=None, choices=ALGOS, help="algorithm or baseline")
+    tr.add_argument("--seed", type=int, default=None, help="seed of the whole run")
+    tr.add_argument("--arm", default=None, help="sim (default) or zenoh://HOST:PORT/NAME")
+    tr.add_argument("--env-steps", type=int, default=None, help="Stage II environment steps")
+    tr.add_argument(
+        "--budget", type=float, default=None, help="scale demos, iterations and steps, (0, 1]"
+    )
+    tr.add_argument("--no-human", action="store_true", help="no simulated interventions")
+    tr.add_argument("--runs-dir", type=Path, default=None, help="where run folders go")
+    tr.add_argument("--resume", type=Path, default=None, help="continue this run folder")
+    tr.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="success rate and the paper's ratios of a run")
+    ev.add_argument("run", type=Path, help="a run folder")
+    ev.add_argument("--episodes", type=int, default=None, help="episodes per mode")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(func=_cmd_eval)
 
     rp = sub.add_parser("replay", help="re-execute a logged episode in the simulator")
     rp.add_argument("file", type=Path, help="an episode's .mcap log")

@@ -1,0 +1,340 @@
+"""The MoRI procedure end to end on a simulated task: what `mori train` and `mori eval` run.
+
+A run folder holds ``config.toml`` (the resolved configuration), ``demos.npz``,
+``checkpoints/`` (after Stage I and after every Stage II episode), ``logs/`` (one MCAP file per
+Stage II episode), ``metrics.jsonl`` (one JSON line per event: stage1, episode, eval, final),
+``report.json`` and ``plots/``. A killed run resumes from its last checkpoint and loses at most
+the episode that was running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from mori import run_config
+from mori.checkpoint import CheckpointError
+from mori.env import Fr3Env
+from mori.episode_log import EpisodeLog
+from mori.errors import ConfigError
+from mori.intervention import InterventionWrapper, SpacemouseReceiver
+from mori.learner import MoRILearner
+from mori.net.zenoh_session import free_port, open_session
+from mori.run_config import NOT_BUILT, TrainConfig
+from mori.sim_human import SimulatedHuman
+from mori.tasks import make_task
+
+FORCE_EXPERT = {"mori": None, "mori-noreg": None, "bc": 0, "rl": 1}
+CONVERGED = 0.95
+"""Evaluation success rate at which a run counts as converged (steps-to-converge)."""
+
+
+def check_buildable(config: TrainConfig) -> None:
+    if config.run.algo in NOT_BUILT:
+        raise ConfigError(f"--algo {config.run.algo}: {NOT_BUILT[config.run.algo]}")
+    if config.run.arm != "sim":
+        raise ConfigError(
+            f"--arm {config.run.arm}: only the simulated arm exists yet (the Zenoh arm node "
+            "is a later issue)"
+        )
+
+
+@contextmanager
+def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[InterventionWrapper]:
+    """The task's environment behind the intervention channel, and (if ``human``) the
+    simulated person publishing into it, over two Zenoh sessions on loopback."""
+    port = free_port()
+    human_session = open_session(listen=port)
+    env_session = open_session(connect=port)
+    receiver = SpacemouseReceiver(env_session, config.intervention)
+    person = None
+    if human:
+        person = SimulatedHuman(
+            human_session, config.human, config.intervention, seed=config.run.seed
+        )
+        if not person.wait_for_subscriber():
+            raise ConfigError("the simulated human found no route to the environment")
+    env = InterventionWrapper(Fr3Env(make_task(config.run.task)), receiver, human=person)
+    try:
+        yield env
+    finally:
+        env.close()
+        if person is not None:
+            person.close()
+        receiver.close()
+        env_session.close()
+        human_session.close()
+
+
+class Metrics:
+    """Appends one JSON line per record (flushed: a killed run keeps what it wrote)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def write(self, kind: str, **values) -> dict:
+        record = {"kind": kind, "time": time.time(), **values}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        return record
+
+    def read(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        out = []
+        for line in self.path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by a kill
+                continue
+        return out
+
+
+def new_run_dir(config: TrainConfig) -> Path:
+    r = config.run
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(r.runs_dir) / f"{stamp}-{r.task}-{r.algo}-s{r.seed}"
+    path, k = base, 1
+    while path.exists():
+        path, k = Path(f"{base}-{k}"), k + 1
+    path.mkdir(parents=True)
+    return path
+
+
+def _evaluate(learner: MoRILearner, env: InterventionWrapper, episodes: int, algo: str) -> dict:
+    env.enabled = False  # evaluation is autonomous
+    try:
+        det = learner.evaluate(episodes, deterministic=True, force_expert=FORCE_EXPERT[algo])
+        return det
+    finally:
+        env.enabled = True
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True)
+
+
+def train(
+    config: TrainConfig,
+    run_dir: Path | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    max_episodes: int | None = None,
+) -> dict:
+    """Run (or with ``resume`` continue) the whole procedure; returns the final report.
+    ``max_episodes`` stops Stage II early (tests of the resume path)."""
+    check_buildable(config)
+    r = config.run
+    if resume:
+        if run_dir is None or not (run_dir / "config.toml").exists():
+            raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
+    else:
+        run_dir = run_dir or new_run_dir(config)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        run_config.save(config, run_dir / "config.toml")
+    metrics = Metrics(run_dir / "metrics.jsonl")
+    ckpt_dir = run_dir / "checkpoints"
+    force = FORCE_EXPERT[r.algo]
+    with simulated_setup(config, human=r.human) as env:
+        learner = MoRILearner(env, config.learner_config())
+        restored = False
+        if resume:
+            try:
+                learner.restore(ckpt_dir)
+                restored = True
+            except CheckpointError:
+                restored = False  # killed before Stage I finished: start it again
+        history = metrics.read()
+        train_s = sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
+        if not restored:
+            demos = run_dir / "demos.npz"
+            if not demos.exists():
+                _record_demos(config, demos)
+            learner.add_demonstration_file(demos)
+            t0 = time.perf_counter()
+            stage1 = learner.pretrain()
+            wall = time.perf_counter() - t0
+            train_s += wall
+            learner.save(ckpt_dir)
+            metrics.write(
+                "stage1",
+                wall_s=wall,
+                iterations=learner.counters["offline_updates"],
+                demo_transitions=len(learner.buffers.demo),
+                **{k: v for k, v in stage1.items() if k in ("bc_loss", "critic_loss")},
+            )
+        bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
+        next_eval = (learner.counters["env_steps"] // r.eval_every + 1) * r.eval_every
+        episodes_now = 0
+        recent: list[bool] = [bool(m["success"]) for m in history if m["kind"] == "episode"]
+        while learner.counters["env_steps"] < r.env_steps:
+            if max_episodes is not None and episodes_now >= max_episodes:
+                bar.close()
+                return {"stopped": True, "run": str(run_dir), **learner.counters}
+            ep = learner.counters["episodes"]
+            t0 = time.perf_counter()
+            updates0 = learner.counters["updates"]
+            log = (
+                EpisodeLog(run_dir / "logs" / f"episode-{ep:05d}.mcap") if r.log_episodes else None
+            )
+            try:
+                result = learner.run_episode(train=True, force_expert=force, log=log)
+            finally:
+                if log is not None:
+                    log.close()
+            wall = time.perf_counter() - t0
+            train_s += wall
+            learner.save(ckpt_dir)
+            episodes_now += 1
+            recent.append(result.success)
+            ratios = learner.buffers.ratios()
+            ups = (learner.counters["updates"] - updates0) / wall
+            metrics.write(
+                "episode",
+                episode=ep,
+                env_steps=learner.counters["env_steps"],
+                success=result.success,
+                length=result.length,
+                interventions=result.interventions,
+                rl_steps=result.rl_steps,
+                policy_steps=result.policy_steps,
+                updates=learner.counters["updates"],
+                updates_per_s=ups,
+                wall_s=wall,
+                **ratios,
+            )
+            bar.update(min(result.length, r.env_steps - bar.n))
+            bar.set_postfix(
+                success=f"{np.mean(recent[-10:]):.2f}",
+                human_steps=result.interventions,
+                ups=f"{ups:.0f}",
+            )
+            if learner.counters["env_steps"] >= next_eval:
+                ev = _evaluate(learner, env, r.eval_episodes, r.algo)
+                metrics.write("eval", env_steps=learner.counters["env_steps"], **ev)
+                bar.write(
+                    f"eval at {learner.counters['env_steps']} steps: success "
+                    f"{ev['success_rate']:.2f}, length {ev['episode_length']:.0f}"
+                )
+                next_eval += r.eval_every
+        bar.close()
+        report = final_report(learner, env, config, metrics, train_s)
+    (run_dir / "report.json").write_text(json.dumps(report, indent=2))
+    plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
+    return {"run": str(run_dir), **report}
+
+
+def _record_demos(config: TrainConfig, out: Path) -> None:
+    from mori.tools.env_commands import record_demos
+
+    result = record_demos(
+        config.run.task, config.run.demos, out, seed=config.run.seed, noise=config.run.demo_noise
+    )
+    if result["episodes"] < config.run.demos:
+        raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")
+
+
+def final_report(learner, env, config: TrainConfig, metrics: Metrics, train_s: float) -> dict:
+    r = config.run
+    det = _evaluate(learner, env, r.final_eval_episodes, r.algo)
+    env.enabled = False
+    try:
+        sto = learner.evaluate(
+            r.final_eval_episodes, deterministic=False, force_expert=FORCE_EXPERT[r.algo]
+        )
+    finally:
+        env.enabled = True
+    history = metrics.read()
+    evals = [m for m in history if m["kind"] == "eval"]
+    converged = next((m["env_steps"] for m in evals if m["success_rate"] >= CONVERGED), None)
+    episodes = [m for m in history if m["kind"] == "episode"]
+    report = {
+        "task": r.task,
+        "algo": r.algo,
+        "seed": r.seed,
+        "env_steps": learner.counters["env_steps"],
+        "episodes": learner.counters["episodes"],
+        "updates": learner.counters["updates"],
+        "train_s": train_s,
+        "deterministic": det,
+        "stochastic": sto,
+        **learner.buffers.ratios(),
+        "interventions": sum(m["interventions"] for m in episodes),
+        "steps_to_converge": converged,
+    }
+    metrics.write("final", **report)
+    return report
+
+
+def plot_learning_curves(history: list[dict], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episodes = [m for m in history if m["kind"] == "episode"]
+    evals = [m for m in history if m["kind"] == "eval"]
+    fig, (a, b) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    if evals:
+        a.plot([m["env_steps"] for m in evals], [m["success_rate"] for m in evals], "o-")
+    if episodes:
+        steps = [m["env_steps"] for m in episodes]
+        wins = np.array([float(m["success"]) for m in episodes])
+        running = [wins[max(0, i - 4) : i + 1].mean() for i in range(len(wins))]
+        a.plot(steps, running, alpha=0.5, label="training episodes (5-episode mean)")
+        a.legend(fontsize=8)
+        b.plot(steps, [m["interventions"] / m["length"] for m in episodes], label="human steps")
+        b.plot(steps, [m["demo_ratio"] for m in episodes], label="demo ratio")
+        b.legend(fontsize=8)
+    a.set_ylabel("success rate")
+    a.set_ylim(-0.05, 1.05)
+    b.set_xlabel("environment steps (Stage II)")
+    b.set_ylabel("fraction")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def load_run(run_dir: Path) -> TrainConfig:
+    path = Path(run_dir) / "config.toml"
+    if not path.exists():
+        raise ConfigError(f"{run_dir} is not a run folder (no config.toml)")
+    return run_config.load(path)
+
+
+def evaluate_run(run_dir: Path, episodes: int | None = None, *, progress: bool = False) -> dict:
+    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint."""
+    config = load_run(run_dir)
+    check_buildable(config)
+    n = episodes or config.run.final_eval_episodes
+    config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
+    with simulated_setup(config, human=False) as env:
+        learner = MoRILearner(env, config.learner_config())
+        ckpt = learner.restore(Path(run_dir) / "checkpoints")
+        metrics = Metrics(Path(run_dir) / "metrics.jsonl").read()
+        train_s = sum(m.get("wall_s", 0.0) for m in metrics if m["kind"] in ("stage1", "episode"))
+        force = FORCE_EXPERT[config.run.algo]
+        env.enabled = False
+        det = learner.evaluate(n, deterministic=True, force_expert=force)
+        sto = learner.evaluate(n, deterministic=False, force_expert=force)
+    return {
+        "run": str(run_dir),
+        "checkpoint": ckpt.name,
+        "algo": config.run.algo,
+        "env_steps": learner.counters["env_steps"],
+        "train_s": train_s,
+        "deterministic": det,
+        "stochastic": sto,
+        **learner.buffers.ratios(),
+    }

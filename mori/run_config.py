@@ -1,0 +1,216 @@
+"""`mori train` configuration: TOML presets in ``configs/``, overridable from the command line.
+
+A preset has the sections ``[run]`` (:class:`RunSection`), ``[learner]``
+(:class:`mori.learner.LearnerConfig` without ``agent``), ``[agent]``
+(:class:`mori.policies.agent.MoRIConfig`), ``[human]``
+(:class:`mori.sim_human.SimulatedHumanConfig`) and ``[intervention]``
+(:class:`mori.intervention.InterventionConfig`). An unknown section or key is an error naming
+it. TOML has no null: ``"none"`` stands for Python's None where a field allows it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from mori.errors import ConfigError
+from mori.intervention import InterventionConfig
+from mori.learner import LearnerConfig
+from mori.policies.agent import MoRIConfig
+from mori.sim_human import SimulatedHumanConfig
+
+ALGOS = ("mori", "bc", "rl", "mori-noreg", "conrft", "mori-dqn")
+NOT_BUILT = {
+    "conrft": "the ConRFT baseline (Cal-QL offline, single BC+Q policy) is not built yet",
+    "mori-dqn": "the DQN gripper ablation is not built yet",
+}
+
+
+@dataclass(frozen=True)
+class RunSection:
+    task: str = "drawer"
+    algo: str = "mori"
+    """mori (default), bc (the BC expert alone), rl (SAC with the BC regulariser, no gate),
+    mori-noreg (MoRI without the BC regulariser)."""
+    seed: int = 0
+    arm: str = "sim"
+    demos: int = 20
+    """Scripted demonstrations recorded into D_demo before Stage I."""
+    demo_noise: float = 0.0
+    env_steps: int = 20_000
+    """Stage II environment steps (whole episodes)."""
+    eval_every: int = 5_000
+    """Environment steps between evaluations during Stage II."""
+    eval_episodes: int = 10
+    final_eval_episodes: int = 20
+    human: bool = True
+    """The simulated human intervenes through Zenoh during Stage II."""
+    log_episodes: bool = True
+    """One MCAP log per Stage II episode under the run's logs/."""
+    runs_dir: str = "runs"
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ConfigError(f"unknown algo {self.algo!r}; known: {', '.join(ALGOS)}")
+        if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
+            raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
+        if self.eval_episodes < 1 or self.final_eval_episodes < 1:
+            raise ConfigError("eval_episodes and final_eval_episodes must be >= 1")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    run: RunSection = field(default_factory=RunSection)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    agent: MoRIConfig = field(default_factory=MoRIConfig)
+    human: SimulatedHumanConfig = field(default_factory=SimulatedHumanConfig)
+    intervention: InterventionConfig = field(default_factory=InterventionConfig)
+
+    def learner_config(self) -> LearnerConfig:
+        agent = self.agent
+        if self.run.algo == "mori-noreg":
+            agent = dataclasses.replace(agent, bc_regularizer=0.0)
+        return dataclasses.replace(self.learner, agent=agent, seed=self.run.seed)
+
+    def scaled(self, budget: float) -> TrainConfig:
+        """The same run at ``budget`` (0, 1] of its data and compute, for a quick look."""
+        if not 0.0 < budget <= 1.0:
+            raise ConfigError(f"--budget must be in (0, 1], got {budget}")
+        r, lr = self.run, self.learner
+        return dataclasses.replace(
+            self,
+            run=dataclasses.replace(
+                r,
+                demos=max(5, round(r.demos * budget)),
+                env_steps=round(r.env_steps * budget),
+                eval_every=max(1, round(r.eval_every * budget)),
+                eval_episodes=max(2, round(r.eval_episodes * budget)),
+                final_eval_episodes=max(3, round(r.final_eval_episodes * budget)),
+            ),
+            learner=dataclasses.replace(
+                lr, offline_iterations=max(10, round(lr.offline_iterations * budget))
+            ),
+        )
+
+
+SECTIONS = {f.name: f for f in dataclasses.fields(TrainConfig)}
+_SKIP = {"learner": {"agent", "seed"}}
+
+
+def _section_type(name: str) -> type:
+    return {
+        "run": RunSection,
+        "learner": LearnerConfig,
+        "agent": MoRIConfig,
+        "human": SimulatedHumanConfig,
+        "intervention": InterventionConfig,
+    }[name]
+
+
+def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    hint = hints[key]
+    optional = isinstance(hint, types.UnionType) and type(None) in hint.__args__
+    if value == "none" and optional:
+        return None
+    origin = typing.get_origin(hint)
+    if origin is tuple or (optional and any(typing.get_origin(a) is tuple for a in hint.__args__)):
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}.{key} must be a list, got {value!r}")
+        return tuple(value)
+    if hint is float or (optional and float in hint.__args__):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}.{key} must be a number, got {value!r}")
+        return float(value)
+    if hint is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"{where}.{key} must be an integer, got {value!r}")
+    if hint is bool and not isinstance(value, bool):
+        raise ConfigError(f"{where}.{key} must be true or false, got {value!r}")
+    if hint is str and not isinstance(value, str):
+        raise ConfigError(f"{where}.{key} must be a string, got {value!r}")
+    return value
+
+
+def apply(config: TrainConfig, data: dict[str, Any], where: str = "config") -> TrainConfig:
+    """``config`` with the sections and keys of ``data`` replaced; unknown ones are errors."""
+    updates = {}
+    for section, values in data.items():
+        if section not in SECTIONS:
+            raise ConfigError(
+                f"unknown section [{section}] in {where}; known: {', '.join(SECTIONS)}"
+            )
+        if not isinstance(values, dict):
+            raise ConfigError(f"[{section}] in {where} must be a table")
+        cls = _section_type(section)
+        known = {f.name for f in dataclasses.fields(cls)} - _SKIP.get(section, set())
+        for key in values:
+            if key not in known:
+                raise ConfigError(
+                    f"unknown key {section}.{key} in {where}; known: {', '.join(sorted(known))}"
+                )
+        coerced = {k: _coerce(cls, k, v, section) for k, v in values.items()}
+        updates[section] = dataclasses.replace(getattr(config, section), **coerced)
+    return dataclasses.replace(config, **updates)
+
+
+def preset_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    packaged = resources.files("mori.configs") / f"{name_or_path}.toml"
+    if packaged.is_file():
+        return Path(str(packaged))
+    names = sorted(
+        q.name[:-5] for q in resources.files("mori.configs").iterdir() if q.name.endswith(".toml")
+    )
+    raise ConfigError(f"no preset {name_or_path!r}: not a .toml file, and not one of {names}")
+
+
+def load(path: Path, base: TrainConfig | None = None) -> TrainConfig:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    return apply(base or TrainConfig(), data, where=str(path))
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``section.key=value`` (value in TOML syntax; bare words are strings) as a nested dict."""
+    name, sep, value = text.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not key:
+        raise ConfigError(f"--set needs section.key=value, got {text!r}")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return {section: {key: parsed}}
+
+
+def to_dict(config: TrainConfig) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for section in SECTIONS:
+        value = getattr(config, section)
+        skip = _SKIP.get(section, set())
+        out[section] = {
+            f.name: "none" if getattr(value, f.name) is None else _toml(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if f.name not in skip
+        }
+    return out
+
+
+def _toml(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+def save(config: TrainConfig, path: Path) -> None:
+    Path(path).write_text(tomli_w.dumps(to_dict(config)))
