@@ -60,7 +60,10 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
         )
         if not person.wait_for_subscriber():
             raise ConfigError("the simulated human found no route to the environment")
-    env = InterventionWrapper(Fr3Env(make_task(config.run.task)), receiver, human=person)
+    task = make_task(config.run.task)
+    if config.run.max_episode_steps is not None:
+        task.max_steps = config.run.max_episode_steps
+    env = InterventionWrapper(Fr3Env(task), receiver, human=person)
     try:
         yield env
     finally:

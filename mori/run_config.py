@@ -53,6 +53,8 @@ class RunSection:
     final_eval_episodes: int = 20
     human: bool = True
     """The simulated human intervenes through Zenoh during Stage II."""
+    max_episode_steps: int | None = None
+    """Truncate episodes here instead of at the task's own step limit (quick looks, tests)."""
     log_episodes: bool = True
     """One MCAP log per Stage II episode under the run's logs/."""
     runs_dir: str = "runs"
@@ -62,6 +64,8 @@ class RunSection:
             raise ConfigError(f"unknown algo {self.algo!r}; known: {', '.join(ALGOS)}")
         if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
             raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ConfigError("max_episode_steps must be >= 1 or none")
         if self.eval_episodes < 1 or self.final_eval_episodes < 1:
             raise ConfigError("eval_episodes and final_eval_episodes must be >= 1")
 

@@ -239,6 +239,22 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiments(args: argparse.Namespace) -> int:
+    from mori import experiments
+
+    base = experiments.base_config(args.preset, args.task, args.budget)
+    for text in args.set or []:
+        from mori import run_config
+
+        base = run_config.apply(base, run_config.parse_override(text), where=f"--set {text}")
+    result = experiments.run(base, list(range(args.seeds)), args.out, algos=args.algos)
+    if args.json:
+        print(json.dumps(result["tables"]))
+    else:
+        print((args.out / "experiments.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -333,6 +349,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=None, help="episodes per mode")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_eval)
+
+    xp = sub.add_parser(
+        "experiments", help="the paper's four comparison tables in simulation, over seeds"
+    )
+    xp.add_argument("--task", default=None, help="task (default: the preset's)")
+    xp.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
+    xp.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per algorithm")
+    xp.add_argument("--algos", nargs="+", default=None, choices=ALGOS, help="a subset")
+    xp.add_argument("--budget", type=float, default=None, help="scale every run, (0, 1]")
+    xp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
+    xp.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
+    xp.add_argument("--json", action="store_true", help="print the tables as JSON")
+    xp.set_defaults(func=_cmd_experiments)
 
     rp = sub.add_parser("replay", help="re-execute a logged episode in the simulator")
     rp.add_argument("file", type=Path, help="an episode's .mcap log")

@@ -1,0 +1,143 @@
+"""`mori train` / `mori eval`: configuration checks, and a tiny run that is killed and resumed."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mori import run_config
+from mori.errors import ConfigError
+from mori.tools.cli import build_parser, main, resolve_train_config
+
+
+def test_presets_load_and_unknown_keys_are_errors_that_name_the_key(tmp_path):
+    for name in ("drawer", "sockets"):
+        config = run_config.load(run_config.preset_path(name))
+        assert config.run.task == name
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agent]\ndiscount = 0.9\nhiden = [64]\n")
+    with pytest.raises(ConfigError, match=r"agent\.hiden"):
+        run_config.load(bad)
+    bad.write_text("[trainer]\nx = 1\n")
+    with pytest.raises(ConfigError, match=r"\[trainer\]"):
+        run_config.load(bad)
+    bad.write_text("[run]\nseed = 'one'\n")
+    with pytest.raises(ConfigError, match=r"run\.seed must be an integer"):
+        run_config.load(bad)
+    with pytest.raises(ConfigError, match="no preset"):
+        run_config.preset_path("nonexistent")
+
+
+def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
+    args = build_parser().parse_args(
+        [
+            "train",
+            "--set",
+            "agent.hidden=[64, 64]",
+            "--set",
+            "intervention.max_age_s=none",
+            "--set",
+            "run.task=sockets",
+            "--seed",
+            "7",
+            "--budget",
+            "0.5",
+        ]
+    )
+    config = resolve_train_config(args)
+    assert config.agent.hidden == (64, 64) and config.intervention.max_age_s is None
+    assert config.run.task == "sockets" and config.run.seed == 7
+    assert config.run.env_steps == 10_000 and config.learner.offline_iterations == 1000
+    run_config.save(config, tmp_path / "c.toml")
+    assert run_config.load(tmp_path / "c.toml") == config
+    assert config.learner_config().seed == 7
+    with pytest.raises(ConfigError, match="--set needs"):
+        run_config.parse_override("discount=0.9")
+
+
+def test_baselines_not_built_yet_say_so(capsys, tmp_path):
+    for algo in ("conrft", "mori-dqn"):
+        assert main(["train", "--algo", algo, "--runs-dir", str(tmp_path)]) == 2
+        assert "not built yet" in capsys.readouterr().err
+    assert main(["train", "--arm", "zenoh://127.0.0.1:7447/fr3", "--runs-dir", str(tmp_path)]) == 2
+    assert "only the simulated arm" in capsys.readouterr().err
+
+
+TINY = [
+    "--set", "agent.hidden=[32, 32]",
+    "--set", "agent.gate_hidden=[16, 16]",
+    "--set", "run.demos=2",
+    "--set", "run.env_steps=100",
+    "--set", "run.eval_every=60",
+    "--set", "run.max_episode_steps=50",
+    "--set", "run.eval_episodes=1",
+    "--set", "run.final_eval_episodes=1",
+    "--set", "learner.offline_iterations=20",
+    "--set", "learner.batch_size=32",
+]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mori.tools.cli", "train", *TINY, "--runs-dir", str(runs), "--json"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        metrics = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            found = list(runs.glob("*/metrics.jsonl"))
+            if found and '"episode"' in found[0].read_text():
+                metrics = found[0]
+                break
+            time.sleep(0.2)
+        assert metrics is not None, "the first episode never finished"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)  # mid-way through the second episode
+        proc.wait()
+    run = metrics.parent
+    assert main(["train", "--resume", str(run), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["env_steps"] >= 100 and report["episodes"] == 2
+    lines = [json.loads(x) for x in metrics.read_text().splitlines()]
+    episodes = [m["episode"] for m in lines if m["kind"] == "episode"]
+    assert episodes == [0, 1]  # the killed episode was run again, not counted twice
+    assert [m["kind"] for m in lines].count("stage1") == 1
+    assert {p.name for p in (run / "logs").iterdir()} == {
+        "episode-00000.mcap",
+        "episode-00001.mcap",
+    }
+    assert (run / "plots" / "learning_curve.png").exists() and (run / "report.json").exists()
+    assert 0.0 <= report["demo_ratio"] and 0.0 <= report["deterministic"]["success_rate"] <= 1.0
+    assert main(["eval", str(run), "--episodes", "1", "--json"]) == 0
+    evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert evaluated["env_steps"] == report["env_steps"]
+    assert set(evaluated["deterministic"]) >= {"success_rate", "episode_length", "rl_ratio"}
+
+
+@pytest.mark.slow
+def test_experiments_write_the_four_tables(tmp_path, capsys):
+    out = tmp_path / "xp"
+    argv = ["experiments", "--algos", "bc", "--seeds", "1", "--out", str(out), *TINY]
+    assert main([*argv, "--json"]) == 0
+    tables = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(tables) == {
+        "MoRI vs ConRFT",
+        "MoRI vs its sub-experts",
+        "Without BC regularisation",
+        "DQN vs DBC gripper",
+    }
+    row = tables["MoRI vs its sub-experts"]["bc"]
+    assert row["success (det)"]["n"] == 1 and 0 <= row["success (det)"]["mean"] <= 1
+    assert "not built yet" in tables["MoRI vs ConRFT"]["conrft"]
+    assert tables["MoRI vs its sub-experts"]["mori"] == "not run"
+    assert "| bc |" in (out / "experiments.md").read_text()
