@@ -26,6 +26,7 @@ from mori.errors import ConfigError
 from mori.intervention import InterventionWrapper, SpacemouseReceiver
 from mori.learner import MoRILearner
 from mori.net.zenoh_session import free_port, open_session
+from mori.plots import pyplot, save_figure
 from mori.run_config import NOT_BUILT, TrainConfig
 from mori.sim_human import SimulatedHuman
 from mori.tasks import make_task
@@ -49,12 +50,17 @@ def check_buildable(config: TrainConfig) -> None:
 def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[InterventionWrapper]:
     """The task's environment behind the intervention channel, and (if ``human``) the
     simulated person publishing into it, over two Zenoh sessions on loopback."""
-    port = free_port()
-    human_session = open_session(listen=port)
-    env_session = open_session(connect=port)
+    r = config.run
+    external = r.spacemouse_port != 0 or r.zenoh_config != ""
+    port = r.spacemouse_port if r.spacemouse_port else free_port()
+    # The simulated person's session plays the spacemouse node's part (it listens).
+    human_session = None if external else open_session(listen=port)
+    env_session = open_session(
+        connect=port, config_file=Path(r.zenoh_config) if r.zenoh_config else None
+    )
     receiver = SpacemouseReceiver(env_session, config.intervention)
     person = None
-    if human:
+    if human and not external:
         person = SimulatedHuman(
             human_session, config.human, config.intervention, seed=config.run.seed
         )
@@ -72,7 +78,8 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
             person.close()
         receiver.close()
         env_session.close()
-        human_session.close()
+        if human_session is not None:
+            human_session.close()
 
 
 class Metrics:
@@ -279,11 +286,7 @@ def final_report(learner, env, config: TrainConfig, metrics: Metrics, train_s: f
 
 
 def plot_learning_curves(history: list[dict], out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     episodes = [m for m in history if m["kind"] == "episode"]
     evals = [m for m in history if m["kind"] == "eval"]
     fig, (a, b) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
@@ -302,11 +305,7 @@ def plot_learning_curves(history: list[dict], out: Path) -> Path:
     a.set_ylim(-0.05, 1.05)
     b.set_xlabel("environment steps (Stage II)")
     b.set_ylabel("fraction")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def load_run(run_dir: Path) -> TrainConfig:

@@ -53,6 +53,11 @@ class RunSection:
     final_eval_episodes: int = 20
     human: bool = True
     """The simulated human intervenes through Zenoh during Stage II."""
+    spacemouse_port: int = 0
+    """0: the simulated human (if ``human``); N: no simulated human, a real `mori spacemouse`
+    node listening on tcp/127.0.0.1:N intervenes instead."""
+    zenoh_config: str = ""
+    """A Zenoh JSON5 file for the environment's session (a spacemouse on another machine)."""
     max_episode_steps: int | None = None
     """Truncate episodes here instead of at the task's own step limit (quick looks, tests)."""
     log_episodes: bool = True

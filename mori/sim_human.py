@@ -7,6 +7,8 @@ compare the robot against. It takes over when a person would:
   while the expert would do something else (move, or open or close the gripper);
 - **drifting**: for ``drift_steps`` consecutive steps the policy's commanded translation
   points away from the expert's (cosine below ``drift_cos``, both moves non-trivial);
+- **the wrong gripper command**: the policy opens the gripper where the expert holds it closed
+  (it would drop the object), or closes it where the expert opens it;
 - **tilting**: the hand points more than ``max_tilt`` away from straight down (every task
   here works from above);
 - **leaving the workspace**: the TCP is within ``workspace_margin`` of the task's workspace
@@ -78,7 +80,13 @@ class SimulatedHuman:
         self.seq = 0
         self.takeovers = 0
         """Times it took over, over its lifetime."""
-        self.reasons: dict[str, int] = {"stuck": 0, "drift": 0, "tilt": 0, "workspace": 0}
+        self.reasons: dict[str, int] = {
+            "stuck": 0,
+            "drift": 0,
+            "gripper": 0,
+            "tilt": 0,
+            "workspace": 0,
+        }
         self._expert = None
 
     def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
@@ -127,6 +135,9 @@ class SimulatedHuman:
             self._drift = 0
         if self._drift >= cfg.drift_steps:
             return "drift"
+        # Opening where the expert holds (a dropped object), or closing where it would open.
+        if expert_action[6] * proposal[6] <= -0.25:
+            return "gripper"
         # The approach axis (TCP z) against world -z: every task here works from above.
         if -view.tcp_rot[2, 2] < np.cos(cfg.max_tilt):
             return "tilt"

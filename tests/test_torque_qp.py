@@ -92,10 +92,8 @@ def test_solution_matches_another_solver(rng, solver):
     assert checked >= 95
 
 
-def test_coupled_rows_make_it_more_than_a_clip():
-    # At a joint's upper limit, moving up at speed: the QP must brake the joint even though
-    # the impedance torque pushes it further; a clip would pass the push through.
-    model, qp = Fr3Model(), TorqueQp()
+def _joint1_at_its_limit_pushed_on(model):
+    """Joint 1 2 cm short of its upper limit, moving up at 1 rad/s, pushed up by 20 Nm."""
     q = fr3.Q_HOME.copy()
     q[0] = fr3.Q_MAX[0] - 0.02
     dq = np.zeros(7)
@@ -103,6 +101,14 @@ def test_coupled_rows_make_it_more_than_a_clip():
     model.update(q, dq)
     tau_imp = np.zeros(7)
     tau_imp[0] = 20.0
+    return q, dq, tau_imp
+
+
+def test_coupled_rows_make_it_more_than_a_clip():
+    # At a joint's upper limit, moving up at speed: the QP must brake the joint even though
+    # the impedance torque pushes it further; a clip would pass the push through.
+    model, qp = Fr3Model(), TorqueQp()
+    q, dq, tau_imp = _joint1_at_its_limit_pushed_on(model)
     tau_prev = np.zeros(7)
     tau_prev[0] = 5.0
     tau = qp.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
@@ -143,13 +149,7 @@ def test_a_bounded_solve_uses_the_iterate_not_the_clip(rng):
     # With the iteration bound at its smallest OSQP stops early; its iterate, not
     # clip(tau_imp), is used, and it is counted as inexact rather than as a fallback.
     model, qp = Fr3Model(), TorqueQp(TorqueQpConfig(max_iter=5, always_solve=True))
-    q = fr3.Q_HOME.copy()
-    q[0] = fr3.Q_MAX[0] - 0.02
-    dq = np.zeros(7)
-    dq[0] = 1.0
-    model.update(q, dq)
-    tau_imp = np.zeros(7)
-    tau_imp[0] = 20.0
+    q, dq, tau_imp = _joint1_at_its_limit_pushed_on(model)
     tau_prev = np.zeros(7)
     tau = qp.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
     assert qp.stats.inexact == 1 and qp.stats.fallbacks == 0

@@ -13,6 +13,20 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def _print_report(report: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(report))
+        return
+    for key, value in report.items():
+        if isinstance(value, dict):
+            value = ", ".join(
+                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items()
+            )
+        elif isinstance(value, float):
+            value = f"{value:.3f}"
+        print(f"{key}: {value}")
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from mori.tools import demo
 
@@ -111,11 +125,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = bench_intervention.run(trials=args.trials, seed=args.seed)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for key, value in result.items():
-            print(f"{key}: {value}")
+    _print_report(result, args.json)
     return 0
 
 
@@ -145,11 +155,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from mori.tools import log_tools
 
     result = log_tools.summarize(args.file) if args.summary else log_tools.replay(args.file)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for key, value in result.items():
-            print(f"{key}: {value}")
+    _print_report(result, args.json)
     return 0
 
 
@@ -204,20 +210,6 @@ def resolve_train_config(args: argparse.Namespace):
     if args.budget is not None:
         config = config.scaled(args.budget)
     return config
-
-
-def _print_report(report: dict, as_json: bool) -> None:
-    if as_json:
-        print(json.dumps(report))
-        return
-    for key, value in report.items():
-        if isinstance(value, dict):
-            value = ", ".join(
-                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in value.items()
-            )
-        elif isinstance(value, float):
-            value = f"{value:.3f}"
-        print(f"{key}: {value}")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

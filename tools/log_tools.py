@@ -15,6 +15,7 @@ import numpy as np
 
 from mori.episode_log import read_log
 from mori.errors import ConfigError
+from mori.plots import pyplot, save_figure
 
 
 def _stats(xs: list[float]) -> dict:
@@ -57,11 +58,7 @@ def analyze_switches(files: list[Path]) -> dict:
 
 def plot_episode(file: Path, out: Path) -> Path:
     """Q and variance of each expert over one episode, switches and interventions marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     log = read_log(file)
     steps = log["/mori/step"]
     if not steps:
@@ -82,11 +79,7 @@ def plot_episode(file: Path, out: Path) -> Path:
     ax_q.set_ylabel("Q")
     ax_s.set_ylabel("variance")
     ax_s.set_xlabel("policy step (dashed: expert switch, red: intervention)")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def summarize(file: Path) -> dict:
