@@ -247,6 +247,30 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_node(args: argparse.Namespace) -> int:
+    from mori.errors import ConfigError
+
+    if args.backend == "franka":
+        raise ConfigError(
+            "--backend franka (pylibfranka beside the robot) is not built yet; "
+            "--backend sim serves the simulated arm over the same protocol"
+        )
+    from mori.arm_node import ArmNode, NodeConfig, SimBackend
+    from mori.net.zenoh_session import open_session
+
+    config = NodeConfig(name=args.name, pacing=args.pacing)
+    session = open_session(listen=args.port, config_file=args.zenoh_config)
+    node = ArmNode(SimBackend(config.workspace), session, config)
+    print(f"serving mori/arm/{args.name}/** on tcp/127.0.0.1:{args.port}", flush=True)
+    try:
+        result = node.run(duration_s=args.duration)
+    finally:
+        node.close()
+        session.close()
+    print(json.dumps(result), flush=True)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -354,6 +378,18 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
     xp.add_argument("--json", action="store_true", help="print the tables as JSON")
     xp.set_defaults(func=_cmd_experiments)
+
+    nd = sub.add_parser("node", help="serve the FR3 (simulated or real) over Zenoh at 1 kHz")
+    nd.add_argument("--backend", choices=["sim", "franka"], default="sim", help="which arm")
+    nd.add_argument("--robot-ip", default=None, help="franka: the robot's address")
+    nd.add_argument("--name", default="fr3", help="key: mori/arm/<name>/**")
+    nd.add_argument("--port", type=int, default=7447, help="listen on tcp/127.0.0.1:PORT")
+    nd.add_argument("--zenoh-config", type=Path, default=None, help="a Zenoh JSON5 file instead")
+    nd.add_argument(
+        "--pacing", choices=["spin", "sleep"], default="spin", help="how the 1 ms tick waits"
+    )
+    nd.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    nd.set_defaults(func=_cmd_node)
 
     rp = sub.add_parser("replay", help="re-execute a logged episode in the simulator")
     rp.add_argument("file", type=Path, help="an episode's .mcap log")

@@ -4,6 +4,9 @@ Every message starts with a 2-byte magic and a 1-byte version; a decoder refuses
 size, magic or version, and any non-finite or out-of-range value, with a :class:`DecodeError`
 whose ``reason`` is the counter the receiver increments.
 
+The arm node's messages (state, target, gripper target, status, command) follow at the end of
+this module; their layouts are the ``struct`` formats next to each class.
+
 Spacemouse twist, key ``mori/spacemouse/<name>/twist``, version 1, 48 bytes::
 
     offset  type     field
@@ -85,3 +88,215 @@ def decode_spacemouse(data: bytes) -> SpacemouseMsg:
     if buttons & ~(BUTTON_CLOSE | BUTTON_OPEN):
         raise DecodeError("range", f"unknown button bits {buttons:#04x}")
     return SpacemouseMsg(tuple(twist), buttons, source, seq, stamp)
+
+
+# -- the arm node protocol (see mori/arm_node.py for the key expressions) --
+
+ARM_VERSION = 1
+STATE_MAGIC, TARGET_MAGIC, GRIPPER_MAGIC, STATUS_MAGIC, COMMAND_MAGIC = (
+    0x5341,  # "AS"
+    0x5441,  # "AT"
+    0x4741,  # "AG"
+    0x5541,  # "AU"
+    0x4341,  # "AC"
+)
+MODES = ("idle", "ready", "tracking", "holding", "stopped", "fault")
+COMMANDS = ("acquire", "release", "enable", "stop", "recover", "home")
+STATUS_COUNTERS = (
+    "accepted",
+    "malformed",
+    "version",
+    "nonfinite",
+    "replayed",
+    "not_holder",
+    "not_enabled",
+    "step",
+    "lead",
+    "workspace",
+    "rate",
+    "dropped",
+)
+
+_STATE = struct.Struct("<HBBIQd7d7d7d3d4dd")
+_TARGET = struct.Struct("<HBBIQd3d4d")
+_GRIPPER = struct.Struct("<HBBIQdd")
+_STATUS = struct.Struct(f"<HBBIQd{len(STATUS_COUNTERS)}Q")
+_COMMAND = struct.Struct("<HBBI")
+
+
+def _check(data: bytes, st: struct.Struct, magic: int, name: str) -> tuple:
+    if len(data) != st.size:
+        raise DecodeError("malformed", f"{name}: {len(data)} bytes, expected {st.size}")
+    fields = st.unpack(data)
+    if fields[0] != magic:
+        raise DecodeError("malformed", f"{name}: magic {fields[0]:#06x}")
+    if fields[1] != ARM_VERSION:
+        raise DecodeError("version", f"{name}: version {fields[1]}, this build reads {ARM_VERSION}")
+    return fields
+
+
+def _finite(values, name: str) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise DecodeError("nonfinite", f"{name}: a non-finite value")
+
+
+@dataclass(frozen=True)
+class ArmStateMsg:
+    """Node -> clients: the measured arm at ``time`` (node clock, s)."""
+
+    mode: int
+    holder: int
+    """Client id holding the lease, 0 if none."""
+    seq: int
+    time: float
+    q: tuple[float, ...]
+    dq: tuple[float, ...]
+    tau: tuple[float, ...]
+    """Commanded torque without gravity, Nm."""
+    tcp_pos: tuple[float, float, float]
+    tcp_quat: tuple[float, float, float, float]
+    """xyzw."""
+    gripper_width: float
+
+    def encode(self) -> bytes:
+        return _STATE.pack(
+            STATE_MAGIC,
+            ARM_VERSION,
+            self.mode,
+            self.holder,
+            self.seq,
+            self.time,
+            *self.q,
+            *self.dq,
+            *self.tau,
+            *self.tcp_pos,
+            *self.tcp_quat,
+            self.gripper_width,
+        )
+
+    @staticmethod
+    def decode(data: bytes) -> ArmStateMsg:
+        f = _check(data, _STATE, STATE_MAGIC, "state")
+        _finite(f[5:], "state")
+        return ArmStateMsg(
+            f[2], f[3], f[4], f[5], f[6:13], f[13:20], f[20:27], f[27:30], f[30:34], f[34]
+        )
+
+
+@dataclass(frozen=True)
+class TargetMsg:
+    """Client -> node: an absolute TCP target pose (base frame), latest wins."""
+
+    client: int
+    seq: int
+    stamp: float
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]
+    """xyzw, unit norm."""
+
+    def encode(self) -> bytes:
+        return _TARGET.pack(
+            TARGET_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.stamp, *self.pos, *self.quat
+        )
+
+    @staticmethod
+    def decode(data: bytes) -> TargetMsg:
+        f = _check(data, _TARGET, TARGET_MAGIC, "target")
+        _finite(f[5:], "target")
+        quat = f[9:13]
+        if abs(math.sqrt(sum(v * v for v in quat)) - 1.0) > 1e-3:
+            raise DecodeError("nonfinite", f"target: quaternion {quat} is not unit")
+        return TargetMsg(f[3], f[4], f[5], f[6:9], quat)
+
+
+@dataclass(frozen=True)
+class GripperTargetMsg:
+    client: int
+    seq: int
+    width: float
+    """m."""
+    speed: float
+    """m/s."""
+
+    def encode(self) -> bytes:
+        return _GRIPPER.pack(
+            GRIPPER_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.width, self.speed
+        )
+
+    @staticmethod
+    def decode(data: bytes) -> GripperTargetMsg:
+        f = _check(data, _GRIPPER, GRIPPER_MAGIC, "gripper")
+        _finite(f[5:], "gripper")
+        if not (0.0 <= f[5] <= 0.1 and 0.0 < f[6] <= 0.2):
+            raise DecodeError("range", f"gripper: width {f[5]} m, speed {f[6]} m/s")
+        return GripperTargetMsg(f[3], f[4], f[5], f[6])
+
+
+@dataclass(frozen=True)
+class StatusMsg:
+    mode: int
+    holder: int
+    seq: int
+    time: float
+    counters: tuple[int, ...]
+    """In the order of STATUS_COUNTERS."""
+
+    def encode(self) -> bytes:
+        return _STATUS.pack(
+            STATUS_MAGIC, ARM_VERSION, self.mode, self.holder, self.seq, self.time, *self.counters
+        )
+
+    @staticmethod
+    def decode(data: bytes) -> StatusMsg:
+        f = _check(data, _STATUS, STATUS_MAGIC, "status")
+        return StatusMsg(f[2], f[3], f[4], f[5], tuple(f[6:]))
+
+    def counter(self, name: str) -> int:
+        return self.counters[STATUS_COUNTERS.index(name)]
+
+
+@dataclass(frozen=True)
+class CommandMsg:
+    """A command query's payload; the node answers with a :class:`CommandReply`."""
+
+    command: int
+    client: int
+
+    def encode(self) -> bytes:
+        return _COMMAND.pack(COMMAND_MAGIC, ARM_VERSION, self.command, self.client)
+
+    @staticmethod
+    def decode(data: bytes) -> CommandMsg:
+        f = _check(data, _COMMAND, COMMAND_MAGIC, "command")
+        if f[2] >= len(COMMANDS):
+            raise DecodeError("range", f"command: unknown command {f[2]}")
+        return CommandMsg(f[2], f[3])
+
+
+REPLY_MAGIC = 0x5241  # "AR"
+_REPLY = struct.Struct("<HBBB")
+
+
+@dataclass(frozen=True)
+class CommandReply:
+    """The node's reply to a command: accepted or not, the mode after it, and why (UTF-8,
+    at most 255 bytes)."""
+
+    ok: bool
+    mode: int
+    text: str = ""
+
+    def encode(self) -> bytes:
+        body = self.text.encode()[:255]
+        return _REPLY.pack(REPLY_MAGIC, ARM_VERSION, int(self.ok), self.mode) + body
+
+    @staticmethod
+    def decode(data: bytes) -> CommandReply:
+        if len(data) < _REPLY.size or len(data) > _REPLY.size + 255:
+            raise DecodeError("malformed", f"reply: {len(data)} bytes")
+        magic, version, ok, mode = _REPLY.unpack_from(data)
+        if magic != REPLY_MAGIC:
+            raise DecodeError("malformed", f"reply: magic {magic:#06x}")
+        if version != ARM_VERSION:
+            raise DecodeError("version", f"reply: version {version}")
+        return CommandReply(bool(ok), mode, data[_REPLY.size :].decode(errors="replace"))

@@ -1,0 +1,121 @@
+"""`ZenohArm`: a client of the FR3 node (:mod:`mori.arm_node`) over Zenoh."""
+
+from __future__ import annotations
+
+import secrets
+import time
+
+import numpy as np
+import zenoh
+
+from mori.arm_node import arm_keys
+from mori.errors import DriverError
+from mori.net.codec import (
+    COMMANDS,
+    MODES,
+    ArmStateMsg,
+    CommandMsg,
+    CommandReply,
+    DecodeError,
+    GripperTargetMsg,
+    StatusMsg,
+    TargetMsg,
+)
+
+
+class ZenohArm:
+    """Holds a lease (its liveliness token) on the node and streams targets to it."""
+
+    def __init__(self, session: zenoh.Session, name: str = "fr3", client: int | None = None):
+        self.session = session
+        self.keys = k = arm_keys(name)
+        self.client = client or secrets.randbits(31) + 1
+        self._token = session.liveliness().declare_token(f"{k['lease']}/{self.client}")
+        ring = zenoh.handlers.RingChannel
+        self._state = session.declare_subscriber(k["state"], ring(8))
+        self._status = session.declare_subscriber(k["status"], ring(8))
+        self._target = session.declare_publisher(k["target"])
+        self._gripper = session.declare_publisher(k["gripper"])
+        self.seq = 0
+        self._gripper_seq = 0
+        self.state: ArmStateMsg | None = None
+        self.status: StatusMsg | None = None
+
+    def command(self, name: str, timeout_s: float = 2.0) -> CommandReply:
+        if name not in COMMANDS:
+            raise ValueError(f"unknown command {name!r}; known: {COMMANDS}")
+        payload = CommandMsg(COMMANDS.index(name), self.client).encode()
+        for reply in self.session.get(
+            f"{self.keys['cmd']}/{name}", payload=payload, timeout=timeout_s
+        ):
+            if reply.ok is not None:
+                return CommandReply.decode(reply.ok.payload.to_bytes())
+        raise DriverError(f"no reply to {name!r} from the arm node within {timeout_s} s")
+
+    def acquire(self, timeout_s: float = 5.0) -> CommandReply:
+        """Take the lease (retrying while the node has not yet seen this client's token)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                reply = self.command("acquire", timeout_s=1.0)
+            except DriverError:
+                reply = None
+            if reply is not None and (reply.ok or "held by" in reply.text):
+                return reply
+            if time.monotonic() > deadline:
+                raise DriverError(f"could not acquire the arm: {reply}")
+            time.sleep(0.05)
+
+    def send_target(self, pos, quat_xyzw) -> int:
+        self.seq += 1
+        msg = TargetMsg(
+            self.client,
+            self.seq,
+            time.time(),
+            tuple(float(v) for v in pos),
+            tuple(float(v) for v in quat_xyzw),
+        )
+        self._target.put(msg.encode())
+        return self.seq
+
+    def move_gripper(self, width: float, speed: float = 0.1) -> None:
+        self._gripper_seq += 1
+        self._gripper.put(GripperTargetMsg(self.client, self._gripper_seq, width, speed).encode())
+
+    def poll(self) -> ArmStateMsg | None:
+        """Drain the state and status channels; returns the newest state."""
+        for channel, decode, attr in (
+            (self._state, ArmStateMsg.decode, "state"),
+            (self._status, StatusMsg.decode, "status"),
+        ):
+            sample = channel.try_recv()
+            while sample is not None:
+                try:
+                    setattr(self, attr, decode(sample.payload.to_bytes()))
+                except DecodeError:
+                    pass  # a node of another version: its counters say so
+                sample = channel.try_recv()
+        return self.state
+
+    def wait_state(self, timeout_s: float = 5.0) -> ArmStateMsg:
+        deadline = time.monotonic() + timeout_s
+        while self.poll() is None:
+            if time.monotonic() > deadline:
+                raise DriverError("no state from the arm node")
+            time.sleep(0.005)
+        return self.state
+
+    @property
+    def mode(self) -> str | None:
+        return None if self.state is None else MODES[self.state.mode]
+
+    @property
+    def tcp_pos(self) -> np.ndarray:
+        return np.asarray(self.state.tcp_pos)
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for h in (self._state, self._status):
+            h.undeclare()
+        self._target.undeclare()
+        self._gripper.undeclare()

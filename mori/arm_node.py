@@ -1,0 +1,417 @@
+"""The FR3 node: the 1 kHz loop beside the robot, served over Zenoh.
+
+Key expressions (``<name>`` defaults to ``fr3``), every payload a :mod:`mori.net.codec` message:
+
+- ``mori/arm/<name>/state``: :class:`ArmStateMsg`, published at ``state_hz`` (100 Hz);
+- ``mori/arm/<name>/status``: :class:`StatusMsg` (mode, lease holder, counters), ``status_hz``;
+- ``mori/arm/<name>/target``: :class:`TargetMsg` from the lease holder, latest wins;
+- ``mori/arm/<name>/gripper/target``: :class:`GripperTargetMsg`;
+- ``mori/arm/<name>/cmd/<command>``: a queryable per command (acquire, release, enable, stop,
+  recover, home) taking a :class:`CommandMsg`, answering a :class:`CommandReply`;
+- ``mori/arm/<name>/lease/<client id>``: the client's liveliness token, its lease.
+
+Everything Zenoh delivers is polled from ring channels inside the loop (no Python callbacks on
+Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it waits). A target is accepted
+only from the lease holder, in the ready/tracking/holding modes, with a new sequence number,
+within ``max_step`` of the previous target, ``max_lead`` of the measured pose, the workspace
+box and ``max_target_hz``; every refusal is counted by reason in the status. With no accepted
+target for ``hold_after_ms`` the node holds the measured pose; for ``stop_after_ms`` it stops
+(targets refused until ``enable``). A lost lease makes it hold at once (and stop on time).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+import zenoh
+
+from mori.control.controller import CartesianController, ControllerConfig
+from mori.control.model import Fr3Model
+from mori.control.trajectory import WorkspaceBox
+from mori.description import fr3
+from mori.drivers.mujoco_driver import MujocoDriver
+from mori.drivers.mujoco_scene import build_scene
+from mori.env import rotation_to_quat_xyzw
+from mori.errors import ConfigError
+from mori.net.codec import (
+    COMMANDS,
+    MODES,
+    STATUS_COUNTERS,
+    ArmStateMsg,
+    CommandMsg,
+    CommandReply,
+    DecodeError,
+    GripperTargetMsg,
+    StatusMsg,
+    TargetMsg,
+)
+
+IDLE, READY, TRACKING, HOLDING, STOPPED, FAULT = range(len(MODES))
+ENABLED = (READY, TRACKING, HOLDING)
+
+
+def arm_keys(name: str) -> dict[str, str]:
+    base = f"mori/arm/{name}"
+    return {
+        "state": f"{base}/state",
+        "status": f"{base}/status",
+        "target": f"{base}/target",
+        "gripper": f"{base}/gripper/target",
+        "cmd": f"{base}/cmd",
+        "lease": f"{base}/lease",
+    }
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    name: str = "fr3"
+    state_hz: float = 100.0
+    status_hz: float = 10.0
+    hold_after_ms: float = 200.0
+    stop_after_ms: float = 1000.0
+    max_step_m: float = 0.05
+    """Largest distance between consecutive targets."""
+    max_step_rad: float = 0.3
+    max_lead_m: float = 0.10
+    """Largest distance of a target from the measured TCP."""
+    max_lead_rad: float = 0.6
+    max_target_hz: float = 250.0
+    workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
+    pacing: str = "spin"
+    """spin: busy-wait each 1 ms deadline (one core, microsecond jitter); sleep: time.sleep
+    (shared machines, tests; ~0.1-1 ms jitter)."""
+
+    def __post_init__(self) -> None:
+        if self.pacing not in ("spin", "sleep"):
+            raise ConfigError(f"pacing must be spin or sleep, got {self.pacing!r}")
+        if not 0 < self.hold_after_ms <= self.stop_after_ms:
+            raise ConfigError("0 < hold_after_ms <= stop_after_ms is required")
+
+
+class SimBackend:
+    """The MuJoCo FR3 with our controller, one 1 ms tick per call."""
+
+    dt = 0.001
+
+    def __init__(self, workspace: WorkspaceBox) -> None:
+        self.driver = MujocoDriver(build_scene())
+        self.controller = CartesianController(ControllerConfig(workspace=workspace))
+        home = Fr3Model()
+        home.update(fr3.Q_HOME, np.zeros(7))
+        self._home = (home.p_tcp.copy(), home.R_tcp.copy())
+        self.reset()
+
+    def reset(self) -> None:
+        self.driver.reset(fr3.Q_HOME)
+        s = self.driver.read()
+        self.controller.reset(s.q, s.dq, s.time)
+        self.tau = np.zeros(7)
+
+    def tick(self):
+        s = self.driver.read()
+        self.tau = self.controller.tick(s.time, s.q, s.dq)
+        self.driver.write(self.tau)
+        return s
+
+    @property
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.controller.model
+        return m.p_tcp, m.R_tcp
+
+    def set_target(self, p: np.ndarray, R: np.ndarray) -> bool:
+        return self.controller.set_target(p, R)
+
+    def hold(self) -> None:
+        p, R = self.pose
+        self.controller.set_target(p.copy(), R.copy())
+
+    def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._home
+
+    def move_gripper(self, width: float) -> None:
+        self.driver.move_gripper(width)
+
+    def close(self) -> None:
+        self.controller.close()
+        self.driver.close()
+
+
+class ArmNode:
+    def __init__(self, backend, session: zenoh.Session, config: NodeConfig | None = None):
+        self.backend = backend
+        self.config = cfg = config or NodeConfig()
+        self.keys = k = arm_keys(cfg.name)
+        ring = zenoh.handlers.RingChannel
+        self._targets = session.declare_subscriber(k["target"], ring(64))
+        self._gripper = session.declare_subscriber(k["gripper"], ring(8))
+        self._commands = session.declare_queryable(f"{k['cmd']}/*", ring(16))
+        self._leases = session.liveliness().declare_subscriber(f"{k['lease']}/*", ring(64))
+        self._state_pub = session.declare_publisher(k["state"])
+        self._status_pub = session.declare_publisher(k["status"])
+        self.counters = dict.fromkeys(STATUS_COUNTERS, 0)
+        self.mode = IDLE
+        self.holder = 0
+        self.live_clients: set[int] = set()
+        self._last_seq: dict[int, int] = {}
+        self._last_target_t = -np.inf
+        self._last_accept_t = -np.inf
+        self._target_p: np.ndarray | None = None
+        self._target_R: np.ndarray | None = None
+        self._state_seq = 0
+        self._status_seq = 0
+        self.ticks = 0
+        self.periods: list[float] = []
+
+    # -- one tick --
+
+    def step(self, now: float) -> None:
+        self._poll_leases(now)
+        self._poll_commands(now)
+        self._poll_targets(now)
+        self._poll_gripper()
+        self._timeouts(now)
+        s = self.backend.tick()
+        self.ticks += 1
+        if self.ticks % max(1, round(1000 / self.config.state_hz)) == 0:
+            self._publish_state(s)
+        if self.ticks % max(1, round(1000 / self.config.status_hz)) == 0:
+            self._publish_status(now)
+
+    def run(self, duration_s: float | None = None) -> dict:
+        """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt."""
+        spin = self.config.pacing == "spin"
+        t0 = time.monotonic()
+        deadline = t0
+        last = t0
+        try:
+            while duration_s is None or time.monotonic() - t0 < duration_s:
+                deadline += self.backend.dt
+                now = time.monotonic()
+                if now < deadline:
+                    if spin:
+                        while time.monotonic() < deadline:
+                            pass
+                    else:
+                        time.sleep(deadline - now)
+                elif now - deadline > 0.05:  # fell far behind (a stall): do not burst
+                    deadline = now
+                now = time.monotonic()
+                self.periods.append(now - last)
+                last = now
+                self.step(now)
+        except KeyboardInterrupt:
+            pass
+        elapsed = time.monotonic() - t0
+        p = np.asarray(self.periods[1:]) * 1e3
+        return {
+            "ticks": self.ticks,
+            "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,
+            "period_ms_p50": float(np.percentile(p, 50)) if p.size else None,
+            "period_ms_p99": float(np.percentile(p, 99)) if p.size else None,
+            "counters": dict(self.counters),
+            "mode": MODES[self.mode],
+        }
+
+    # -- inputs --
+
+    def _poll_leases(self, now: float) -> None:
+        sample = self._leases.try_recv()
+        while sample is not None:
+            try:
+                client = int(str(sample.key_expr).rsplit("/", 1)[1])
+            except ValueError:
+                self.counters["malformed"] += 1
+            else:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.live_clients.add(client)
+                else:
+                    self.live_clients.discard(client)
+                    if client == self.holder:
+                        self._lease_lost()
+            sample = self._leases.try_recv()
+
+    def _lease_lost(self) -> None:
+        self.holder = 0
+        if self.mode in (TRACKING, READY):
+            self.backend.hold()
+            self.mode = HOLDING
+
+    def _poll_commands(self, now: float) -> None:
+        query = self._commands.try_recv()
+        while query is not None:
+            try:
+                cmd = CommandMsg.decode(query.payload.to_bytes() if query.payload else b"")
+                reply = self._command(COMMANDS[cmd.command], cmd.client, now)
+            except DecodeError as exc:
+                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+                reply = CommandReply(False, self.mode, str(exc))
+            query.reply(query.key_expr, reply.encode())
+            query.drop()
+            query = self._commands.try_recv()
+
+    def _command(self, name: str, client: int, now: float) -> CommandReply:
+        if name == "acquire":
+            if self.holder not in (0, client):
+                return CommandReply(False, self.mode, f"the lease is held by {self.holder}")
+            if client not in self.live_clients:
+                return CommandReply(False, self.mode, "no liveliness token from this client yet")
+            self.holder = client
+            if self.mode == IDLE:
+                self.mode = STOPPED
+            return CommandReply(True, self.mode, "acquired; enable to move")
+        if client != self.holder:
+            self.counters["not_holder"] += 1
+            return CommandReply(False, self.mode, "only the lease holder may command")
+        if name == "release":
+            self.backend.hold()
+            self.holder, self.mode = 0, IDLE
+        elif name == "stop":
+            self.backend.hold()
+            self.mode = STOPPED
+        elif name == "enable":
+            if self.mode == FAULT:
+                return CommandReply(False, self.mode, "recover from the fault first")
+            self.backend.hold()
+            self._target_p, self._target_R = None, None
+            self._last_target_t = now
+            self.mode = READY
+        elif name == "recover":
+            if self.mode == FAULT:
+                self.mode = STOPPED
+        elif name == "home":
+            if self.mode not in ENABLED:
+                return CommandReply(False, self.mode, "enable first")
+            p, R = self.backend.home_pose()
+            self.backend.set_target(p, R)
+            self._target_p, self._target_R = p.copy(), R.copy()
+            self._last_target_t = now
+            self.mode = TRACKING
+        return CommandReply(True, self.mode, name)
+
+    def _poll_targets(self, now: float) -> None:
+        newest = None
+        sample = self._targets.try_recv()
+        while sample is not None:
+            newest = self._check_target(sample.payload.to_bytes(), now) or newest
+            sample = self._targets.try_recv()
+        if newest is not None:
+            p, R = newest
+            if self.backend.set_target(p, R):
+                self._target_p, self._target_R = p, R
+                self._last_target_t = self._last_accept_t = now
+                self.mode = TRACKING
+
+    def _check_target(self, data: bytes, now: float):
+        c = self.counters
+        try:
+            msg = TargetMsg.decode(data)
+        except DecodeError as exc:
+            c[exc.reason if exc.reason in c else "malformed"] += 1
+            return None
+        if msg.client != self.holder or self.holder == 0:
+            c["not_holder"] += 1
+            return None
+        last = self._last_seq.get(msg.client)
+        if last is not None and msg.seq <= last:
+            c["replayed"] += 1
+            return None
+        if last is not None and msg.seq > last + 1:
+            c["dropped"] += msg.seq - last - 1
+        self._last_seq[msg.client] = msg.seq
+        if self.mode not in ENABLED:
+            c["not_enabled"] += 1
+            return None
+        if now - self._last_accept_t < 1.0 / self.config.max_target_hz:
+            c["rate"] += 1
+            return None
+        p = np.asarray(msg.pos, float)
+        x, y, z, w = msg.quat
+        R = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
+        ws = self.config.workspace
+        if not ws.contains(p):
+            c["workspace"] += 1
+            return None
+        p_meas, R_meas = self.backend.pose
+        ref_p = p_meas if self._target_p is None else self._target_p
+        ref_R = R_meas if self._target_R is None else self._target_R
+        cfg = self.config
+        if (
+            np.linalg.norm(p - ref_p) > cfg.max_step_m
+            or np.linalg.norm(pin.log3(R @ ref_R.T)) > cfg.max_step_rad
+        ):
+            c["step"] += 1
+            return None
+        if (
+            np.linalg.norm(p - p_meas) > cfg.max_lead_m
+            or np.linalg.norm(pin.log3(R @ R_meas.T)) > cfg.max_lead_rad
+        ):
+            c["lead"] += 1
+            return None
+        c["accepted"] += 1
+        return p, R
+
+    def _poll_gripper(self) -> None:
+        sample = self._gripper.try_recv()
+        while sample is not None:
+            try:
+                msg = GripperTargetMsg.decode(sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+            else:
+                if msg.client == self.holder and self.mode in ENABLED:
+                    self.backend.move_gripper(msg.width)
+                else:
+                    self.counters["not_holder" if msg.client != self.holder else "not_enabled"] += 1
+            sample = self._gripper.try_recv()
+
+    def _timeouts(self, now: float) -> None:
+        if self.mode not in ENABLED:
+            return
+        quiet_ms = (now - self._last_target_t) * 1e3
+        if quiet_ms > self.config.stop_after_ms:
+            self.backend.hold()
+            self.mode = STOPPED
+        elif quiet_ms > self.config.hold_after_ms and self.mode != HOLDING:
+            self.backend.hold()
+            self._target_p, self._target_R = None, None
+            self.mode = HOLDING
+
+    # -- outputs --
+
+    def _publish_state(self, s) -> None:
+        p, R = self.backend.pose
+        self._state_seq += 1
+        msg = ArmStateMsg(
+            self.mode,
+            self.holder,
+            self._state_seq,
+            float(s.time),
+            tuple(float(v) for v in s.q),
+            tuple(float(v) for v in s.dq),
+            tuple(float(v) for v in self.backend.tau),
+            tuple(float(v) for v in p),
+            tuple(float(v) for v in rotation_to_quat_xyzw(R)),
+            float(s.gripper_width),
+        )
+        self._state_pub.put(msg.encode())
+
+    def _publish_status(self, now: float) -> None:
+        self._status_seq += 1
+        msg = StatusMsg(
+            self.mode,
+            self.holder,
+            self._status_seq,
+            now,
+            tuple(self.counters[k] for k in STATUS_COUNTERS),
+        )
+        self._status_pub.put(msg.encode())
+
+    def close(self) -> None:
+        for handle in (self._targets, self._gripper, self._commands, self._leases):
+            handle.undeclare()
+        self._state_pub.undeclare()
+        self._status_pub.undeclare()
+        self.backend.close()
