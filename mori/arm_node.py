@@ -14,9 +14,11 @@ Everything Zenoh delivers is polled from ring channels inside the loop (no Pytho
 Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it waits). A target is accepted
 only from the lease holder, in the ready/tracking/holding modes, with a new sequence number,
 within ``max_step`` of the previous target, ``max_lead`` of the measured pose, the workspace
-box and ``max_target_hz``; every refusal is counted by reason in the status. With no accepted
-target for ``hold_after_ms`` the node holds the measured pose; for ``stop_after_ms`` it stops
-(targets refused until ``enable``). A lost lease makes it hold at once (and stop on time).
+box; targets faster than ``max_target_hz`` wait for the next slot (the newest wins, the
+superseded ones are counted as ``rate``); every refusal is counted by reason in the status.
+With no accepted target for ``hold_after_ms`` the node holds the measured pose; for
+``stop_after_ms`` it stops (targets refused until ``enable``). A lost lease makes it hold at
+once (and stop on time).
 """
 
 from __future__ import annotations
@@ -160,6 +162,8 @@ class ArmNode:
         self._last_accept_t = -np.inf
         self._target_p: np.ndarray | None = None
         self._target_R: np.ndarray | None = None
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        self._min_interval = 1.0 / cfg.max_target_hz
         self._state_seq = 0
         self._status_seq = 0
         self.ticks = 0
@@ -235,6 +239,7 @@ class ArmNode:
 
     def _lease_lost(self) -> None:
         self.holder = 0
+        self._pending = None
         if self.mode in (TRACKING, READY):
             self.backend.hold()
             self.mode = HOLDING
@@ -292,19 +297,25 @@ class ArmNode:
         return CommandReply(True, self.mode, name)
 
     def _poll_targets(self, now: float) -> None:
-        newest = None
         sample = self._targets.try_recv()
         while sample is not None:
-            newest = self._check_target(sample.payload.to_bytes(), now) or newest
+            checked = self._check_target(sample.payload.to_bytes())
+            if checked is not None:
+                if self._pending is not None:
+                    self.counters["rate"] += 1  # superseded before it could be applied
+                self._pending = checked
             sample = self._targets.try_recv()
-        if newest is not None:
-            p, R = newest
+        # The rate limit delays the newest target to the next free slot; it never loses it.
+        if self._pending is not None and now - self._last_accept_t >= self._min_interval:
+            p, R = self._pending
+            self._pending = None
             if self.backend.set_target(p, R):
+                self.counters["accepted"] += 1
                 self._target_p, self._target_R = p, R
                 self._last_target_t = self._last_accept_t = now
                 self.mode = TRACKING
 
-    def _check_target(self, data: bytes, now: float):
+    def _check_target(self, data: bytes):
         c = self.counters
         try:
             msg = TargetMsg.decode(data)
@@ -323,9 +334,6 @@ class ArmNode:
         self._last_seq[msg.client] = msg.seq
         if self.mode not in ENABLED:
             c["not_enabled"] += 1
-            return None
-        if now - self._last_accept_t < 1.0 / self.config.max_target_hz:
-            c["rate"] += 1
             return None
         p = np.asarray(msg.pos, float)
         x, y, z, w = msg.quat
@@ -350,7 +358,6 @@ class ArmNode:
         ):
             c["lead"] += 1
             return None
-        c["accepted"] += 1
         return p, R
 
     def _poll_gripper(self) -> None:
@@ -373,6 +380,7 @@ class ArmNode:
         quiet_ms = (now - self._last_target_t) * 1e3
         if quiet_ms > self.config.stop_after_ms:
             self.backend.hold()
+            self._pending = None
             self.mode = STOPPED
         elif quiet_ms > self.config.hold_after_ms and self.mode != HOLDING:
             self.backend.hold()

@@ -123,6 +123,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_intervention
 
         result = bench_intervention.run(trials=args.trials, seed=args.seed)
+    elif args.what == "node":
+        from mori.tools import bench_node
+
+        result = bench_node.run(trials=args.trials, pacing=args.pacing)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
     _print_report(result, args.json)
@@ -289,7 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="measure a part of the stack")
     bench.add_argument(
-        "what", choices=["control", "learner", "env", "intervention"], help="which part to measure"
+        "what",
+        choices=["control", "learner", "env", "intervention", "node"],
+        help="which part to measure",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--seed", type=int, default=0, help="seed of the target stream")
@@ -308,9 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.add_argument("--task", default="drawer", help="env: the task")
     bench.add_argument("--steps", type=int, default=300, help="env: policy steps timed")
-    bench.add_argument(
-        "--trials", type=int, default=20, help="intervention: takeovers timed at 10 Hz"
-    )
+    bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
+    bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
     bench.set_defaults(func=_cmd_bench)
 
     from mori.net.zenoh_session import SPACEMOUSE_PORT
