@@ -14,7 +14,9 @@ Observation (a Dict of Boxes, base frame, SI units):
   rendered offscreen (set ``MUJOCO_GL=egl`` or ``osmesa`` before MuJoCo is imported).
 
 Episodes end on success (terminated), the task's step limit (truncated) or a safety stop
-(terminated); ``info["end"]`` says which, ``info["is_success"]`` whether it succeeded.
+(terminated): a non-finite state or torque, or a reflex where the real FR3 would stop itself (a
+joint beyond its velocity limit, the TCP 5 cm outside the workspace box; ``info["reflex"]``);
+``info["end"]`` says which, ``info["is_success"]`` whether it succeeded.
 """
 
 from __future__ import annotations
@@ -61,6 +63,12 @@ def add_cameras(spec: mujoco.MjSpec) -> None:
         name="side", pos=[0.5, -0.5, 0.4], xyaxes=_look_at([0.5, -0.5, 0.4], [0.5, 0.0, 0.1])
     )
 
+
+REFLEX_VELOCITY_FACTOR = 1.0
+"""A joint above this fraction of its velocity limit ends the episode (the FR3's
+joint_velocity_violation reflex)."""
+REFLEX_WORKSPACE_MARGIN = 0.05
+"""m the TCP may be outside the workspace box (pushed, or in transit) before a safety stop."""
 
 GRIPPER_OPEN_WIDTH = fr3.GRIPPER_MAX_WIDTH
 GRIPPER_CLOSED_WIDTH = 0.0
@@ -127,6 +135,8 @@ class Fr3Env(gym.Env):
         self.action_space = box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
         self._gripper_target = GRIPPER_OPEN_WIDTH
+        self.reflexes: dict[str, int] = {}
+        """Safety stops by reason since construction."""
         self._telemetry: Callable[[dict], None] | None = None
         self._telemetry_every = 10
 
@@ -158,11 +168,12 @@ class Fr3Env(gym.Env):
                 self._gripper_target = GRIPPER_CLOSED_WIDTH
             self.driver.move_gripper(self._gripper_target)
         bad_before = self.controller.counters.bad_states + self.driver.refused_torques
-        self._run_ticks(self.ticks_per_step)
+        reflex = self._run_ticks(self.ticks_per_step)
         self._steps += 1
         view = self.view()
         detector = self.task.success(view)
         safety = self.controller.counters.bad_states + self.driver.refused_torques > bad_before
+        safety = safety or reflex is not None
         obs = self._observation()
         success = detector if self.success_classifier is None else self.success_classifier(obs)
         if not all(np.all(np.isfinite(v)) for v in obs.values()):
@@ -172,6 +183,9 @@ class Fr3Env(gym.Env):
         if truncated:
             end = "time_limit"
         info: dict[str, Any] = {"is_success": success, "end": end, "detector_success": detector}
+        if reflex is not None:
+            info["reflex"] = reflex
+            self.reflexes[reflex] = self.reflexes.get(reflex, 0) + 1
         return obs, float(success), success or safety, truncated, info
 
     def close(self) -> None:
@@ -201,12 +215,23 @@ class Fr3Env(gym.Env):
             raise ConfigError(f"telemetry decimation must be >= 1, got {every}")
         self._telemetry, self._telemetry_every = sink, every
 
-    def _run_ticks(self, n: int) -> None:
+    def _run_ticks(self, n: int) -> str | None:
+        """``n`` controller ticks; stops early, returning the reflex's name, where the real
+        FR3 would stop itself: a joint faster than its velocity limit, or the TCP more than
+        ``REFLEX_WORKSPACE_MARGIN`` outside the task's workspace box."""
         drv, ctl = self.driver, self.controller
         sink = self._telemetry
+        dq_max = fr3.DQ_MAX * REFLEX_VELOCITY_FACTOR
+        lo = np.asarray(self.task.workspace.low) - REFLEX_WORKSPACE_MARGIN
+        hi = np.asarray(self.task.workspace.high) + REFLEX_WORKSPACE_MARGIN
         for _ in range(n):
             s = drv.read()
+            if np.any(np.abs(s.dq) > dq_max):
+                return "joint_velocity_violation"
             tau = ctl.tick(s.time, s.q, s.dq)
+            p = ctl.model.p_tcp
+            if np.any(p < lo) or np.any(p > hi):
+                return "workspace_violation"
             drv.write(tau)
             if sink is not None and ctl.counters.ticks % self._telemetry_every == 0:
                 qp = ctl.qp.stats
@@ -224,6 +249,7 @@ class Fr3Env(gym.Env):
                         },
                     }
                 )
+        return None
 
     def view(self) -> SimView:
         p, R = self.driver.tcp_pose()
