@@ -39,6 +39,8 @@ class ControllerConfig:
     action_scale: ActionScale = field(default_factory=ActionScale)
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
     hold_after_s: float = 0.5
+    scale_to_torque_limits: bool = True
+    """Scale the impedance torque by one factor into the torque limits before the QP."""
     """Watchdog: with no new target for this long, the target is frozen at the measured pose."""
 
     def __post_init__(self) -> None:
@@ -54,6 +56,8 @@ class ControllerCounters:
     refused_targets: int = 0
     bad_states: int = 0
     watchdog_holds: int = 0
+    saturated_ticks: int = 0
+    """Ticks the impedance torque exceeded a joint's limit and was scaled down as a whole."""
 
 
 class CartesianController:
@@ -162,6 +166,12 @@ class CartesianController:
         sm = self.smoother
         sm.step()
         self.tau_imp[:] = self.law.compute(model, dq, q, sm.p_ref, sm.R_ref, sm.v_ref)
+        if self.config.scale_to_torque_limits:
+            # Clipping each joint separately (in the QP) would turn the wrench: a saturated
+            # wrist yields, the hand twists, jams, and springs loose. One common factor keeps
+            # the wrench's direction and only softens it.
+            if kernels.scale_into_limits(self.tau_imp, self.qp.tau_max) > 1.0:
+                self.counters.saturated_ticks += 1
         t0 = time.perf_counter()
         tau = self.qp.solve(self.tau_imp, self.tau, model.Minv, model.coriolis, q, dq)
         self.qp_time_s = time.perf_counter() - t0

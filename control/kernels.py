@@ -257,6 +257,19 @@ def torque_box(tau_prev: np.ndarray, tau_max: np.ndarray, d: float, lo: np.ndarr
 
 
 @numba.njit(cache=True)
+def scale_into_limits(x: np.ndarray, limit: np.ndarray) -> float:
+    """Scale ``x`` in place by one factor so that |x_j| <= limit_j for every j; returns the
+    largest |x_j| / limit_j before scaling (1 or less: nothing was done)."""
+    r = 0.0
+    for j in range(x.shape[0]):
+        r = max(r, abs(x[j]) / limit[j])
+    if r > 1.0:
+        for j in range(x.shape[0]):
+            x[j] /= r
+    return r
+
+
+@numba.njit(cache=True)
 def clip_into(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> None:
     for j in range(x.shape[0]):
         out[j] = min(hi[j], max(lo[j], x[j]))
@@ -291,6 +304,7 @@ def warm_up() -> None:
     )  # fmt: skip
     torque_box(z7, z7, 0.5, np.zeros(7), np.zeros(7))
     clip_into(z7, z7, z7, np.zeros(7))
+    scale_into_limits(np.zeros(7), np.ones(7))
     all_finite(z14)
     box_optimum_if_feasible(z7, z7, z7, M, z14, z14, np.zeros(7))
     _warm = True

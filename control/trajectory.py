@@ -209,11 +209,20 @@ class CartesianSmoother:
         inp.current_velocity = list(inp.current_velocity[:3]) + dr.tolist()
         inp.current_acceleration = list(inp.current_acceleration[:3]) + ddr.tolist()
         r_target = pin.log3(self.R_anchor.T @ R)
+        # Sub-nanometre differences only make ruckig's numerics fail: treat them as none.
+        r_target[np.abs(r_target) < 1e-12] = 0.0
         inp.target_position = [float(p[0]), float(p[1]), float(p[2])] + r_target.tolist()
 
     def step(self) -> bool:
         """Advance one tick; the reference is in p_ref, R_ref, v_ref. False on a ruckig error."""
-        result = self._otg.update(self._inp, self._out)
+        try:
+            result = self._otg.update(self._inp, self._out)
+        except ruckig.RuckigError:
+            # Raised (not returned) for numerically degenerate inputs, e.g. a target 1e-16
+            # away with denormal velocities: stop the reference where it is.
+            self._stop_here()
+            self.errors += 1
+            return False
         if result != ruckig.Result.Working and result != ruckig.Result.Finished:
             self.errors += 1
             return False
@@ -229,6 +238,16 @@ class CartesianSmoother:
         np.dot(self.R_anchor, w, out=v[3:])
         out.pass_to_input(self._inp)
         return True
+
+    def _stop_here(self) -> None:
+        inp = self._inp
+        zero = [0.0] * 6
+        inp.current_velocity = zero
+        inp.current_acceleration = zero
+        inp.target_position = list(inp.current_position)
+        inp.target_velocity = zero
+        inp.target_acceleration = zero
+        self.v_ref[:] = 0.0
 
     @property
     def rotation_vector(self) -> np.ndarray:

@@ -125,3 +125,20 @@ def test_random_rotations_stay_within_the_boxed_cone_about_the_nominal_orientati
     assert 0.59 < worst <= 0.6 + 1e-9
     with pytest.raises(ConfigError):
         WorkspaceBox(nominal_rotation=(1.0,) * 9)
+
+
+def test_an_input_ruckig_raises_on_stops_the_reference_instead_of_crashing_the_tick():
+    # ruckig raises RuckigError (rather than returning an error code) for inputs it cannot
+    # handle; a training run met one with denormal velocities. An absurd current velocity
+    # makes it raise deterministically.
+    sm = CartesianSmoother(0.001)
+    p = np.array([0.5, 0.0, 0.3])
+    sm.reset(p, np.diag([1.0, -1.0, -1.0]))
+    sm._inp.current_velocity = [1e10, 0, 0, 0, 0, 0]
+    assert not sm.step()
+    assert sm.errors == 1
+    for _ in range(3):
+        assert sm.step()  # the reference stopped where it was and goes on from there
+    np.testing.assert_allclose(sm.p_ref, p, atol=1e-12)
+    np.testing.assert_array_equal(sm.v_ref, 0.0)
+    sm.close()
