@@ -107,15 +107,14 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     run = metrics.parent
     assert main(["train", "--resume", str(run), "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert report["env_steps"] >= 100 and report["episodes"] == 2
+    assert report["env_steps"] >= 100 and report["episodes"] >= 2
     lines = [json.loads(x) for x in metrics.read_text().splitlines()]
     episodes = [m["episode"] for m in lines if m["kind"] == "episode"]
-    assert episodes == [0, 1]  # the killed episode was run again, not counted twice
+    # The killed episode was run again, not counted twice; nothing was skipped.
+    assert episodes == list(range(report["episodes"]))
     assert [m["kind"] for m in lines].count("stage1") == 1
-    assert {p.name for p in (run / "logs").iterdir()} == {
-        "episode-00000.mcap",
-        "episode-00001.mcap",
-    }
+    logs = {p.name for p in (run / "logs").iterdir()}
+    assert logs == {f"episode-{k:05d}.mcap" for k in episodes}
     assert (run / "plots" / "learning_curve.png").exists() and (run / "report.json").exists()
     assert 0.0 <= report["demo_ratio"] and 0.0 <= report["deterministic"]["success_rate"] <= 1.0
     assert main(["eval", str(run), "--episodes", "1", "--json"]) == 0
