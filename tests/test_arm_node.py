@@ -55,12 +55,26 @@ def test_the_arm_codec_matches_its_golden_bytes_and_round_trips():
         assert err.value.reason == reason
 
 
+# Child processes run with -P: the checkout's mori/ folder in the working directory must
+# not shadow the installed package (it maps folders such as tools/ into mori.*).
+
+
 @pytest.fixture
 def node():
     """A sim node process on a fresh loopback port; yields the port."""
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mori.tools.cli", "node", "--port", str(port), "--pacing", "sleep"],
+        [
+            sys.executable,
+            "-P",
+            "-m",
+            "mori.tools.cli",
+            "node",
+            "--port",
+            str(port),
+            "--pacing",
+            "sleep",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -167,7 +181,7 @@ KILLED_CLIENT = textwrap.dedent(
 
 def test_killing_the_client_makes_the_node_hold_then_stop_on_time(node):
     proc = subprocess.Popen(
-        [sys.executable, "-c", KILLED_CLIENT, str(node)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-P", "-c", KILLED_CLIENT, str(node)], stdout=subprocess.PIPE, text=True
     )
     session, watcher = _client(node)
     try:

@@ -128,7 +128,7 @@ WRITER = textwrap.dedent(
 def test_a_killed_writer_loses_at_most_the_last_second(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-P", "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
     )
     sent = []
     try:

@@ -86,7 +86,17 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     runs = tmp_path / "runs"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mori.tools.cli", "train", *TINY, "--runs-dir", str(runs), "--json"],
+        [
+            sys.executable,
+            "-P",
+            "-m",
+            "mori.tools.cli",
+            "train",
+            *TINY,
+            "--runs-dir",
+            str(runs),
+            "--json",
+        ],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -102,7 +112,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
             time.sleep(0.2)
         assert metrics is not None, "the first episode never finished"
     finally:
-        os.kill(proc.pid, signal.SIGKILL)  # mid-way through the second episode
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)  # mid-way through the second episode
         proc.wait()
     run = metrics.parent
     assert main(["train", "--resume", str(run), "--json"]) == 0

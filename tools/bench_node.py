@@ -22,7 +22,8 @@ from mori.net.zenoh_session import free_port, open_session
 def run(trials: int = 10, pacing: str = "spin") -> dict:
     duration_s = 8.0 + 0.8 * trials
     port = free_port()
-    cmd = [sys.executable, "-m", "mori.tools.cli", "node", "--port", str(port)]
+    # -P: a mori/ folder in the working directory (a checkout) must not shadow the package.
+    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
     cmd += ["--pacing", pacing, "--duration", str(duration_s)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     proc.stdout.readline()
