@@ -257,6 +257,21 @@ def torque_box(tau_prev: np.ndarray, tau_max: np.ndarray, d: float, lo: np.ndarr
 
 
 @numba.njit(cache=True)
+def reflex_code(
+    dq: np.ndarray, dq_max: np.ndarray, p: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> int:
+    """0 if every |dq_j| <= dq_max_j and lo <= p <= hi; 1 for a joint too fast; 2 for p
+    outside the box (numpy's any() costs several microseconds per call at this size)."""
+    for j in range(dq.shape[0]):
+        if abs(dq[j]) > dq_max[j]:
+            return 1
+    for i in range(p.shape[0]):
+        if p[i] < lo[i] or p[i] > hi[i]:
+            return 2
+    return 0
+
+
+@numba.njit(cache=True)
 def scale_into_limits(x: np.ndarray, limit: np.ndarray) -> float:
     """Scale ``x`` in place by one factor so that |x_j| <= limit_j for every j; returns the
     largest |x_j| / limit_j before scaling (1 or less: nothing was done)."""
@@ -305,6 +320,7 @@ def warm_up() -> None:
     torque_box(z7, z7, 0.5, np.zeros(7), np.zeros(7))
     clip_into(z7, z7, z7, np.zeros(7))
     scale_into_limits(np.zeros(7), np.ones(7))
+    reflex_code(z7, np.ones(7), z3, z3, np.ones(3))
     all_finite(z14)
     box_optimum_if_feasible(z7, z7, z7, M, z14, z14, np.zeros(7))
     _warm = True

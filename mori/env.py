@@ -28,6 +28,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from mori.control import kernels
 from mori.control.controller import CartesianController, ControllerConfig
 from mori.description import fr3
 from mori.drivers.mujoco_driver import MujocoDriver
@@ -226,12 +227,11 @@ class Fr3Env(gym.Env):
         hi = np.asarray(self.task.workspace.high) + REFLEX_WORKSPACE_MARGIN
         for _ in range(n):
             s = drv.read()
-            if np.any(np.abs(s.dq) > dq_max):
-                return "joint_velocity_violation"
             tau = ctl.tick(s.time, s.q, s.dq)
-            p = ctl.model.p_tcp
-            if np.any(p < lo) or np.any(p > hi):
-                return "workspace_violation"
+            # Checked before the torque is written: a reflex commands nothing more.
+            reflex = kernels.reflex_code(s.dq, dq_max, ctl.model.p_tcp, lo, hi)
+            if reflex:
+                return "joint_velocity_violation" if reflex == 1 else "workspace_violation"
             drv.write(tau)
             if sink is not None and ctl.counters.ticks % self._telemetry_every == 0:
                 qp = ctl.qp.stats

@@ -186,3 +186,25 @@ def test_physics_is_stable_block_dropped_on_the_cabinet_and_into_the_drawer(env)
         p, _ = env.task.block_pose(d)
         assert p[2] == pytest.approx(rest_z, abs=2e-3)
         assert np.abs(d.qvel).max() < 0.05
+
+
+def test_reflexes_stop_the_episode_where_the_real_arm_would_stop(env):
+    from mori.description import fr3
+
+    # A joint faster than its velocity limit (as after a jam springs loose).
+    env.reset(seed=0)
+    env.driver.data.qvel[3] = 1.2 * fr3.DQ_MAX[3]
+    mujoco.mj_forward(env.driver.model, env.driver.data)
+    _, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+    assert terminated and not truncated and reward == 0.0
+    assert info["end"] == "safety_stop" and info["reflex"] == "joint_velocity_violation"
+    # The TCP far outside the workspace box (joint 1 turned 1.2 rad: the hand swings sideways).
+    env.reset(seed=0)
+    env.driver.data.qpos[0] = 1.2
+    mujoco.mj_forward(env.driver.model, env.driver.data)
+    _, _, terminated, _, info = env.step(np.zeros(7, np.float32))
+    assert terminated and info["reflex"] == "workspace_violation"
+    # A normal step after a reset triggers nothing.
+    env.reset(seed=0)
+    _, _, terminated, _, info = env.step(np.zeros(7, np.float32))
+    assert not terminated and "reflex" not in info
