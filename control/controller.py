@@ -39,9 +39,9 @@ class ControllerConfig:
     action_scale: ActionScale = field(default_factory=ActionScale)
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
     hold_after_s: float = 0.5
+    """Watchdog: with no new target for this long, the target is frozen at the measured pose."""
     scale_to_torque_limits: bool = True
     """Scale the impedance torque by one factor into the torque limits before the QP."""
-    """Watchdog: with no new target for this long, the target is frozen at the measured pose."""
 
     def __post_init__(self) -> None:
         if not (0 < self.dt <= 0.01):

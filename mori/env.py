@@ -136,6 +136,10 @@ class Fr3Env(gym.Env):
         self.action_space = box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
         self._gripper_target = GRIPPER_OPEN_WIDTH
+        box = self.controller.config.workspace
+        self._reflex_dq_max = fr3.DQ_MAX * REFLEX_VELOCITY_FACTOR
+        self._reflex_lo = np.asarray(box.low, float) - REFLEX_WORKSPACE_MARGIN
+        self._reflex_hi = np.asarray(box.high, float) + REFLEX_WORKSPACE_MARGIN
         self.reflexes: dict[str, int] = {}
         """Safety stops by reason since construction."""
         self._telemetry: Callable[[dict], None] | None = None
@@ -219,12 +223,10 @@ class Fr3Env(gym.Env):
     def _run_ticks(self, n: int) -> str | None:
         """``n`` controller ticks; stops early, returning the reflex's name, where the real
         FR3 would stop itself: a joint faster than its velocity limit, or the TCP more than
-        ``REFLEX_WORKSPACE_MARGIN`` outside the task's workspace box."""
+        ``REFLEX_WORKSPACE_MARGIN`` outside the controller's workspace box."""
         drv, ctl = self.driver, self.controller
         sink = self._telemetry
-        dq_max = fr3.DQ_MAX * REFLEX_VELOCITY_FACTOR
-        lo = np.asarray(self.task.workspace.low) - REFLEX_WORKSPACE_MARGIN
-        hi = np.asarray(self.task.workspace.high) + REFLEX_WORKSPACE_MARGIN
+        dq_max, lo, hi = self._reflex_dq_max, self._reflex_lo, self._reflex_hi
         for _ in range(n):
             s = drv.read()
             tau = ctl.tick(s.time, s.q, s.dq)

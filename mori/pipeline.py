@@ -117,13 +117,26 @@ def new_run_dir(config: TrainConfig) -> Path:
     return path
 
 
-def _evaluate(learner: MoRILearner, env: InterventionWrapper, episodes: int, algo: str) -> dict:
+def _evaluate(
+    learner: MoRILearner,
+    env: InterventionWrapper,
+    episodes: int,
+    algo: str,
+    *,
+    deterministic: bool = True,
+) -> dict:
     env.enabled = False  # evaluation is autonomous
     try:
-        det = learner.evaluate(episodes, deterministic=True, force_expert=FORCE_EXPERT[algo])
-        return det
+        return learner.evaluate(
+            episodes, deterministic=deterministic, force_expert=FORCE_EXPERT[algo]
+        )
     finally:
         env.enabled = True
+
+
+def _train_seconds(history: list[dict]) -> float:
+    """Wall time spent in Stage I and Stage II episodes, over every (resumed) session."""
+    return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -164,7 +177,7 @@ def train(
             except CheckpointError:
                 restored = False  # killed before Stage I finished: start it again
         history = metrics.read()
-        train_s = sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
+        train_s = _train_seconds(history)
         if not restored:
             demos = run_dir / "demos.npz"
             if not demos.exists():
@@ -256,13 +269,7 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
 def final_report(learner, env, config: TrainConfig, metrics: Metrics, train_s: float) -> dict:
     r = config.run
     det = _evaluate(learner, env, r.final_eval_episodes, r.algo)
-    env.enabled = False
-    try:
-        sto = learner.evaluate(
-            r.final_eval_episodes, deterministic=False, force_expert=FORCE_EXPERT[r.algo]
-        )
-    finally:
-        env.enabled = True
+    sto = _evaluate(learner, env, r.final_eval_episodes, r.algo, deterministic=False)
     history = metrics.read()
     evals = [m for m in history if m["kind"] == "eval"]
     converged = next((m["env_steps"] for m in evals if m["success_rate"] >= CONVERGED), None)
@@ -324,12 +331,9 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, *, progress: bool =
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config())
         ckpt = learner.restore(Path(run_dir) / "checkpoints")
-        metrics = Metrics(Path(run_dir) / "metrics.jsonl").read()
-        train_s = sum(m.get("wall_s", 0.0) for m in metrics if m["kind"] in ("stage1", "episode"))
-        force = FORCE_EXPERT[config.run.algo]
-        env.enabled = False
-        det = learner.evaluate(n, deterministic=True, force_expert=force)
-        sto = learner.evaluate(n, deterministic=False, force_expert=force)
+        train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
+        det = _evaluate(learner, env, n, config.run.algo)
+        sto = _evaluate(learner, env, n, config.run.algo, deterministic=False)
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,

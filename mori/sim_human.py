@@ -34,6 +34,7 @@ import zenoh
 from mori.errors import ConfigError
 from mori.intervention import InterventionConfig
 from mori.net.codec import BUTTON_CLOSE, BUTTON_OPEN, SpacemouseMsg, spacemouse_key
+from mori.net.zenoh_session import wait_for_subscriber
 
 
 @dataclass(frozen=True)
@@ -91,12 +92,7 @@ class SimulatedHuman:
 
     def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
         """Wait until a subscriber matches (routes propagate asynchronously)."""
-        deadline = time.monotonic() + timeout_s
-        while not self._pub.matching_status.matching:
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.001)
-        return True
+        return wait_for_subscriber(self._pub, timeout_s)
 
     def reset(self, env, seed: int | None = None) -> None:
         """A new episode: a fresh expert (seeded from the episode seed), nothing in view."""

@@ -24,7 +24,7 @@ from mori.net.codec import (
     decode_spacemouse,
     spacemouse_key,
 )
-from mori.net.zenoh_session import free_port, open_session
+from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
 from mori.tasks import make_task
 from mori.tools.spacemouse_node import SpacemouseNodeConfig, run_node
 
@@ -66,10 +66,7 @@ class _Link:
         self.sub_session = open_session(connect=port)
         self.receiver = SpacemouseReceiver(self.sub_session, config)
         self.pub = self.pub_session.declare_publisher(spacemouse_key(config.name))
-        deadline = time.monotonic() + 5
-        while not self.pub.matching_status.matching:
-            assert time.monotonic() < deadline, "no route to the subscriber"
-            time.sleep(0.001)
+        assert wait_for_subscriber(self.pub), "no route to the subscriber"
         self.seq = 0
 
     def send(self, twist=(0, 0, 0, 0, 0, 0), buttons=0, *, seq=None, stamp=None, raw=None):

@@ -19,7 +19,7 @@ import numpy as np
 from mori.env import Fr3Env
 from mori.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
 from mori.net.codec import SpacemouseMsg, spacemouse_key
-from mori.net.zenoh_session import free_port, open_session
+from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
 from mori.tasks import make_task
 
 
@@ -33,8 +33,8 @@ def run(trials: int = 20, transport_messages: int = 1000, seed: int = 0) -> dict
     config = InterventionConfig()
     receiver = SpacemouseReceiver(sub_session, config)
     pub = pub_session.declare_publisher(spacemouse_key(config.name))
-    while not pub.matching_status.matching:
-        time.sleep(0.001)
+    if not wait_for_subscriber(pub):
+        raise RuntimeError("no route from the publisher to the receiver on loopback")
     seq = 0
 
     def send(twist) -> float:
@@ -51,7 +51,6 @@ def run(trials: int = 20, transport_messages: int = 1000, seed: int = 0) -> dict
         transport.append(time.monotonic() - t0)
 
     rng = np.random.default_rng(seed)
-    onsets: list[float] = []
     active = threading.Event()
     stop = threading.Event()
 
@@ -92,7 +91,6 @@ def run(trials: int = 20, transport_messages: int = 1000, seed: int = 0) -> dict
             step_s.append(time.monotonic() - t_step)
             if info["intervention_event"] == "start":
                 latencies.append(t_step - onsets_pending[0])
-                onsets.append(onsets_pending[0])
                 active.clear()
             elif info["intervention_event"].startswith("end"):
                 onsets_pending.clear()

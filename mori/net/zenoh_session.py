@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from pathlib import Path
 
 import zenoh
@@ -43,6 +44,17 @@ def open_session(
             json.dumps(loopback_config(listen=listen, connect=connect))
         )
     return zenoh.open(config)
+
+
+def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
+    """Wait until a subscriber matches ``publisher`` (routes propagate asynchronously: a put
+    before that can be lost); False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.001)
+    return True
 
 
 def free_port() -> int:
