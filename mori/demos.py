@@ -117,6 +117,34 @@ def load_demos(path: Path) -> tuple[dict, list[list[RawStep]]]:
     return meta, episodes
 
 
+class ExecutionNoise:
+    """DART-style disturbance: the demonstrator's action is executed with temporally correlated
+    Gaussian noise added while the clean action is stored as the label, so the demonstrations
+    show how the expert recovers from the small errors a learned policy makes.
+
+    AR(1) per dimension: n_t = rho n_{t-1} + sqrt(1 - rho^2) N(0, std^2), stationary std ``std``;
+    only the first ``dims`` action dimensions (the arm, not the gripper) are disturbed.
+    """
+
+    def __init__(self, std: float, dims: int, rho: float = 0.8, seed: int = 0) -> None:
+        if std < 0 or not 0 <= rho < 1 or dims < 1:
+            raise ConfigError("ExecutionNoise needs std >= 0, 0 <= rho < 1 and dims >= 1")
+        self.std, self.dims, self.rho = float(std), int(dims), float(rho)
+        self.rng = np.random.default_rng(seed)
+        self.state = np.zeros(self.dims)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.state = self.rng.normal(0.0, self.std, self.dims)
+
+    def __call__(self, action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+        shock = self.rng.normal(0.0, self.std * np.sqrt(1.0 - self.rho**2), self.dims)
+        self.state = self.rho * self.state + shock
+        out = np.array(action, np.float32)
+        out[: self.dims] += self.state
+        return np.clip(out, space.low, space.high).astype(np.float32)
+
+
 def record(
     env: gym.Env,
     policy: Callable[[gym.Env, Any], np.ndarray],
@@ -126,11 +154,13 @@ def record(
     only_successes: bool = True,
     max_attempts: int | None = None,
     make_policy: Callable[[int], Callable] | None = None,
+    execution_noise: ExecutionNoise | None = None,
 ) -> tuple[list[list[RawStep]], int]:
     """Roll out ``n`` episodes (successful ones only, by default); returns (episodes, attempts).
 
     ``make_policy(episode_seed)`` builds a fresh policy per episode (a scripted expert with its
-    own state); otherwise ``policy(env, obs)`` is called every step.
+    own state); otherwise ``policy(env, obs)`` is called every step. With ``execution_noise``
+    the disturbed action is executed and the policy's own action is stored.
     """
     episodes: list[list[RawStep]] = []
     attempts = 0
@@ -140,10 +170,15 @@ def record(
         attempts += 1
         act = make_policy(ep_seed) if make_policy is not None else policy
         obs, _ = env.reset(seed=ep_seed)
+        if execution_noise is not None:
+            execution_noise.reset(ep_seed)
         steps: list[RawStep] = []
         while True:
             action = np.asarray(act(env, obs), np.float32)
-            nxt, reward, term, trunc, info = env.step(action)
+            executed = (
+                action if execution_noise is None else execution_noise(action, env.action_space)
+            )
+            nxt, reward, term, trunc, info = env.step(executed)
             steps.append(RawStep(obs, action, float(reward), nxt, bool(term), bool(trunc)))
             obs = nxt
             if term or trunc:

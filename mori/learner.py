@@ -47,6 +47,10 @@ class LearnerConfig:
     seed: int = 0
     control_log_every: int = 0
     """Episode logs get the 1 kHz controller's telemetry every this many ticks (0: none)."""
+    normalize_obs: bool = True
+    """Standardise the state observation by D_demo's mean and std, fixed before Stage I."""
+    obs_std_floor: float = 0.01
+    """Smallest std the normaliser divides by (dimensions the demonstrations barely move)."""
 
     def __post_init__(self) -> None:
         if self.control_log_every < 0:
@@ -55,6 +59,8 @@ class LearnerConfig:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
         if self.updates_per_step < 0:
             raise ConfigError("updates_per_step must be >= 0")
+        if not self.obs_std_floor > 0:
+            raise ConfigError("obs_std_floor must be > 0")
 
 
 class SpaceAdapter:
@@ -256,6 +262,8 @@ class MoRILearner:
         n = self.config.offline_iterations if iterations is None else iterations
         if len(self.buffers.demo) == 0:
             raise ConfigError("Stage I needs demonstrations in D_demo")
+        if self.config.normalize_obs and self.counters["offline_updates"] == 0:
+            self.fit_obs_normalizer()
         metrics: dict = {}
         done = 0
         while done < n:
@@ -265,6 +273,15 @@ class MoRILearner:
             done += k
         self.counters["offline_updates"] += n
         return {k: float(v) for k, v in metrics.items()}
+
+    def fit_obs_normalizer(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fix the agent's observation normaliser to D_demo's per-dimension mean and std."""
+        demo = self.buffers.demo
+        obs = np.concatenate([demo.obs[: demo.size], demo.next_obs[: demo.size]])
+        mean = obs.mean(axis=0)
+        std = np.maximum(obs.std(axis=0), self.config.obs_std_floor)
+        self.state = self.agent.with_obs_normalizer(self.state, mean, std)
+        return mean, std
 
     # -- Stage II --
 

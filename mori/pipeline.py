@@ -260,7 +260,12 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
     from mori.tools.env_commands import record_demos
 
     result = record_demos(
-        config.run.task, config.run.demos, out, seed=config.run.seed, noise=config.run.demo_noise
+        config.run.task,
+        config.run.demos,
+        out,
+        seed=config.run.seed,
+        noise=config.run.demo_noise,
+        execution_noise=config.run.demo_execution_noise,
     )
     if result["episodes"] < config.run.demos:
         raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")

@@ -45,6 +45,10 @@ class RunSection:
     demos: int = 20
     """Scripted demonstrations recorded into D_demo before Stage I."""
     demo_noise: float = 0.0
+    """Std of noise on the expert's recorded actions (its labels), in action units."""
+    demo_execution_noise: float = 0.0
+    """Std of correlated noise on what the expert executes while its clean action is recorded
+    (DART): demonstrations of recovering from a learned policy's kind of error."""
     env_steps: int = 20_000
     """Stage II environment steps (whole episodes)."""
     eval_every: int = 5_000

@@ -228,6 +228,11 @@ class MoRIAgent:
             "gripper": self.gripper.init(keys[4], feat)["params"],
             "gate": self.gate.init(keys[5], feat)["params"],
             "log_alpha": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32)),
+            # Not trained: fixed from D_demo before Stage I (identity until then).
+            "obs_norm": {
+                "mean": jnp.zeros(self.obs_dim, jnp.float32),
+                "std": jnp.ones(self.obs_dim, jnp.float32),
+            },
         }
         return MoRIState(
             params=params,
@@ -236,6 +241,28 @@ class MoRIAgent:
             opt={h: self.tx[h].init(params[h]) for h in HEADS},
             rng=keys[6],
             steps={h: jnp.zeros((), jnp.int32) for h in HEADS},
+        )
+
+    # -- observation normalisation --
+
+    @staticmethod
+    def with_obs_normalizer(state: MoRIState, mean, std) -> MoRIState:
+        """``state`` whose networks see (obs - mean) / std (from the demonstrations)."""
+        norm = {"mean": jnp.asarray(mean, jnp.float32), "std": jnp.asarray(std, jnp.float32)}
+        if norm["mean"].shape != state.params["obs_norm"]["mean"].shape:
+            raise ConfigError("the normaliser's size differs from the observation's")
+        if not bool(jnp.all(norm["std"] > 0)):
+            raise ConfigError("every normaliser std must be > 0")
+        return state.replace(params={**state.params, "obs_norm": norm})
+
+    @staticmethod
+    def _normalized(params, obs):
+        return (obs - params["obs_norm"]["mean"]) / params["obs_norm"]["std"]
+
+    def _normalized_batch(self, state: MoRIState, batch: Batch) -> Batch:
+        p = state.params
+        return batch.replace(
+            obs=self._normalized(p, batch.obs), next_obs=self._normalized(p, batch.next_obs)
         )
 
     # -- forward passes --
@@ -250,7 +277,7 @@ class MoRIAgent:
 
     def _act(self, params, obs, rng, images=None, *, deterministic: bool = True) -> ActOutput:
         """The MoRI action for observations (..., obs_dim): eq. 8 plus the DBC gripper mode."""
-        feat = self.features(params["encoder"], obs, images)
+        feat = self.features(params["encoder"], self._normalized(params, obs), images)
         heads = self.bc.apply({"params": params["bc"]}, feat)
         bc_action = jnp.mean(heads, axis=0)
         mean, log_std = self.actor.apply({"params": params["actor"]}, feat)
@@ -286,7 +313,7 @@ class MoRIAgent:
 
     def q_values(self, params, obs, action, images=None) -> jax.Array:
         """Q of (obs, action) for every critic member, (ensemble, ...)."""
-        feat = self.features(params["encoder"], obs, images)
+        feat = self.features(params["encoder"], self._normalized(params, obs), images)
         return self.critic.apply({"params": params["critic"]}, feat, action)
 
     # -- steps of single heads (each returns new state pieces for its own head only) --
@@ -457,6 +484,7 @@ class MoRIAgent:
         """Stage I: BC, DBC, critic and AWAC actor on a D_demo batch; the gate untouched."""
         rng, k_c, k_f, k_bc, k_aw = jax.random.split(state.rng, 5)
         state = state.replace(rng=rng)
+        demo = self._normalized_batch(state, demo)
         state, m_c = self._critic_step(state, demo, k_c)
         feat = self._detached_features(state, demo, k_f)
         state, m_bc = self._bc_step(state, demo, feat, k_bc)
@@ -475,6 +503,8 @@ class MoRIAgent:
         cfg = self.config
         rng, k_f, k_bc, k_sac, k_fb = jax.random.split(state.rng, 5)
         state = state.replace(rng=rng)
+        bc_batch = self._normalized_batch(state, bc_batch)
+        rl_batch = self._normalized_batch(state, rl_batch)
         if cfg.utd == 1:
             state, m_c = self._critic_step(state, rl_batch, jax.random.fold_in(rng, 1))
         else:

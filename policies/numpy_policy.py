@@ -134,6 +134,8 @@ class NumpyMoRIPolicy:
         self.actor_torso = _MLP(p["actor"]["MLP_0"])
         self.actor_mean = (p["actor"]["Dense_0"]["kernel"], p["actor"]["Dense_0"]["bias"])
         self.gripper = _MLP(p["gripper"]["MLP_0"])
+        self.obs_mean = p["obs_norm"]["mean"].astype(np.float32)
+        self.obs_inv_std = (1.0 / p["obs_norm"]["std"]).astype(np.float32)
         self._compiled = None
         if all(
             len(m.layers) == 2 for m in (self.gate, self.bc_torso, self.actor_torso, self.gripper)
@@ -160,7 +162,7 @@ class NumpyMoRIPolicy:
         return np.tanh(self.actor_torso(obs) @ W + b)
 
     def __call__(self, obs: np.ndarray) -> NumpyAction:
-        obs = np.asarray(obs, dtype=np.float32)
+        obs = (np.asarray(obs, dtype=np.float32) - self.obs_mean) * self.obs_inv_std
         if self._compiled is not None:
             return self._call_compiled(obs)
         logits = self.gate(obs)

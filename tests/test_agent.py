@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mori.errors import ConfigError
 from mori.policies.agent import (
     BC,
     RL,
@@ -127,9 +128,37 @@ def test_act_combines_the_switch_and_the_gripper(agent):
     np.testing.assert_allclose(np.asarray(out.weights).sum(-1), 1.0, rtol=1e-6)
 
 
+def test_the_observation_normaliser_is_what_the_networks_see(agent):
+    state = agent.init(jax.random.PRNGKey(8))
+    state, _ = agent.offline_update(state, _batch(9))
+    rng = np.random.default_rng(0)
+    mean, std = rng.normal(size=OBS), rng.uniform(0.1, 3.0, OBS)
+    normed = agent.with_obs_normalizer(state, mean, std)
+    obs = jnp.asarray(rng.normal(size=(6, OBS)), jnp.float32)
+    ref = agent.act(state.params, (obs - mean) / std, jax.random.PRNGKey(0))
+    out = agent.act(normed.params, obs, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(out.action, ref.action, atol=1e-5)
+    np.testing.assert_allclose(out.q_bc, ref.q_bc, rtol=1e-4, atol=1e-5)
+    # Updates see normalised batches too, and never train the normaliser.
+    batch = _batch(10)
+    raw = batch.replace(obs=batch.obs * std + mean, next_obs=batch.next_obs * std + mean)
+    a, _ = agent.offline_update(normed, raw)
+    b, _ = agent.offline_update(state, batch)
+    np.testing.assert_allclose(
+        a.params["bc"]["DenseGeneral_0"]["kernel"],
+        b.params["bc"]["DenseGeneral_0"]["kernel"],
+        atol=1e-5,
+    )
+    np.testing.assert_array_equal(a.params["obs_norm"]["std"], np.float32(std))
+    with pytest.raises(ConfigError):
+        agent.with_obs_normalizer(state, mean, np.zeros(OBS))
+
+
 def test_numpy_policy_matches_the_jax_policy(agent):
     state = agent.init(jax.random.PRNGKey(4))
     state, _ = agent.offline_update(state, _batch(7))
+    rng = np.random.default_rng(1)
+    state = agent.with_obs_normalizer(state, rng.normal(size=OBS), rng.uniform(0.5, 2.0, OBS))
     compiled = NumpyMoRIPolicy(state.params)
     plain = NumpyMoRIPolicy(state.params)
     plain._compiled = None  # the NumPy path that serves nets of other depths

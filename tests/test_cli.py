@@ -70,8 +70,9 @@ def test_bench_learner_reports_its_keys(capsys):
 
 
 def test_bench_env_record_and_reward(capsys, tmp_path):
-    assert main(["bench", "env", "--json", "--steps", "5"]) == 0
-    assert _json(capsys)["env_steps_per_s"] > 0
+    assert main(["bench", "env", "--json", "--steps", "5", "--random-episodes", "1"]) == 0
+    bench = _json(capsys)
+    assert bench["env_steps_per_s"] > 0 and bench["random_success_rate"] == 0.0
     out = tmp_path / "demos.npz"
     assert main(["demos", "record", "--task", "drawer", "--n", "1", "--out", str(out)]) == 0
     assert _json(capsys)["episodes"] == 1

@@ -31,8 +31,9 @@ def test_scripted_expert_solves_at_least_95_percent_of_20_seeded_episodes(env):
     assert expert_wins(env, range(20)) >= 19
 
 
-def test_random_policy_solves_at_most_5_percent(env):
-    assert random_wins(env, range(20), rng_seed=0) <= 1
+def test_a_random_policy_does_not_solve_it(env):
+    # Three full-length episodes (the 20-episode rate is `mori bench env --random-episodes`).
+    assert random_wins(env, range(3), rng_seed=0) == 0
 
 
 def _place(env, block_xyz, opening, yaw=0.0):

@@ -60,7 +60,12 @@ def _cmd_demos_record(args: argparse.Namespace) -> int:
     from mori.tools import env_commands
 
     result = env_commands.record_demos(
-        args.task, args.n, args.out, seed=args.seed, noise=args.noise
+        args.task,
+        args.n,
+        args.out,
+        seed=args.seed,
+        noise=args.noise,
+        execution_noise=args.execution_noise,
     )
     print(json.dumps(result))
     return 0 if result["episodes"] == args.n else 1
@@ -114,7 +119,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "env":
         from mori.tools import env_commands
 
-        result = env_commands.bench_env(args.task, steps=args.steps, seed=args.seed)
+        result = env_commands.bench_env(
+            args.task, steps=args.steps, seed=args.seed, random_episodes=args.random_episodes
+        )
     elif args.what == "learner":
         from mori.tools import bench_learner
 
@@ -314,6 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.add_argument("--task", default="drawer", help="env: the task")
     bench.add_argument("--steps", type=int, default=300, help="env: policy steps timed")
+    bench.add_argument(
+        "--random-episodes",
+        type=int,
+        default=0,
+        help="env: also run this many seeded episodes of a uniform random policy",
+    )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
     bench.set_defaults(func=_cmd_bench)
@@ -419,7 +432,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--n", type=int, default=20, help="successful episodes to record")
     rec.add_argument("--out", type=Path, required=True, help="output .npz file")
     rec.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    rec.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
+    rec.add_argument("--noise", type=float, default=0.0, help="noise on the recorded actions")
+    rec.add_argument(
+        "--execution-noise",
+        type=float,
+        default=0.0,
+        help="correlated noise on the executed actions only, clean ones recorded (DART)",
+    )
     rec.set_defaults(func=_cmd_demos_record)
 
     reward = sub.add_parser("reward", help="the learned success classifier")

@@ -8,20 +8,35 @@ from pathlib import Path
 
 import numpy as np
 
-from mori.demos import record, save_demos
+from mori.demos import ExecutionNoise, record, save_demos
 from mori.env import Fr3Env
 from mori.tasks import make_task
 
 
-def record_demos(task: str, n: int, out: Path, *, seed: int = 0, noise: float = 0.0) -> dict:
+def record_demos(
+    task: str,
+    n: int,
+    out: Path,
+    *,
+    seed: int = 0,
+    noise: float = 0.0,
+    execution_noise: float = 0.0,
+) -> dict:
+    """``n`` successful scripted demonstrations; ``noise`` perturbs the expert's labels,
+    ``execution_noise`` only what is executed (DART)."""
     env = Fr3Env(make_task(task))
+    disturb = None
+    if execution_noise > 0:
+        disturb = ExecutionNoise(execution_noise, dims=env.action_space.shape[0] - 1)
 
     def make_policy(ep_seed: int):
         expert = env.task.expert(np.random.default_rng(ep_seed), noise=noise)
         return lambda e, obs: expert(e.view())
 
     t0 = time.perf_counter()
-    episodes, attempts = record(env, None, n, seed=seed, make_policy=make_policy)
+    episodes, attempts = record(
+        env, None, n, seed=seed, make_policy=make_policy, execution_noise=disturb
+    )
     path = save_demos(out, episodes, env=env, name=f"mori/{task}")
     env.close()
     return {
@@ -33,7 +48,7 @@ def record_demos(task: str, n: int, out: Path, *, seed: int = 0, noise: float = 
     }
 
 
-def bench_env(task: str, *, steps: int = 300, seed: int = 0) -> dict:
+def bench_env(task: str, *, steps: int = 300, seed: int = 0, random_episodes: int = 0) -> dict:
     env = Fr3Env(make_task(task))
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
@@ -45,8 +60,19 @@ def bench_env(task: str, *, steps: int = 300, seed: int = 0) -> dict:
         if term or trunc:
             env.reset()
     rate = done / (time.perf_counter() - t0)
+    result = {"task": task, "env_steps_per_s": round(rate, 1), "render_ms": _render_ms(task)}
+    if random_episodes > 0:
+        wins = 0
+        for episode in range(random_episodes):
+            env.reset(seed=seed + episode)
+            while True:
+                _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+                if term or trunc:
+                    break
+            wins += bool(info["is_success"])
+        result["random_success_rate"] = wins / random_episodes
     env.close()
-    return {"task": task, "env_steps_per_s": round(rate, 1), "render_ms": _render_ms(task)}
+    return result
 
 
 def _render_ms(task: str) -> float | None:

@@ -1,0 +1,52 @@
+"""Recording demonstrations with DART-style execution noise."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from pointmass import STEP, PointMassGrasp, scripted_action
+
+from mori.demos import ExecutionNoise, record
+from mori.errors import ConfigError
+
+
+def test_execution_noise_is_ar1_with_the_stated_std_and_spares_the_gripper():
+    space = gym.spaces.Box(-10.0, 10.0, (3,), np.float32)
+    noise = ExecutionNoise(0.3, dims=2, rho=0.8)
+    noise.reset(seed=5)
+    out = np.array([noise(np.zeros(3, np.float32), space) for _ in range(20_000)])
+    assert np.all(out[:, 2] == 0.0)
+    x = out[:, :2]
+    np.testing.assert_allclose(x.std(axis=0), 0.3, rtol=0.05)
+    lag1 = [np.corrcoef(x[:-1, i], x[1:, i])[0, 1] for i in range(2)]
+    np.testing.assert_allclose(lag1, 0.8, atol=0.02)
+    # Clipped into the action space.
+    tight = gym.spaces.Box(-0.1, 0.1, (3,), np.float32)
+    assert np.all(np.abs(noise(np.zeros(3, np.float32), tight)) <= 0.1)
+    with pytest.raises(ConfigError):
+        ExecutionNoise(0.1, dims=2, rho=1.0)
+
+
+def test_recorded_labels_are_clean_while_the_motion_follows_the_disturbed_action():
+    env = PointMassGrasp()
+    rng = np.random.default_rng(0)
+    labels = []
+
+    def policy(_env, obs):
+        a = scripted_action(obs, rng, 0.0)
+        labels.append(a)
+        return a
+
+    noise = ExecutionNoise(0.4, dims=2)
+    episodes, _ = record(env, policy, 1, seed=1, only_successes=False, execution_noise=noise)
+    steps = episodes[0]
+    np.testing.assert_array_equal([s.action for s in steps], labels)
+    moved = [s for s in steps if s.obs[4] > 0 and s.next_obs[4] > 0]  # gripper open: it moves
+    step = np.array([s.next_obs[:2] - s.obs[:2] for s in moved])
+    asked = np.array([s.action[:2] * STEP for s in moved])
+    # The executed (disturbed) step differs from the label's by the noise, ~0.4 * STEP.
+    assert np.abs(step - asked).mean() > 0.1 * STEP
+    # Replaying the episode with the same noise seed reproduces it exactly.
+    rng = np.random.default_rng(0)
+    labels.clear()
+    again, _ = record(env, policy, 1, seed=1, only_successes=False, execution_noise=noise)
+    np.testing.assert_array_equal([s.next_obs for s in again[0]], [s.next_obs for s in steps])
