@@ -62,6 +62,10 @@ class SimulatedHumanConfig:
             raise ConfigError("max_takeover_steps must be >= min_takeover_steps")
 
 
+def _gripper_mode(command: float) -> int:
+    return 1 if command >= 0.5 else -1 if command <= -0.5 else 0
+
+
 class SimulatedHuman:
     """Decides, per step, whether to intervene, and publishes the spacemouse stream."""
 
@@ -148,9 +152,17 @@ class SimulatedHuman:
         cfg = self.config
         view = env.view()
         # While only watching, ask a copy: the expert's timers (wait while closing) must not
-        # run on steps it does not command.
+        # run while the policy does something else with the gripper.
         expert = self._expert if self.active else copy.copy(self._expert)
         expert_action = expert(view)
+        if not self.active and (
+            getattr(expert, "phase", 0) != getattr(self._expert, "phase", 0)
+            or _gripper_mode(proposal[6]) == _gripper_mode(expert_action[6])
+        ):
+            # The policy reached the expert's next sub-goal itself, or does with the gripper
+            # what the expert would (its timers may run): follow its progress, or the person
+            # would judge the policy against a sub-goal it has already done.
+            self._expert = expert
         phase = getattr(self._expert, "phase", 0)
         self._tcp_history.append(view.tcp_pos.copy())
         del self._tcp_history[: -cfg.stuck_steps - 2]

@@ -1,4 +1,7 @@
-"""The simulated human rescues a policy that does nothing, through Zenoh, on the FR3 tasks."""
+"""The simulated human rescues a policy that does nothing, through Zenoh, on the FR3 tasks,
+and leaves a policy that does the task alone."""
+
+import contextlib
 
 import numpy as np
 import pytest
@@ -12,8 +15,9 @@ from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.tasks import make_task
 
 
-@pytest.mark.parametrize("task", ["drawer", "sockets"])
-def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonstrations(task):
+@contextlib.contextmanager
+def watched_env(task: str):
+    """(env, human, receiver): the FR3 task with the simulated human on loopback Zenoh."""
     port = free_port()
     human_session, env_session = open_session(listen=port), open_session(connect=port)
     config = InterventionConfig()
@@ -21,9 +25,38 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
     human = SimulatedHuman(human_session, SimulatedHumanConfig(), config, seed=0)
     assert human.wait_for_subscriber()
     env = InterventionWrapper(Fr3Env(make_task(task)), receiver, human=human)
-    spaces = SpaceAdapter(env.observation_space, env.action_space, -1)
-    buffers = MoRIBuffers(spaces.obs_dim, spaces.action_dim)
     try:
+        yield env, human, receiver
+    finally:
+        env.close()
+        human.close()
+        receiver.close()
+        env_session.close()
+        human_session.close()
+
+
+@pytest.mark.parametrize("task", ["drawer", "sockets"])
+def test_a_policy_that_does_the_task_itself_is_never_interrupted(task):
+    with watched_env(task) as (env, human, _):
+        env.reset(seed=2)
+        policy = env.unwrapped.task.expert(np.random.default_rng(7))
+        intervened = []
+        while True:
+            _, _, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
+            intervened.append(info["intervened"])
+            if terminated or truncated:
+                break
+        assert info["is_success"]
+        # The person follows the policy's progress through the sub-goals and never steps in.
+        assert human.takeovers == 0 and not any(intervened)
+        assert human._expert.phase == policy.phase
+
+
+@pytest.mark.parametrize("task", ["drawer", "sockets"])
+def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonstrations(task):
+    with watched_env(task) as (env, human, receiver):
+        spaces = SpaceAdapter(env.observation_space, env.action_space, -1)
+        buffers = MoRIBuffers(spaces.obs_dim, spaces.action_dim)
         obs, _ = env.reset(seed=1)
         idle = np.zeros(7, np.float32)  # the deliberately bad policy: it never moves
         episode, events = [], []
@@ -61,9 +94,3 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
             buffers.demo.action[: len(marked)], [t.action for t in marked]
         )
         assert receiver.counters["accepted"] == len(episode) and receiver.counters["late"] == 0
-    finally:
-        env.close()
-        human.close()
-        receiver.close()
-        env_session.close()
-        human_session.close()

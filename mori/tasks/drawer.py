@@ -55,11 +55,27 @@ def yaw_of(R: np.ndarray) -> float:
     return math.atan2(R[1, 0], R[0, 0])
 
 
+def square_yaw(q_wxyz: np.ndarray) -> float:
+    """Yaw of a block with a square footprint, wrapped to its 90-degree symmetry."""
+    yaw = 2.0 * math.atan2(q_wxyz[3], q_wxyz[0])
+    return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def grasp_yaw_error(q_wxyz: np.ndarray, view: SimView) -> float:
+    """Turn about world z that aligns the pointing-down hand with the block's faces."""
+    e = square_yaw(q_wxyz) - yaw_of(view.tcp_rot @ R_DOWN.T)
+    return (e + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
 class DrawerTask(Task):
     name = "drawer"
     max_steps = 300
     workspace = WorkspaceBox(low=(0.28, -0.25, 0.03), high=(0.75, 0.25, 0.5))
-    object_state_dim = 3 + 4 + 1 + 3
+    object_state_dim = 3 + 4 + 1 + 3 + 3 + 3 + 1
+    """Block position and quaternion (xyzw), drawer opening, handle-bar position; then the
+    block and the bar relative to the TCP and the grasp yaw error (the block's yaw about the
+    TCP's, wrapped to its square's symmetry, [-pi/4, pi/4)): what a policy must otherwise learn
+    to subtract from 20 demonstrations."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
@@ -165,7 +181,18 @@ class DrawerTask(Task):
 
     def object_state(self, view: SimView) -> np.ndarray:
         p, q = self.block_pose(view.data)
-        return np.r_[p, q[1:], q[0], self.opening(view.data), self.bar_pos(view.data)]
+        bar = self.bar_pos(view.data)
+        tcp = view.tcp_pos
+        return np.r_[
+            p,
+            q[1:],
+            q[0],
+            self.opening(view.data),
+            bar,
+            p - tcp,
+            bar - tcp,
+            grasp_yaw_error(q, view),
+        ]
 
     def block_in_drawer(self, data) -> bool:
         p, _ = self.block_pose(data)
@@ -230,8 +257,7 @@ class DrawerExpert(ScriptedExpert):
                 target = (view.tcp_pos[0], 0.0, bar[2] + 0.12)
                 if view.tcp_pos[2] > bar[2] + 0.1:
                     self.phase = 4
-                    yaw = 2.0 * math.atan2(block_q[3], block_q[0])
-                    self.yaw = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+                    self.yaw = square_yaw(block_q)
                     continue
                 return self._toward(view, target, 0.0, close)
             if ph == 4:  # above the block, open, yaw aligned
