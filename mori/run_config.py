@@ -30,7 +30,6 @@ from mori.sim_human import SimulatedHumanConfig
 ALGOS = ("mori", "bc", "rl", "mori-noreg", "conrft", "mori-dqn")
 NOT_BUILT = {
     "conrft": "the ConRFT baseline (Cal-QL offline, single BC+Q policy) is not built yet",
-    "mori-dqn": "the DQN gripper ablation is not built yet",
 }
 
 
@@ -39,7 +38,8 @@ class RunSection:
     task: str = "drawer"
     algo: str = "mori"
     """mori (default), bc (the BC expert alone), rl (SAC with the BC regulariser, no gate),
-    mori-noreg (MoRI without the BC regulariser)."""
+    mori-noreg (MoRI without the BC regulariser), mori-dqn (the gripper by DQN instead of DBC),
+    conrft (not built yet)."""
     seed: int = 0
     arm: str = "sim"
     demos: int = 20
@@ -91,6 +91,8 @@ class TrainConfig:
         agent = self.agent
         if self.run.algo == "mori-noreg":
             agent = dataclasses.replace(agent, bc_regularizer=0.0)
+        elif self.run.algo == "mori-dqn":
+            agent = dataclasses.replace(agent, gripper_learner="dqn")
         return dataclasses.replace(self.learner, agent=agent, seed=self.run.seed)
 
     def scaled(self, budget: float) -> TrainConfig:

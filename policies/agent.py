@@ -96,6 +96,11 @@ class MoRIConfig:
     """Critic updates per Stage II update (update-to-data ratio of the critic)."""
     image_shift: int = 4
     """DrQ random-shift padding, pixels."""
+    gripper_learner: str = "dbc"
+    """dbc: discrete BC of the gripper mode on D_bc (eq. 4, the paper's); dqn: a Q-function over
+    the three modes trained by TD on D_rl (the ablation of the paper's Table 4)."""
+    dqn_epsilon: float = 0.1
+    """epsilon-greedy exploration of the DQN gripper when acting stochastically."""
 
     def __post_init__(self) -> None:
         if self.critic_ensemble < 2:
@@ -108,6 +113,10 @@ class MoRIConfig:
             raise ConfigError("discount must be in [0, 1)")
         if self.utd < 1 or self.value_samples < 1:
             raise ConfigError("utd and value_samples must be >= 1")
+        if self.gripper_learner not in ("dbc", "dqn"):
+            raise ConfigError(f"gripper_learner must be dbc or dqn, got {self.gripper_learner!r}")
+        if not 0.0 <= self.dqn_epsilon <= 1.0:
+            raise ConfigError("dqn_epsilon must be in [0, 1]")
 
 
 @flax.struct.dataclass
@@ -134,6 +143,8 @@ class MoRIState:
     params: dict[str, Any]
     target_critic: Any
     target_encoder: Any
+    target_gripper: Any
+    """Polyak target of the gripper head (used by the DQN gripper only)."""
     opt: dict[str, Any]
     rng: jax.Array
     steps: dict[str, jax.Array]
@@ -238,6 +249,7 @@ class MoRIAgent:
             params=params,
             target_critic=params["critic"],
             target_encoder=params["encoder"],
+            target_gripper=params["gripper"],
             opt={h: self.tx[h].init(params[h]) for h in HEADS},
             rng=keys[6],
             steps={h: jnp.zeros((), jnp.int32) for h in HEADS},
@@ -289,6 +301,11 @@ class MoRIAgent:
         logits = self.gripper.apply({"params": params["gripper"]}, feat)
         if deterministic:
             grip = jnp.argmax(logits, axis=-1)
+        elif self.config.gripper_learner == "dqn":  # epsilon-greedy on the modes' Q-values
+            k_e, k_m = jax.random.split(k_g)
+            explore = jax.random.bernoulli(k_e, self.config.dqn_epsilon, logits.shape[:-1])
+            uniform = jax.random.randint(k_m, logits.shape[:-1], 0, logits.shape[-1])
+            grip = jnp.where(explore, uniform, jnp.argmax(logits, axis=-1))
         else:
             grip = jax.random.categorical(k_g, logits, axis=-1)
         weights = self.gate.apply({"params": params["gate"]}, feat)
@@ -393,6 +410,24 @@ class MoRIAgent:
         loss, grads = jax.value_and_grad(loss_fn)(state.params["gripper"])
         return self._apply(state, "gripper", grads), {"dbc_loss": loss}
 
+    def _dqn_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
+        """The ablation's gripper: one TD step of Q(s, mode), then its Polyak target."""
+        cfg = self.config
+        next_images = self._augment(rng, batch.next_images)
+        next_feat = self.features(state.target_encoder, batch.next_obs, next_images)
+        next_q = self.gripper.apply({"params": state.target_gripper}, next_feat)
+
+        def loss_fn(gripper_params):
+            q = self.gripper.apply({"params": gripper_params}, feat)
+            return losses.dqn_gripper_loss(
+                q, batch.gripper, batch.reward, batch.done, next_q, cfg.discount
+            )
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.params["gripper"])
+        state = self._apply(state, "gripper", grads)
+        target = optax.incremental_update(state.params["gripper"], state.target_gripper, cfg.polyak)
+        return state.replace(target_gripper=target), {"dqn_loss": loss}
+
     def _awac_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
         cfg = self.config
         p = state.params
@@ -489,7 +524,10 @@ class MoRIAgent:
         feat = self._detached_features(state, demo, k_f)
         state, m_bc = self._bc_step(state, demo, feat, k_bc)
         m_bc.pop("_heads")
-        state, m_g = self._dbc_step(state, demo, feat)
+        if self.config.gripper_learner == "dqn":
+            state, m_g = self._dqn_step(state, demo, feat, k_f)
+        else:
+            state, m_g = self._dbc_step(state, demo, feat)
         state, m_a = self._awac_step(state, demo, feat, k_aw)
         return state, {**m_c, **m_bc, **m_g, **m_a}
 
@@ -522,7 +560,10 @@ class MoRIAgent:
         state, m_a = self._sac_step(state, rl_batch, feat_rl, k_sac)
         feat_bc = self._detached_features(state, bc_batch, k_fb)
         state, m_bc = self._bc_step(state, bc_batch, feat_bc, k_bc)
-        state, m_g = self._dbc_step(state, bc_batch, feat_bc)
+        if cfg.gripper_learner == "dqn":  # TD on D_rl, where the rewards are
+            state, m_g = self._dqn_step(state, rl_batch, feat_rl, k_f)
+        else:
+            state, m_g = self._dbc_step(state, bc_batch, feat_bc)
         state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_heads"))
         return state, {**m_c, **m_a, **m_bc, **m_g, **m_gate}
 

@@ -92,6 +92,21 @@ def dbc_loss(logits: jax.Array, label: jax.Array) -> jax.Array:
     return -jnp.mean(jnp.take_along_axis(log_p, label[..., None], axis=-1)[..., 0])
 
 
+def dqn_gripper_loss(
+    q: jax.Array,
+    mode: jax.Array,
+    reward: jax.Array,
+    done: jax.Array,
+    next_q_target: jax.Array,
+    discount: float,
+) -> jax.Array:
+    """The DQN gripper of the ablation: E (Q(s, m) - (r + gamma (1 - done) max_m' Qbar(s', m')))^2
+    over the three gripper modes, ``q`` and ``next_q_target`` (B, 3), ``mode`` (B,)."""
+    y = reward + discount * (1.0 - done) * jnp.max(next_q_target, axis=-1)
+    q_m = jnp.take_along_axis(q, mode[..., None], axis=-1)[..., 0]
+    return jnp.mean((q_m - jax.lax.stop_gradient(y)) ** 2)
+
+
 def moe_gate_loss(
     weights: jax.Array,
     sigma_bc: jax.Array,

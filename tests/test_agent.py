@@ -201,3 +201,38 @@ def test_random_shift_moves_images_by_at_most_the_pad():
         ys, xs = np.nonzero(shifted[k, 0, :, :, 0])
         assert len(ys) == 1 and abs(ys[0] - 8) <= 2 and abs(xs[0] - 8) <= 2
     assert not all(np.array_equal(shifted[0], shifted[k]) for k in range(1, 4))
+
+
+def test_the_dqn_gripper_learns_which_mode_pays_and_tracks_its_target():
+    agent = MoRIAgent(
+        OBS, ACT, MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16), gripper_learner="dqn")
+    )
+    state = agent.init(jax.random.PRNGKey(11))
+    # One-step episodes, every state tried with all three modes: closing pays 1, the others 0
+    # (done, so no bootstrap).
+    base = _batch(12)
+    modes = jnp.tile(jnp.arange(3, dtype=jnp.int32), B)
+    batch = jax.tree.map(lambda x: jnp.repeat(x, 3, axis=0), base).replace(
+        gripper=modes,
+        reward=jnp.asarray(modes == CLOSE, jnp.float32),
+        done=jnp.ones(3 * B, jnp.float32),
+    )
+    first, metrics = agent.offline_update(state, batch)
+    assert "dqn_loss" in metrics and "dbc_loss" not in metrics
+    tau = agent.config.polyak
+    for t_new, t_old, p in zip(
+        jax.tree.leaves(first.target_gripper),
+        jax.tree.leaves(state.target_gripper),
+        jax.tree.leaves(first.params["gripper"]),
+        strict=True,
+    ):
+        np.testing.assert_allclose(t_new, (1 - tau) * t_old + tau * p, rtol=1e-6, atol=1e-7)
+    stacked = jax.tree.map(lambda x: jnp.stack([x] * 200), batch)
+    trained, _ = agent.offline_scan(first, stacked)
+    out = agent.act(trained.params, batch.obs, jax.random.PRNGKey(0))
+    assert np.all(np.asarray(out.gripper) == CLOSE)
+    # Acting stochastically explores: epsilon-greedy picks other modes now and then.
+    obs = jnp.broadcast_to(batch.obs[0], (2000, OBS))
+    noisy = agent.act(trained.params, obs, jax.random.PRNGKey(1), deterministic=False)
+    other = float(np.mean(np.asarray(noisy.gripper) != CLOSE))
+    assert other == pytest.approx(agent.config.dqn_epsilon * 2 / 3, abs=0.03)

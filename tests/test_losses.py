@@ -169,3 +169,23 @@ def test_moe_gate_loss_eq7_four_terms(rng):
         )[0]
 
     check(jfn, ref, logits)
+
+
+def test_dqn_gripper_loss_is_the_one_step_td_error(rng):
+    q = jnp.asarray(rng.normal(size=(5, 3)), jnp.float32)
+    next_q = jnp.asarray(rng.normal(size=(5, 3)), jnp.float32)
+    mode = jnp.asarray([0, 1, 2, 1, 0])
+    reward = jnp.asarray(rng.uniform(size=5), jnp.float32)
+    done = jnp.asarray([0, 0, 1, 0, 1], jnp.float32)
+    expected = np.mean(
+        [
+            (
+                float(q[i, int(mode[i])])
+                - (float(reward[i]) + 0.9 * (1 - float(done[i])) * float(np.max(next_q[i])))
+            )
+            ** 2
+            for i in range(5)
+        ]
+    )
+    got = losses.dqn_gripper_loss(q, mode, reward, done, next_q, 0.9)
+    assert float(got) == pytest.approx(expected, rel=1e-5)

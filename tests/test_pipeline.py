@@ -60,7 +60,7 @@ def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
 
 
 def test_baselines_not_built_yet_say_so(capsys, tmp_path):
-    for algo in ("conrft", "mori-dqn"):
+    for algo in ("conrft",):
         assert main(["train", "--algo", algo, "--runs-dir", str(tmp_path)]) == 2
         assert "not built yet" in capsys.readouterr().err
     assert main(["train", "--arm", "zenoh://127.0.0.1:7447/fr3", "--runs-dir", str(tmp_path)]) == 2
