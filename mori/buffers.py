@@ -11,6 +11,7 @@ intervention segment to the start of another.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,17 @@ class Transition:
     images: np.ndarray | None = None
     """(cameras, H, W, 3) uint8, or None."""
     next_images: np.ndarray | None = None
+    mc_return: float = 0.0
+    """Discounted return from this step to the end of its episode (Cal-QL's reference value)."""
+
+
+def with_mc_returns(episode: list[Transition], discount: float) -> list[Transition]:
+    """``episode`` with each step's discounted reward-to-go filled in."""
+    out, g = [], 0.0
+    for t in reversed(episode):
+        g = t.reward + discount * g
+        out.append(dataclasses.replace(t, mc_return=g))
+    return out[::-1]
 
 
 class ReplayBuffer:
@@ -62,6 +74,7 @@ class ReplayBuffer:
         self.reward = np.zeros(capacity, np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.done = np.zeros(capacity, np.float32)
+        self.mc_return = np.zeros(capacity, np.float32)
         self.intervened = np.zeros(capacity, bool)
         self.expert = np.zeros(capacity, np.int8)
         self.images = self.next_images = None
@@ -82,6 +95,7 @@ class ReplayBuffer:
         self.reward[i] = t.reward
         self.next_obs[i] = t.next_obs
         self.done[i] = float(t.done)
+        self.mc_return[i] = t.mc_return
         self.intervened[i] = t.intervened
         self.expert[i] = t.expert
         if self.images is not None:
@@ -105,6 +119,7 @@ class ReplayBuffer:
             "reward": self.reward[idx],
             "next_obs": self.next_obs[idx],
             "done": self.done[idx],
+            "mc_return": self.mc_return[idx],
         }
         if self.images is not None:
             out["images"] = self.images[idx]
@@ -120,6 +135,7 @@ class ReplayBuffer:
             "reward": self.reward[:n],
             "next_obs": self.next_obs[:n],
             "done": self.done[:n],
+            "mc_return": self.mc_return[:n],
             "intervened": self.intervened[:n],
             "expert": self.expert[:n],
             "meta": np.array([self.size, self.cursor, self.added, self.capacity]),
@@ -134,6 +150,7 @@ class ReplayBuffer:
             raise ConfigError("checkpointed buffer does not match this buffer's shape")
         for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
             getattr(self, key)[:size] = d[key]
+        self.mc_return[:size] = d.get("mc_return", 0.0)
         if self.images is not None:
             self.images[:size] = d["images"]
             self.next_images[:size] = d["next_images"]

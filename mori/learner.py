@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mori.buffers import HUMAN, MoRIBuffers, Transition
+from mori.buffers import HUMAN, MoRIBuffers, Transition, with_mc_returns
 from mori.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.errors import ConfigError
@@ -215,7 +215,7 @@ class MoRILearner:
 
     def add_demonstrations(self, episodes: list[list[Transition]]) -> None:
         for episode in episodes:
-            self.buffers.add_demonstration(episode)
+            self.buffers.add_demonstration(with_mc_returns(episode, self.config.agent.discount))
 
     def add_demonstration_file(self, path: Path) -> int:
         """Load a :mod:`mori.demos` file into D_demo; returns the number of episodes."""
@@ -249,6 +249,7 @@ class MoRILearner:
             done=d["done"],
             images=d.get("images"),
             next_images=d.get("next_images"),
+            mc_return=d["mc_return"],
         )
 
     def _stacked(self, sampler, n: int) -> Batch:
@@ -416,7 +417,9 @@ class MoRILearner:
             if telemetry is not None:
                 telemetry(None)
         if train:
-            self.buffers.add_online_episode(transitions, success)
+            self.buffers.add_online_episode(
+                with_mc_returns(transitions, self.config.agent.discount), success
+            )
             self.counters["episodes"] += 1
         return EpisodeResult(
             transitions, success, len(transitions), total, interventions, rl_steps, policy_steps

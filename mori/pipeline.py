@@ -31,7 +31,14 @@ from mori.run_config import NOT_BUILT, TrainConfig
 from mori.sim_human import SimulatedHuman
 from mori.tasks import make_task
 
-FORCE_EXPERT = {"mori": None, "mori-noreg": None, "mori-dqn": None, "bc": 0, "rl": 1}
+FORCE_EXPERT = {
+    "mori": None,
+    "mori-noreg": None,
+    "mori-dqn": None,
+    "conrft": None,
+    "bc": 0,
+    "rl": 1,
+}
 CONVERGED = 0.95
 """Evaluation success rate at which a run counts as converged (steps-to-converge)."""
 

@@ -28,9 +28,7 @@ from mori.policies.agent import MoRIConfig
 from mori.sim_human import SimulatedHumanConfig
 
 ALGOS = ("mori", "bc", "rl", "mori-noreg", "conrft", "mori-dqn")
-NOT_BUILT = {
-    "conrft": "the ConRFT baseline (Cal-QL offline, single BC+Q policy) is not built yet",
-}
+NOT_BUILT: dict[str, str] = {}
 
 
 @dataclass(frozen=True)
@@ -39,7 +37,7 @@ class RunSection:
     algo: str = "mori"
     """mori (default), bc (the BC expert alone), rl (SAC with the BC regulariser, no gate),
     mori-noreg (MoRI without the BC regulariser), mori-dqn (the gripper by DQN instead of DBC),
-    conrft (not built yet)."""
+    conrft (ConRFT: Cal-QL offline, one consistency policy on BC + Q, continuous gripper)."""
     seed: int = 0
     arm: str = "sim"
     demos: int = 20
@@ -93,7 +91,11 @@ class TrainConfig:
             agent = dataclasses.replace(agent, bc_regularizer=0.0)
         elif self.run.algo == "mori-dqn":
             agent = dataclasses.replace(agent, gripper_learner="dqn")
-        return dataclasses.replace(self.learner, agent=agent, seed=self.run.seed)
+        learner = self.learner
+        if self.run.algo == "conrft":  # one policy, the gripper a continuous action dimension
+            agent = dataclasses.replace(agent, algorithm="conrft")
+            learner = dataclasses.replace(learner, gripper_index=None)
+        return dataclasses.replace(learner, agent=agent, seed=self.run.seed)
 
     def scaled(self, budget: float) -> TrainConfig:
         """The same run at ``budget`` (0, 1] of its data and compute, for a quick look."""

@@ -101,6 +101,22 @@ class MoRIConfig:
     the three modes trained by TD on D_rl (the ablation of the paper's Table 4)."""
     dqn_epsilon: float = 0.1
     """epsilon-greedy exploration of the DQN gripper when acting stochastically."""
+    algorithm: str = "mori"
+    """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`)."""
+    conrft_bc_weight_offline: float = 1.0
+    """ConRFT's beta in Stage I (the released value)."""
+    conrft_q_weight_offline: float = 0.1
+    """ConRFT's eta in Stage I."""
+    conrft_bc_weight_online: float = 0.5
+    conrft_q_weight_online: float = 1.0
+    calql_alpha: float = 1.0
+    """Weight of Cal-QL's calibrated conservative term (Stage I of ConRFT)."""
+    conrft_k_min: float = 0.002
+    """Smallest noise level of the consistency policy."""
+    conrft_k_max: float = 2.0
+    """Largest noise level, the one actions are generated from (actions lie in [-1, 1])."""
+    conrft_levels: int = 40
+    """Noise levels of the consistency policy's (Karras) schedule."""
 
     def __post_init__(self) -> None:
         if self.critic_ensemble < 2:
@@ -117,6 +133,10 @@ class MoRIConfig:
             raise ConfigError(f"gripper_learner must be dbc or dqn, got {self.gripper_learner!r}")
         if not 0.0 <= self.dqn_epsilon <= 1.0:
             raise ConfigError("dqn_epsilon must be in [0, 1]")
+        if self.algorithm not in ("mori", "conrft"):
+            raise ConfigError(f"algorithm must be mori or conrft, got {self.algorithm!r}")
+        if not 0 < self.conrft_k_min < self.conrft_k_max or self.conrft_levels < 2:
+            raise ConfigError("ConRFT needs 0 < conrft_k_min < conrft_k_max and >= 2 levels")
 
 
 @flax.struct.dataclass
@@ -136,6 +156,8 @@ class Batch:
     images: jax.Array | None = None
     """(B, cameras, H, W, 3) uint8, or None."""
     next_images: jax.Array | None = None
+    mc_return: jax.Array | None = None
+    """(B,) discounted reward-to-go of each transition's episode (ConRFT's Cal-QL)."""
 
 
 @flax.struct.dataclass
@@ -378,13 +400,16 @@ class MoRIAgent:
         state = self._apply(state, "critic", g_critic)
         if has_encoder:  # the encoder learns from the critic only (DrQ)
             state = self._apply(state, "encoder", g_enc)
-        tau = cfg.polyak
+        return self._update_targets(state), {"critic_loss": loss, "q_mean": jnp.mean(q)}
+
+    def _update_targets(self, state: MoRIState) -> MoRIState:
+        """One Polyak step of the target critic and encoder."""
+        tau = self.config.polyak
         target_critic = optax.incremental_update(state.params["critic"], state.target_critic, tau)
         target_encoder = optax.incremental_update(
             state.params["encoder"], state.target_encoder, tau
         )
-        state = state.replace(target_critic=target_critic, target_encoder=target_encoder)
-        return state, {"critic_loss": loss, "q_mean": jnp.mean(q)}
+        return state.replace(target_critic=target_critic, target_encoder=target_encoder)
 
     def _detached_features(self, state: MoRIState, batch: Batch, rng):
         images = self._augment(rng, batch.images)
@@ -584,6 +609,10 @@ class MoRIAgent:
 @functools.lru_cache(maxsize=8)
 def shared_agent(obs_dim: int, action_dim: int, config: MoRIConfig) -> MoRIAgent:
     """One agent (and so one set of compiled functions) per (sizes, config) in a process."""
+    if config.algorithm == "conrft":
+        from mori.policies.conrft import ConRFTAgent
+
+        return ConRFTAgent(obs_dim, action_dim, config)
     return MoRIAgent(obs_dim, action_dim, config)
 
 

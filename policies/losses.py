@@ -107,6 +107,19 @@ def dqn_gripper_loss(
     return jnp.mean((q_m - jax.lax.stop_gradient(y)) ** 2)
 
 
+def calql_penalty(
+    q_pi: jax.Array, q_data: jax.Array, mc_return: jax.Array, alpha: float
+) -> jax.Array:
+    """Cal-QL's conservative term: alpha (E_{a~pi} max(Q(s, a), V_mc(s)) - E_D Q(s, a)).
+
+    ``q_pi`` is (samples, ensemble, B) at policy actions, ``q_data`` (ensemble, B) at the data's;
+    summed over ensemble members like the TD loss. The max with the Monte-Carlo return keeps
+    the policy's values from being pushed below what the data's behaviour achieved.
+    """
+    calibrated = jnp.maximum(q_pi, mc_return)
+    return alpha * jnp.sum(jnp.mean(calibrated, axis=(0, -1)) - jnp.mean(q_data, axis=-1))
+
+
 def moe_gate_loss(
     weights: jax.Array,
     sigma_bc: jax.Array,

@@ -59,10 +59,7 @@ def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
         run_config.parse_override("discount=0.9")
 
 
-def test_baselines_not_built_yet_say_so(capsys, tmp_path):
-    for algo in ("conrft",):
-        assert main(["train", "--algo", algo, "--runs-dir", str(tmp_path)]) == 2
-        assert "not built yet" in capsys.readouterr().err
+def test_an_arm_that_is_not_built_yet_says_so(capsys, tmp_path):
     assert main(["train", "--arm", "zenoh://127.0.0.1:7447/fr3", "--runs-dir", str(tmp_path)]) == 2
     assert "only the simulated arm" in capsys.readouterr().err
 
@@ -137,7 +134,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
 @pytest.mark.slow
 def test_experiments_write_the_four_tables(tmp_path, capsys):
     out = tmp_path / "xp"
-    argv = ["experiments", "--algos", "bc", "--seeds", "1", "--out", str(out), *TINY]
+    argv = ["experiments", "--algos", "conrft", "mori-dqn", "--seeds", "1", "--out", str(out)]
+    argv += TINY
     assert main([*argv, "--json"]) == 0
     tables = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(tables) == {
@@ -146,8 +144,10 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
         "Without BC regularisation",
         "DQN vs DBC gripper",
     }
-    row = tables["MoRI vs its sub-experts"]["bc"]
-    assert row["success (det)"]["n"] == 1 and 0 <= row["success (det)"]["mean"] <= 1
-    assert "not built yet" in tables["MoRI vs ConRFT"]["conrft"]
+    # Both baselines ran end to end: the one-policy ConRFT and the DQN-gripper ablation.
+    for table, algo in (("MoRI vs ConRFT", "conrft"), ("DQN vs DBC gripper", "mori-dqn")):
+        row = tables[table][algo]
+        assert row["success (det)"]["n"] == 1 and 0 <= row["success (det)"]["mean"] <= 1
+        assert row["demo ratio"]["mean"] > 0
     assert tables["MoRI vs its sub-experts"]["mori"] == "not run"
-    assert "| bc |" in (out / "experiments.md").read_text()
+    assert "| conrft |" in (out / "experiments.md").read_text()

@@ -1,0 +1,199 @@
+"""The ConRFT baseline (Chen et al., RSS 2025), as released, on MoRI's critic and buffers.
+
+One policy, no gate and no gripper expert: the gripper is the action's last, continuous
+dimension (>= 0.5 open, <= -0.5 close, else hold, as the environment reads it).
+
+- Policy: a consistency policy a = f(a^k, k | s), a^k ~ N(0, k^2 I), that maps a noisy action to
+  a clean one in one step; acting samples from the largest noise level K (z = 0 when
+  deterministic). f = c_skip(k) a^k + c_out(k) F(a^k, k, s) (the boundary condition f(a, eps) = a).
+- Its loss, the same in both stages with constant per-stage weights:
+  L_pi = beta L_BC + eta L_Q, L_BC = E ||f(a + k_m z, k_m | s) - a||^2 over demonstrated (s, a)
+  and a noise level k_m of the schedule, L_Q = -E Q(s, f(K z, K | s)).
+  Stage I: beta = 1.0, eta = 0.1 on D_demo; Stage II: beta = 0.5, eta = 1.0 on D_rl (half
+  D_replay, half D_demo: ConRFT's symmetric sampling).
+- Critic: Stage I is Cal-QL, 0.5 E (Q - y)^2 + alpha (E_{a~pi} max(Q(s, a), V_mc(s)) - E_D Q(s, a))
+  with V_mc the demonstration's discounted return-to-go; Stage II drops the conservative term.
+  y is MoRI's clipped double-Q target with a' ~ pi(s').
+
+The consistency policy and the critic are small MLPs on the state observation here; the paper's
+policy head sits on a frozen Octo encoder of camera images.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mori.policies import losses
+from mori.policies.agent import RL, ActOutput, Batch, MoRIAgent, MoRIConfig, MoRIState
+from mori.policies.networks import MLP
+
+SIGMA_DATA = 0.5
+"""Scale of the clean actions in the consistency parametrisation (actions lie in [-1, 1])."""
+
+
+def noise_levels(k_min: float, k_max: float, n: int, rho: float = 7.0) -> jnp.ndarray:
+    """The n noise levels of the Karras schedule from k_min to k_max."""
+    i = jnp.arange(n) / (n - 1)
+    return (k_min ** (1 / rho) + i * (k_max ** (1 / rho) - k_min ** (1 / rho))) ** rho
+
+
+def c_skip_out(k: jax.Array, k_min: float) -> tuple[jax.Array, jax.Array]:
+    """Consistency-model coefficients: c_skip(k_min) = 1 and c_out(k_min) = 0."""
+    skip = SIGMA_DATA**2 / ((k - k_min) ** 2 + SIGMA_DATA**2)
+    out = SIGMA_DATA * (k - k_min) / jnp.sqrt(SIGMA_DATA**2 + k**2)
+    return skip, out
+
+
+class ConsistencyPolicy(nn.Module):
+    """f(a^k, k | s): the clean action from a noisy one at noise level k."""
+
+    action_dim: int
+    hidden: Sequence[int] = (256, 256)
+    k_min: float = 0.002
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, noisy: jax.Array, k: jax.Array) -> jax.Array:
+        k = jnp.broadcast_to(k, noisy.shape[:-1])[..., None]
+        skip, out = c_skip_out(k, self.k_min)
+        c_in = 1.0 / jnp.sqrt(k**2 + SIGMA_DATA**2)
+        x = jnp.concatenate([obs, c_in * noisy, 0.25 * jnp.log(k)], axis=-1)
+        return skip * noisy + out * MLP(self.hidden, self.action_dim)(x)
+
+
+class ConRFTAgent(MoRIAgent):
+    """ConRFT's pure update and act functions, with the state layout of :class:`MoRIAgent`
+    (its BC ensemble, gate, gripper expert and temperature are carried but never used)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: MoRIConfig | None = None):
+        config = config or MoRIConfig(algorithm="conrft")
+        self.policy = ConsistencyPolicy(action_dim, config.hidden, config.conrft_k_min)
+        self.levels = noise_levels(config.conrft_k_min, config.conrft_k_max, config.conrft_levels)
+        super().__init__(obs_dim, action_dim, config)
+
+    def init(self, rng: jax.Array) -> MoRIState:
+        state = super().init(rng)
+        k_pi, rng = jax.random.split(state.rng)
+        a = jnp.zeros((1, self.action_dim))
+        params = dict(state.params)
+        params["actor"] = self.policy.init(k_pi, jnp.zeros((1, self.obs_dim)), a, 1.0)["params"]
+        return state.replace(
+            params=params,
+            opt={**state.opt, "actor": self.tx["actor"].init(params["actor"])},
+            rng=rng,
+        )
+
+    # -- the policy --
+
+    def sample(self, actor_params, feat, rng, *, deterministic: bool = False) -> jax.Array:
+        """One-step generation from the largest noise level, clipped into [-1, 1]."""
+        k_max = self.config.conrft_k_max
+        shape = (*feat.shape[:-1], self.action_dim)
+        z = jnp.zeros(shape) if deterministic else jax.random.normal(rng, shape)
+        a = self.policy.apply({"params": actor_params}, feat, k_max * z, k_max)
+        return jnp.clip(a, -1.0, 1.0)
+
+    def _policy_sample(self, actor_params, feat, rng):
+        # The critic's target action a' ~ pi(s'); a consistency policy has no log-probability.
+        a = self.sample(actor_params, feat, rng)
+        return a, jnp.zeros(a.shape[:-1]), a, jnp.zeros_like(a)
+
+    def _act(self, params, obs, rng, images=None, *, deterministic: bool = True) -> ActOutput:
+        feat = self.features(params["encoder"], self._normalized(params, obs), images)
+        action = self.sample(params["actor"], feat, rng, deterministic=deterministic)
+        q = jnp.min(self.critic.apply({"params": params["critic"]}, feat, action), axis=0)
+        batch_shape = action.shape[:-1]
+        zero = jnp.zeros(batch_shape)
+        return ActOutput(
+            action=action,
+            gripper=jnp.ones(batch_shape, jnp.int32),  # unused: the gripper is in the action
+            expert=jnp.full(batch_shape, RL, jnp.int32),
+            weights=jnp.stack([zero, zero + 1.0], axis=-1),
+            bc_action=action,
+            rl_action=action,
+            sigma_bc=zero,
+            sigma_rl=zero,
+            q_bc=q,
+            q_rl=q,
+        )
+
+    # -- the two losses --
+
+    def _calql_critic_step(self, state: MoRIState, batch: Batch, rng) -> tuple[MoRIState, dict]:
+        """Cal-QL: the TD loss plus the calibrated conservative term (Stage I only)."""
+        cfg = self.config
+        p = state.params
+        k_next, k_pi = jax.random.split(rng)
+        feat = self.features(p["encoder"], batch.obs)
+        next_feat = self.features(state.target_encoder, batch.next_obs)
+        next_a = self.sample(p["actor"], next_feat, k_next)
+        next_q = self.critic.apply({"params": state.target_critic}, next_feat, next_a)
+        y = losses.td_target(batch.reward, batch.done, next_q, cfg.discount)
+        n = cfg.value_samples
+        feat_n = jnp.broadcast_to(feat, (n, *feat.shape))
+        a_pi = jax.lax.stop_gradient(self.sample(p["actor"], feat_n, k_pi))
+
+        def loss_fn(critic_params):
+            q = self.critic.apply({"params": critic_params}, feat, batch.action)
+            q_pi = jax.vmap(lambda a: self.critic.apply({"params": critic_params}, feat, a))(a_pi)
+            td = 0.5 * losses.critic_loss(q, y)
+            penalty = losses.calql_penalty(q_pi, q, batch.mc_return, cfg.calql_alpha)
+            return td + penalty, (q, penalty)
+
+        (loss, (q, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(p["critic"])
+        state = self._apply(state, "critic", grads)
+        state = self._update_targets(state)
+        return state, {"critic_loss": loss, "calql_penalty": penalty, "q_mean": jnp.mean(q)}
+
+    def _policy_step(self, state: MoRIState, batch: Batch, rng, beta: float, eta: float):
+        cfg = self.config
+        feat = jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs))
+        k_m, k_z, k_pi = jax.random.split(rng, 3)
+        # A noise level of the schedule above the smallest for each demonstrated action.
+        m = jax.random.randint(k_m, batch.action.shape[:-1], 1, cfg.conrft_levels)
+        k = self.levels[m]
+        noisy = batch.action + k[..., None] * jax.random.normal(k_z, batch.action.shape)
+        critic = state.params["critic"]
+
+        def loss_fn(actor_params):
+            denoised = self.policy.apply({"params": actor_params}, feat, noisy, k)
+            bc = jnp.mean(jnp.sum((denoised - batch.action) ** 2, axis=-1))
+            a_pi = self.sample(actor_params, feat, k_pi)
+            q = jnp.mean(jnp.min(self.critic.apply({"params": critic}, feat, a_pi), axis=0))
+            return beta * bc - eta * q, (bc, q)
+
+        (loss, (bc, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["actor"])
+        state = self._apply(state, "actor", grads)
+        return state, {"actor_loss": loss, "bc_loss": bc, "q_pi": q}
+
+    # -- the two stages --
+
+    def _offline_update(self, state: MoRIState, demo: Batch) -> tuple[MoRIState, dict]:
+        """Stage I (Cal-ConRFT): Cal-QL critic, BC + Q policy (beta 1.0, eta 0.1) on D_demo."""
+        cfg = self.config
+        rng, k_c, k_pi = jax.random.split(state.rng, 3)
+        state = state.replace(rng=rng)
+        demo = self._normalized_batch(state, demo)
+        state, m_c = self._calql_critic_step(state, demo, k_c)
+        state, m_pi = self._policy_step(
+            state, demo, k_pi, cfg.conrft_bc_weight_offline, cfg.conrft_q_weight_offline
+        )
+        return state, {**m_c, **m_pi}
+
+    def _online_update(
+        self, state: MoRIState, bc_batch: Batch, rl_batch: Batch
+    ) -> tuple[MoRIState, dict]:
+        """Stage II (HIL-ConRFT): TD critic and BC + Q policy (beta 0.5, eta 1.0) on D_rl."""
+        cfg = self.config
+        del bc_batch  # ConRFT samples D_demo and D_replay symmetrically: that is D_rl
+        rng, k_c, k_pi = jax.random.split(state.rng, 3)
+        state = state.replace(rng=rng)
+        rl_batch = self._normalized_batch(state, rl_batch)
+        state, m_c = self._critic_step(state, rl_batch, k_c)
+        state, m_pi = self._policy_step(
+            state, rl_batch, k_pi, cfg.conrft_bc_weight_online, cfg.conrft_q_weight_online
+        )
+        return state, {**m_c, **m_pi}

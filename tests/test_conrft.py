@@ -1,0 +1,66 @@
+"""The ConRFT baseline: the consistency policy's boundary condition, Cal-QL's term, and that
+Stage I teaches the policy to denoise demonstrated actions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from pointmass import PointMassGrasp, demonstrations
+
+from mori.learner import LearnerConfig, MoRILearner
+from mori.policies import losses
+from mori.policies.agent import MoRIConfig
+from mori.policies.conrft import ConRFTAgent, c_skip_out, noise_levels
+
+
+def test_the_noise_schedule_and_the_boundary_condition():
+    levels = np.asarray(noise_levels(0.002, 2.0, 40))
+    assert levels[0] == pytest.approx(0.002) and levels[-1] == pytest.approx(2.0)
+    assert np.all(np.diff(levels) > 0)
+    skip, out = c_skip_out(jnp.asarray(0.002), 0.002)
+    assert float(skip) == pytest.approx(1.0) and float(out) == pytest.approx(0.0)
+    # So f(a, k_min | s) = a whatever the network's weights.
+    agent = ConRFTAgent(5, 3, MoRIConfig(hidden=(16, 16), gate_hidden=(8, 8), algorithm="conrft"))
+    state = agent.init(jax.random.PRNGKey(0))
+    a = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (4, 3)), jnp.float32)
+    obs = jnp.ones((4, 5))
+    f = agent.policy.apply({"params": state.params["actor"]}, obs, a, 0.002)
+    np.testing.assert_allclose(f, a, atol=1e-6)
+
+
+def test_calql_penalty_is_the_calibrated_conservative_gap(rng):
+    q_pi = rng.normal(size=(4, 2, 6)).astype(np.float32)
+    q_data = rng.normal(size=(2, 6)).astype(np.float32)
+    mc = rng.normal(size=6).astype(np.float32)
+    expected = 0.0
+    for i in range(2):  # per ensemble member, summed
+        calibrated = np.mean([[max(q_pi[s, i, b], mc[b]) for b in range(6)] for s in range(4)])
+        expected += calibrated - q_data[i].mean()
+    got = losses.calql_penalty(jnp.asarray(q_pi), jnp.asarray(q_data), jnp.asarray(mc), 2.0)
+    assert float(got) == pytest.approx(2.0 * expected, rel=1e-5)
+
+
+def test_stage_one_teaches_the_policy_to_denoise_demonstrated_actions():
+    agent_cfg = MoRIConfig(hidden=(64, 64), gate_hidden=(16, 16), algorithm="conrft")
+    cfg = LearnerConfig(agent=agent_cfg, batch_size=128, gripper_index=None, seed=0)
+    learner = MoRILearner(PointMassGrasp(), cfg)
+    learner.add_demonstrations(demonstrations(learner, 20, seed=0))
+    assert learner.buffers.demo.mc_return.max() == pytest.approx(1.0)  # the success step
+
+    def denoising_error(state) -> float:
+        d = learner.buffers.demo
+        obs = learner.agent._normalized(state.params, jnp.asarray(d.obs[: d.size]))
+        a = jnp.asarray(d.action[: d.size])
+        noisy = a + 0.5 * jax.random.normal(jax.random.PRNGKey(3), a.shape)
+        f = learner.agent.policy.apply({"params": state.params["actor"]}, obs, noisy, 0.5)
+        return float(jnp.mean(jnp.sum((f - a) ** 2, axis=-1)))
+
+    learner.pretrain(1)
+    before = denoising_error(learner.state)
+    metrics = learner.pretrain(600)
+    after = denoising_error(learner.state)
+    # The noise alone costs 3 * 0.25 = 0.75; the trained policy removes most of it (0.93 -> 0.20).
+    assert after < 0.3 * before and after < 0.25
+    assert np.isfinite(metrics["calql_penalty"]) and np.isfinite(metrics["q_pi"])
+    action, expert, _ = learner.policy_action(np.zeros(5, np.float32), deterministic=True)
+    assert action.shape == (3,) and expert == 1 and np.all(np.abs(action) <= 1.0)
