@@ -178,6 +178,8 @@ class ArmNode:
         self._poll_gripper()
         self._timeouts(now)
         s = self.backend.tick()
+        if getattr(self.backend, "fault", None) is not None and self.mode != FAULT:
+            self.mode = FAULT  # the robot stopped itself (a reflex); recover, then enable
         self.ticks += 1
         if self.ticks % max(1, round(1000 / self.config.state_hz)) == 0:
             self._publish_state(s)
@@ -187,6 +189,8 @@ class ArmNode:
     def run(self, duration_s: float | None = None) -> dict:
         """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt."""
         spin = self.config.pacing == "spin"
+        # A robot that paces the loop itself (its readOnce blocks until the next state).
+        robot_paced = getattr(self.backend, "paced", False)
         t0 = time.monotonic()
         deadline = t0
         last = t0
@@ -194,7 +198,9 @@ class ArmNode:
             while duration_s is None or time.monotonic() - t0 < duration_s:
                 deadline += self.backend.dt
                 now = time.monotonic()
-                if now < deadline:
+                if robot_paced:
+                    pass
+                elif now < deadline:
                     if spin:
                         while time.monotonic() < deadline:
                             pass
@@ -285,7 +291,15 @@ class ArmNode:
             self.mode = READY
         elif name == "recover":
             if self.mode == FAULT:
+                reason = getattr(self.backend, "fault", None) or "a fault"
+                recover = getattr(self.backend, "recover", None)
+                try:
+                    if recover is not None:
+                        recover()
+                except Exception as exc:  # the robot refused: stay in the fault, say why
+                    return CommandReply(False, self.mode, f"recovery failed: {exc}")
                 self.mode = STOPPED
+                return CommandReply(True, self.mode, f"recovered from {reason}")
         elif name == "home":
             if self.mode not in ENABLED:
                 return CommandReply(False, self.mode, "enable first")

@@ -19,12 +19,16 @@ from mori.arm_client import ZenohArm
 from mori.net.zenoh_session import free_port, open_session
 
 
-def run(trials: int = 10, pacing: str = "spin") -> dict:
+def run(trials: int = 10, pacing: str = "spin", robot_ip: str | None = None) -> dict:
+    """``robot_ip``: measure ``--backend franka`` against that robot (or a libfranka-protocol
+    simulator such as franka-sim) instead of the simulated arm."""
     duration_s = 8.0 + 0.8 * trials
     port = free_port()
     # -P: a mori/ folder in the working directory (a checkout) must not shadow the package.
     cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
     cmd += ["--pacing", pacing, "--duration", str(duration_s)]
+    if robot_ip is not None:
+        cmd += ["--backend", "franka", "--robot-ip", robot_ip]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     proc.stdout.readline()
     session = open_session(connect=port)

@@ -133,7 +133,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "node":
         from mori.tools import bench_node
 
-        result = bench_node.run(trials=args.trials, pacing=args.pacing)
+        result = bench_node.run(trials=args.trials, pacing=args.pacing, robot_ip=args.robot_ip)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
     _print_report(result, args.json)
@@ -259,19 +259,21 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
-    from mori.errors import ConfigError
-
-    if args.backend == "franka":
-        raise ConfigError(
-            "--backend franka (pylibfranka beside the robot) is not built yet; "
-            "--backend sim serves the simulated arm over the same protocol"
-        )
     from mori.arm_node import ArmNode, NodeConfig, SimBackend
+    from mori.errors import ConfigError
     from mori.net.zenoh_session import open_session
 
     config = NodeConfig(name=args.name, pacing=args.pacing)
+    if args.backend == "franka":
+        if not args.robot_ip:
+            raise ConfigError("--backend franka needs --robot-ip")
+        from mori.drivers.franka import FrankaBackend
+
+        backend = FrankaBackend(args.robot_ip, config.workspace)
+    else:
+        backend = SimBackend(config.workspace)
     session = open_session(listen=args.port, config_file=args.zenoh_config)
-    node = ArmNode(SimBackend(config.workspace), session, config)
+    node = ArmNode(backend, session, config)
     print(f"serving mori/arm/{args.name}/** on tcp/127.0.0.1:{args.port}", flush=True)
     try:
         result = node.run(duration_s=args.duration)
@@ -329,6 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
+    bench.add_argument(
+        "--robot-ip",
+        default=None,
+        help="node: measure --backend franka against this robot or libfranka-protocol simulator",
+    )
     bench.set_defaults(func=_cmd_bench)
 
     from mori.net.zenoh_session import SPACEMOUSE_PORT

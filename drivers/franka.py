@@ -1,0 +1,141 @@
+"""The real FR3 (or a libfranka-protocol simulator) as an arm-node backend, via ``pylibfranka``.
+
+The robot is the clock: ``readOnce`` blocks until the next 1 kHz state, so the node does not
+pace itself (``paced = True``). Each tick reads the state, runs our Cartesian impedance
+controller on the measured q, dq, and writes its torque (gravity excluded: the robot
+compensates it, as the simulated arm does). Only q and dq are read, so the backend does not
+depend on how a peer reports ``O_T_EE`` (joint-7 frame or TCP) or ``tau_J`` (with or without
+gravity): the TCP is our own Pinocchio model's.
+
+A reflex (``ControlException``: communication_constraints_violation after a stalled loop,
+a torque discontinuity, a joint limit...) ends torque control: the robot brakes, the backend
+keeps serving the last state and reports ``fault``; ``recover`` runs the robot's automatic
+error recovery and restarts torque control holding the measured pose.
+
+``pylibfranka`` is an optional dependency (``pip install 'mori[franka]'``); it cannot share a
+process with ``franky``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mori.control.controller import CartesianController, ControllerConfig
+from mori.control.model import Fr3Model
+from mori.control.trajectory import WorkspaceBox
+from mori.description import fr3
+from mori.errors import ConfigError
+
+# Collision thresholds (Nm per joint, N/Nm per Cartesian axis): libfranka's examples' values.
+TORQUE_THRESHOLDS = [20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0]
+FORCE_THRESHOLDS = [20.0, 20.0, 20.0, 25.0, 25.0, 25.0]
+
+
+@dataclass(frozen=True)
+class FrankaReading:
+    time: float
+    q: np.ndarray
+    dq: np.ndarray
+    gripper_width: float = 0.0
+
+
+def _import_pylibfranka():
+    try:
+        import pylibfranka
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ConfigError("--backend franka needs pylibfranka: pip install 'mori[franka]'") from exc
+    return pylibfranka
+
+
+class FrankaBackend:
+    """One FR3 in torque control at the robot's own 1 kHz."""
+
+    dt = 0.001
+    paced = True
+
+    def __init__(self, robot_ip: str, workspace: WorkspaceBox) -> None:
+        plf = _import_pylibfranka()
+        self._plf = plf
+        try:
+            self.robot = plf.Robot(robot_ip, plf.RealtimeConfig.kIgnore)
+        except plf.NetworkException as exc:
+            raise ConfigError(f"cannot reach the FR3 at {robot_ip}: {exc}") from exc
+        self.robot.set_collision_behavior(
+            TORQUE_THRESHOLDS, TORQUE_THRESHOLDS, FORCE_THRESHOLDS, FORCE_THRESHOLDS
+        )
+        self.controller = CartesianController(ControllerConfig(workspace=workspace))
+        home = Fr3Model()
+        home.update(fr3.Q_HOME, np.zeros(7))
+        self._home = (home.p_tcp.copy(), home.R_tcp.copy())
+        self.tau = np.zeros(7)
+        self.time = 0.0
+        self.fault: str | None = None
+        self.faults = 0
+        self._control = None
+        self._last = None
+        self._start()
+
+    def _start(self) -> None:
+        state = self.robot.read_once()
+        q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
+        self.controller.reset(q, dq, self.time)
+        self._last = FrankaReading(self.time, q, dq)
+        self._control = self.robot.start_torque_control()
+        self.tau = np.zeros(7)
+
+    def reset(self) -> None:
+        """Hold the measured pose (a real arm is not teleported home)."""
+        self.hold()
+
+    def tick(self) -> FrankaReading:
+        if self.fault is not None:
+            return self._last
+        plf = self._plf
+        try:
+            state, period = self._control.readOnce()
+            self.time += period.to_sec()
+            q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
+            self.tau = self.controller.tick(self.time, q, dq)
+            self._control.writeOnce(plf.Torques(self.tau.tolist()))
+        except plf.ControlException as exc:
+            self.fault, self.faults = str(exc), self.faults + 1
+            self.tau = np.zeros(7)
+            return self._last
+        self._last = FrankaReading(self.time, q, dq)
+        return self._last
+
+    def recover(self) -> None:
+        """The robot's automatic error recovery, then torque control again where it stands."""
+        if self.fault is None:
+            return
+        # libfranka allows one control at a time: the aborted one must be gone first.
+        self._control = None
+        self.robot.automatic_error_recovery()
+        self.fault = None
+        self._start()
+
+    @property
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.controller.model
+        return m.p_tcp, m.R_tcp
+
+    def set_target(self, p: np.ndarray, R: np.ndarray) -> bool:
+        return self.controller.set_target(p, R)
+
+    def hold(self) -> None:
+        p, R = self.pose
+        self.controller.set_target(p.copy(), R.copy())
+
+    def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._home
+
+    def move_gripper(self, width: float) -> None:
+        """The Franka Hand is not driven by this backend yet: its commands are ignored."""
+
+    def close(self) -> None:
+        try:
+            self.robot.stop()
+        finally:
+            self.controller.close()

@@ -1,0 +1,141 @@
+"""`mori node --backend franka` against the real libfranka protocol: franka-sim, a MuJoCo server
+of the FR3's network protocol that enforces its communication and motion limits and raises its
+reflexes, in its own virtual environment (it pins numpy 1.26 and mujoco < 3.3).
+
+The peer is found at $MORI_FRANKA_SIM_PYTHON or .franka-sim-venv/bin/python (`.ci/run` creates
+it from PyPI); without it, or without pylibfranka here, these tests are skipped and say why.
+libfranka always uses port 1337, so the tests in this file share one server.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mori.arm_client import ZenohArm
+from mori.description import fr3_mjcf
+from mori.net.zenoh_session import free_port, open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+PEER = Path(os.environ.get("MORI_FRANKA_SIM_PYTHON", ROOT / ".franka-sim-venv/bin/python"))
+
+pytestmark = [
+    pytest.mark.skipif(not PEER.exists(), reason=f"franka-sim is not installed at {PEER}"),
+    pytest.mark.xdist_group("franka-sim"),  # one server on the fixed libfranka port
+]
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def franka_sim():
+    pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
+    env = {**os.environ, "FR3_MJCF": str(fr3_mjcf())}
+    proc = subprocess.Popen(
+        [str(PEER), str(ROOT / "tests/peers/franka_sim_server.py"), "1337"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    if "ready" not in proc.stdout.readline():
+        _stop(proc)
+        pytest.skip("franka-sim did not start")
+    time.sleep(1.0)  # it prints before it listens
+    yield proc
+    _stop(proc)
+
+
+@pytest.fixture
+def node(franka_sim):
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--backend", "franka",
+         "--robot-ip", "127.0.0.1", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    line = proc.stdout.readline()
+    assert "serving" in line, proc.stderr.read()
+    yield proc, port
+    _stop(proc)
+
+
+def _client(port):
+    session = open_session(connect=port)
+    arm = ZenohArm(session)
+    arm.wait_state(10)
+    return session, arm
+
+
+def _wait(pred, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+def test_the_node_tracks_a_target_sequence_through_franka_sim_without_a_reflex(node):
+    _, port = node
+    session, arm = _client(port)
+    try:
+        assert arm.acquire().ok and arm.command("enable").ok
+        p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+        errors, t0 = [], time.monotonic()
+        # 15 s of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
+        while (t := time.monotonic() - t0) < 15.0:
+            w = 2 * np.pi * 0.1 * t
+            target = p0 + 0.04 * np.array([0.0, np.sin(w), 1.0 - np.cos(w)])
+            arm.send_target(target, q0)
+            time.sleep(0.02)
+            arm.poll()
+            if t > 1.0:
+                errors.append(np.linalg.norm(arm.tcp_pos - target))
+        assert arm.mode == "tracking", f"the node left tracking: {arm.mode}"
+        assert arm.status.counter("accepted") > 500
+        # Tracking lags a moving target by tens of ms; it stays within 1 cm.
+        assert np.max(errors) < 0.01, f"largest tracking error {np.max(errors):.4f} m"
+    finally:
+        arm.close()
+        session.close()
+
+
+def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(node):
+    proc, port = node
+    session, arm = _client(port)
+    try:
+        assert arm.acquire().ok and arm.command("enable").ok
+        # Freeze the node's process for 0.3 s: hundreds of lost command cycles.
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGCONT)
+        _wait(lambda: arm.poll() and arm.mode == "fault")
+        assert not arm.command("enable").ok  # recover first
+        reply = arm.command("recover", timeout_s=10.0)
+        assert reply.ok and "communication_constraints_violation" in reply.text, reply.text
+        assert arm.command("enable").ok
+        p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+        for k in range(25):  # moving again: 2.5 cm along x
+            arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
+            time.sleep(0.02)
+        time.sleep(0.15)
+        arm.poll()
+        np.testing.assert_allclose(arm.tcp_pos - p0, [0.025, 0, 0], atol=0.004)
+        assert arm.mode == "tracking"
+    finally:
+        arm.close()
+        session.close()
