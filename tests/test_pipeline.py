@@ -134,8 +134,7 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
 @pytest.mark.slow
 def test_experiments_write_the_four_tables(tmp_path, capsys):
     out = tmp_path / "xp"
-    argv = ["experiments", "--algos", "conrft", "mori-dqn", "--seeds", "1", "--out", str(out)]
-    argv += TINY
+    argv = ["experiments", "--algos", "conrft", "--seeds", "1", "--out", str(out), *TINY]
     assert main([*argv, "--json"]) == 0
     tables = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(tables) == {
@@ -144,10 +143,10 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
         "Without BC regularisation",
         "DQN vs DBC gripper",
     }
-    # Both baselines ran end to end: the one-policy ConRFT and the DQN-gripper ablation.
-    for table, algo in (("MoRI vs ConRFT", "conrft"), ("DQN vs DBC gripper", "mori-dqn")):
-        row = tables[table][algo]
-        assert row["success (det)"]["n"] == 1 and 0 <= row["success (det)"]["mean"] <= 1
-        assert row["demo ratio"]["mean"] > 0
+    # The one-policy ConRFT baseline ran end to end (mori-dqn differs from mori by a flag,
+    # tested in test_agent.py).
+    row = tables["MoRI vs ConRFT"]["conrft"]
+    assert row["success (det)"]["n"] == 1 and 0 <= row["success (det)"]["mean"] <= 1
+    assert row["demo ratio"]["mean"] > 0
     assert tables["MoRI vs its sub-experts"]["mori"] == "not run"
     assert "| conrft |" in (out / "experiments.md").read_text()

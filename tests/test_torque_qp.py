@@ -134,10 +134,13 @@ def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
         q, dq, tau_imp, tau_prev = _random_instance(rng, model)
         tau_imp *= 0.05  # mostly inside the box: both branches get exercised
         shortcuts, falls = fast.stats.box_optimal, full.stats.fallbacks
+        inexact = full.stats.inexact
         a = fast.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq).copy()
         b = full.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
-        # Where the shortcut claimed optimality, OSQP (when it converged) finds the same torque.
-        if fast.stats.box_optimal > shortcuts and full.stats.fallbacks == falls:
+        # Where the shortcut claimed optimality, OSQP (when it converged, within its time
+        # limit: a loaded machine stops it early) finds the same torque.
+        converged = full.stats.fallbacks == falls and full.stats.inexact == inexact
+        if fast.stats.box_optimal > shortcuts and converged:
             np.testing.assert_allclose(a, b, atol=2e-3)
             compared += 1
     assert compared > 150
