@@ -300,7 +300,11 @@ def _franka_hand_process(robot_ip: str, commands, states) -> None:  # pragma: no
 
 
 class FrankaHandGripper(Gripper):
-    """The Franka Hand through ``pylibfranka.Gripper``, in a child process of its own."""
+    """The Franka Hand through ``pylibfranka.Gripper``, in a child process of its own.
+
+    A grasp is libfranka's, with epsilon_inner 5 mm and epsilon_outer 8 cm: it counts as
+    holding when the fingers stop between ``width - 5 mm`` and ``width + 8 cm``.
+    """
 
     def __init__(self, robot_ip: str) -> None:
         ctx = mp.get_context("spawn")

@@ -19,6 +19,7 @@ import pytest
 
 from mori.arm_client import ZenohArm
 from mori.description import fr3_mjcf
+from mori.drivers.gripper import FrankaHandGripper
 from mori.net.zenoh_session import free_port, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +46,7 @@ def franka_sim():
     pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
     env = {**os.environ, "FR3_MJCF": str(fr3_mjcf())}
     proc = subprocess.Popen(
-        [str(PEER), str(ROOT / "tests/peers/franka_sim_server.py"), "1337"],
+        [str(PEER), str(ROOT / "tests/peers/franka_sim_server.py"), "1337", "--gripper"],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
@@ -139,3 +140,28 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(node):
     finally:
         arm.close()
         session.close()
+
+
+def _settle(hand, seconds=4.0):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        state = hand.state()
+        if not state.busy and state.error is None and time.monotonic() > deadline - 3.0:
+            return state
+        time.sleep(0.05)
+    return hand.state()
+
+
+def test_the_franka_hand_moves_and_grasps_without_blocking_the_caller(franka_sim):
+    hand = FrankaHandGripper("127.0.0.1")
+    try:
+        t0 = time.monotonic()
+        hand.move(0.03, speed=0.1)
+        assert time.monotonic() - t0 < 0.01  # the blocking libfranka call runs in a child
+        state = _settle(hand)
+        assert state.width == pytest.approx(0.03, abs=1e-3) and state.error is None
+        hand.grasp(0.0, speed=0.05, force=20.0)
+        state = _settle(hand)
+        assert state.width == pytest.approx(0.0, abs=1e-3) and state.grasped
+    finally:
+        hand.close()

@@ -1,8 +1,9 @@
 """Start franka-sim's server on loopback (its command line binds 0.0.0.0 and has no host option).
 
 Run with franka-sim's own interpreter (it pins numpy 1.26 and mujoco < 3.3):
-    FR3_MJCF=... python franka_sim_server.py PORT
-It prints "ready" once it listens, and serves until SIGTERM.
+    FR3_MJCF=... python franka_sim_server.py PORT [--gripper]
+``--gripper`` also serves a Franka Hand (kinematic, on libfranka's gripper port). It prints
+"ready" once it listens, and serves until SIGTERM.
 """
 
 import signal
@@ -16,7 +17,7 @@ def main() -> None:
     server = FrankaSimServer(
         host="127.0.0.1",
         port=port,
-        enable_gripper=False,
+        enable_gripper="--gripper" in sys.argv,
         enforce_comm_constraints=True,
         enforce_motion_limits=True,
     )
