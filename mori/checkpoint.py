@@ -91,7 +91,13 @@ def latest_checkpoint(directory: Path) -> Path:
 def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
     """(state, buffers, meta) of a checkpoint folder, the state shaped like ``template_state``."""
     path = Path(path)
-    state = flax.serialization.from_bytes(template_state, (path / "state.msgpack").read_bytes())
+    try:
+        state = flax.serialization.from_bytes(template_state, (path / "state.msgpack").read_bytes())
+    except ValueError as exc:  # a field added or removed since it was written
+        raise MoriError(
+            f"{path} does not match this version's agent state ({exc}): it was written by "
+            "another version of mori or for another configuration"
+        ) from exc
     with np.load(path / "buffers.npz") as z:
         buffers = {k: z[k] for k in z.files}
     meta = json.loads((path / "meta.json").read_text())

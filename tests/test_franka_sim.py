@@ -97,8 +97,8 @@ def test_the_node_tracks_a_target_sequence_through_franka_sim_without_a_reflex(n
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
         errors, t0 = [], time.monotonic()
-        # 15 s of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
-        while (t := time.monotonic() - t0) < 15.0:
+        # 30 s of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
+        while (t := time.monotonic() - t0) < 30.0:
             w = 2 * np.pi * 0.1 * t
             target = p0 + 0.04 * np.array([0.0, np.sin(w), 1.0 - np.cos(w)])
             arm.send_target(target, q0)
@@ -107,7 +107,7 @@ def test_the_node_tracks_a_target_sequence_through_franka_sim_without_a_reflex(n
             if t > 1.0:
                 errors.append(np.linalg.norm(arm.tcp_pos - target))
         assert arm.mode == "tracking", f"the node left tracking: {arm.mode}"
-        assert arm.status.counter("accepted") > 500
+        assert arm.status.counter("accepted") > 1000
         # Tracking lags a moving target by tens of ms; it stays within 1 cm.
         assert np.max(errors) < 0.01, f"largest tracking error {np.max(errors):.4f} m"
     finally:
