@@ -1,16 +1,21 @@
-"""`mori node --backend franka` against the real libfranka protocol: franka-sim, a MuJoCo server
-of the FR3's network protocol that enforces its communication and motion limits and raises its
-reflexes, in its own virtual environment (it pins numpy 1.26 and mujoco < 3.3).
+"""`mori node --backend franka` against the real libfranka protocol, two peers:
 
-The peer is found at $MORI_FRANKA_SIM_PYTHON or .franka-sim-venv/bin/python (`.ci/run` creates
-it from PyPI); without it, or without pylibfranka here, these tests are skipped and say why.
-libfranka always uses port 1337, so the tests in this file share one server.
+- franka-sim, a MuJoCo server of the FR3's network protocol that enforces its communication and
+  motion limits and raises its reflexes (it pins numpy 1.26 and mujoco < 3.3);
+- franky-sim, a permissive one (no limits; it reports tau_J with gravity and the hand's TCP as
+  O_T_EE, where franka-sim reports neither): the node must not depend on either quirk.
+
+Each lives in its own virtual environment, found at $MORI_FRANKA_SIM_PYTHON or
+.franka-sim-venv/bin/python and $MORI_FRANKY_SIM or .franky-sim-venv/bin/franky-sim (`.ci/run`
+creates them from PyPI); without one, or without pylibfranka here, its tests are skipped and say
+why. libfranka always uses port 1337, so the tests share one server at a time.
 """
 
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,12 +28,10 @@ from mori.drivers.gripper import FrankaHandGripper
 from mori.net.zenoh_session import free_port, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
-PEER = Path(os.environ.get("MORI_FRANKA_SIM_PYTHON", ROOT / ".franka-sim-venv/bin/python"))
+FRANKA_SIM = Path(os.environ.get("MORI_FRANKA_SIM_PYTHON", ROOT / ".franka-sim-venv/bin/python"))
+FRANKY_SIM = Path(os.environ.get("MORI_FRANKY_SIM", ROOT / ".franky-sim-venv/bin/franky-sim"))
 
-pytestmark = [
-    pytest.mark.skipif(not PEER.exists(), reason=f"franka-sim is not installed at {PEER}"),
-    pytest.mark.xdist_group("franka-sim"),  # one server on the fixed libfranka port
-]
+pytestmark = pytest.mark.xdist_group("franka-sim")  # one server on the fixed libfranka port
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -41,27 +44,41 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-@pytest.fixture(scope="module")
-def franka_sim():
-    pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
+def _start(name: str) -> subprocess.Popen:
+    if name == "franka-sim":
+        if not FRANKA_SIM.exists():
+            pytest.skip(f"franka-sim is not installed at {FRANKA_SIM}")
+        cmd = [str(FRANKA_SIM), str(ROOT / "tests/peers/franka_sim_server.py"), "1337", "--gripper"]
+        ready = "ready"
+    else:
+        if not FRANKY_SIM.exists():
+            pytest.skip(f"franky-sim is not installed at {FRANKY_SIM}")
+        cmd = [str(FRANKY_SIM), "-s", "mujoco", "--hostname", "127.0.0.1"]
+        ready = "Connect to the server"
     env = {**os.environ, "FR3_MJCF": str(fr3_mjcf())}
     proc = subprocess.Popen(
-        [str(PEER), str(ROOT / "tests/peers/franka_sim_server.py"), "1337", "--gripper"],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
-    if "ready" not in proc.stdout.readline():
+    # It announces itself within seconds (or exits: the loop ends at end of output).
+    if not any(ready in line for line in proc.stdout):
         _stop(proc)
-        pytest.skip("franka-sim did not start")
-    time.sleep(1.0)  # it prints before it listens
-    yield proc
+        pytest.skip(f"{name} did not start")
+    # Keep its output flowing (a full pipe would block the server).
+    threading.Thread(target=proc.stdout.read, daemon=True).start()
+    time.sleep(1.0)  # it announces itself before it listens
+    return proc
+
+
+@pytest.fixture(scope="module", params=["franka-sim", "franky-sim"])
+def peer(request):
+    pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
+    proc = _start(request.param)
+    yield request.param
     _stop(proc)
 
 
 @pytest.fixture
-def node(franka_sim):
+def node(peer):
     port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--backend", "franka",
@@ -90,7 +107,7 @@ def _wait(pred, timeout=5.0):
         time.sleep(0.01)
 
 
-def test_the_node_tracks_a_target_sequence_through_franka_sim_without_a_reflex(node):
+def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     _, port = node
     session, arm = _client(port)
     try:
@@ -115,7 +132,9 @@ def test_the_node_tracks_a_target_sequence_through_franka_sim_without_a_reflex(n
         session.close()
 
 
-def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(node):
+def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
+    if peer != "franka-sim":
+        pytest.skip(f"{peer} enforces no communication limits: a stall raises no reflex")
     proc, port = node
     session, arm = _client(port)
     try:
@@ -152,7 +171,9 @@ def _settle(hand, seconds=4.0):
     return hand.state()
 
 
-def test_the_franka_hand_moves_and_grasps_without_blocking_the_caller(franka_sim):
+def test_the_franka_hand_moves_and_grasps_without_blocking_the_caller(peer):
+    if peer != "franka-sim":
+        pytest.skip(f"the hand is tested against franka-sim's gripper server, not {peer}'s")
     hand = FrankaHandGripper("127.0.0.1")
     try:
         t0 = time.monotonic()
