@@ -91,6 +91,7 @@ class _Worker:
     def __init__(self, run, name: str) -> None:
         self._run = run
         self._queue: queue.Queue = queue.Queue(maxsize=1)
+        self._lock = threading.Lock()  # busy and the queue change together
         self._stop = threading.Event()
         self.busy = False
         self.error: str | None = None
@@ -98,12 +99,13 @@ class _Worker:
         self._thread.start()
 
     def submit(self, command: tuple) -> None:
-        try:
-            self._queue.get_nowait()  # superseded before it started
-        except queue.Empty:
-            pass
-        self.busy = True
-        self._queue.put_nowait(command)
+        with self._lock:
+            try:
+                self._queue.get_nowait()  # superseded before it started
+            except queue.Empty:
+                pass
+            self.busy = True
+            self._queue.put_nowait(command)
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -117,7 +119,8 @@ class _Worker:
             except Exception as exc:  # reported in state(), never raised into the loop
                 self.error = f"{type(exc).__name__}: {exc}"
             finally:
-                self.busy = not self._queue.empty()
+                with self._lock:
+                    self.busy = not self._queue.empty()
 
     def close(self) -> None:
         self._stop.set()
@@ -345,7 +348,8 @@ class FrankaHandGripper(Gripper):
         self._drain()
         if not self._proc.is_alive():
             return GripperState(self._state.width, error="the Franka Hand process exited")
-        return self._state
+        s = self._state
+        return GripperState(s.width, s.grasped, s.busy or self._pending > 0, s.error)
 
     def close(self) -> None:
         self._commands.put("close")

@@ -199,7 +199,8 @@ class ArmNode:
                 deadline += self.backend.dt
                 now = time.monotonic()
                 if robot_paced:
-                    pass
+                    if getattr(self.backend, "fault", None) is not None:
+                        time.sleep(self.backend.dt)  # the robot stopped: it paces nothing now
                 elif now < deadline:
                     if spin:
                         while time.monotonic() < deadline:

@@ -44,6 +44,15 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+def _raised_priority() -> None:
+    # Like the node, the simulated robot keeps its 1 kHz under the other tests' load where
+    # the machine allows it (CI runs as root; elsewhere this is a no-op).
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+    except OSError:
+        pass
+
+
 def _start(name: str) -> subprocess.Popen:
     if name == "franka-sim":
         if not FRANKA_SIM.exists():
@@ -57,7 +66,12 @@ def _start(name: str) -> subprocess.Popen:
         ready = "Connect to the server"
     env = {**os.environ, "FR3_MJCF": str(fr3_mjcf())}
     proc = subprocess.Popen(
-        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        cmd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_raised_priority,
     )
     # It announces itself within seconds (or exits: the loop ends at end of output).
     if not any(ready in line for line in proc.stdout):
@@ -161,11 +175,12 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         session.close()
 
 
-def _settle(hand, seconds=4.0):
+def _settle(hand, width, seconds=15.0):
+    """The hand's state once it reports ``width`` (within 1 mm) and no running command."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         state = hand.state()
-        if not state.busy and state.error is None and time.monotonic() > deadline - 3.0:
+        if not state.busy and abs(state.width - width) < 1e-3:
             return state
         time.sleep(0.05)
     return hand.state()
@@ -179,10 +194,10 @@ def test_the_franka_hand_moves_and_grasps_without_blocking_the_caller(peer):
         t0 = time.monotonic()
         hand.move(0.03, speed=0.1)
         assert time.monotonic() - t0 < 0.01  # the blocking libfranka call runs in a child
-        state = _settle(hand)
+        state = _settle(hand, 0.03)
         assert state.width == pytest.approx(0.03, abs=1e-3) and state.error is None
         hand.grasp(0.0, speed=0.05, force=20.0)
-        state = _settle(hand)
+        state = _settle(hand, 0.0)
         assert state.width == pytest.approx(0.0, abs=1e-3) and state.grasped
     finally:
         hand.close()

@@ -258,6 +258,17 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
     return 0
 
 
+def _raise_priority(nice: int) -> None:
+    """Run the robot's loop at a raised CPU priority where allowed: a loop starved for 20 ms
+    loses 20 command cycles and the FR3 stops with communication_constraints_violation."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except (PermissionError, OSError) as exc:
+        print(
+            f"mori node: could not set nice {nice} ({exc}); running unprioritised", file=sys.stderr
+        )
+
+
 def _cmd_node(args: argparse.Namespace) -> int:
     from mori.arm_node import ArmNode, NodeConfig, SimBackend
     from mori.errors import ConfigError
@@ -269,6 +280,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
             raise ConfigError("--backend franka needs --robot-ip")
         from mori.drivers.franka import FrankaBackend
 
+        _raise_priority(args.nice)
         backend = FrankaBackend(args.robot_ip, config.workspace)
     else:
         backend = SimBackend(config.workspace)
@@ -407,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     nd = sub.add_parser("node", help="serve the FR3 (simulated or real) over Zenoh at 1 kHz")
     nd.add_argument("--backend", choices=["sim", "franka"], default="sim", help="which arm")
     nd.add_argument("--robot-ip", default=None, help="franka: the robot's address")
+    nd.add_argument(
+        "--nice", type=int, default=-10, help="franka: the loop's CPU priority (where allowed)"
+    )
     nd.add_argument("--name", default="fr3", help="key: mori/arm/<name>/**")
     nd.add_argument("--port", type=int, default=7447, help="listen on tcp/127.0.0.1:PORT")
     nd.add_argument("--zenoh-config", type=Path, default=None, help="a Zenoh JSON5 file instead")
