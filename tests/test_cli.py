@@ -98,3 +98,14 @@ def test_a_missing_spacemouse_is_a_clear_error_not_a_traceback(capsys, tmp_path)
     assert main(["spacemouse", "--device", str(tmp_path / "hidraw9"), "--duration", "0.1"]) == 2
     err = capsys.readouterr().err
     assert "cannot open the SpaceMouse" in err and "hidraw9" in err
+
+
+@pytest.mark.xdist_group("franka-sim")  # with the tests that serve libfranka's port
+def test_the_franka_node_without_a_robot_is_a_clear_error(capsys):
+    assert main(["node", "--backend", "franka"]) == 2
+    assert "needs --robot-ip" in capsys.readouterr().err
+    pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
+    # No peer serves libfranka's port here (the franka-sim tests start theirs later, in this
+    # worker): refused at once.
+    assert main(["node", "--backend", "franka", "--robot-ip", "127.0.0.1", "--nice", "0"]) == 2
+    assert "cannot reach the FR3 at 127.0.0.1" in capsys.readouterr().err
