@@ -94,9 +94,18 @@ class NodeConfig:
 
 
 class SimBackend:
-    """The MuJoCo FR3 with our controller, one 1 ms tick per call."""
+    """The MuJoCo FR3 with our controller, one 1 ms tick per call.
+
+    The backend interface of :class:`ArmNode` (also :class:`mori.franka_backend.FrankaBackend`):
+    ``dt``, ``paced`` (the robot's own clock paces ``tick``), ``fault`` (the reason the robot
+    stopped itself, or None), ``recover()``, ``tick()``, ``pose``, ``set_target``, ``hold``,
+    ``home_pose``, ``move_gripper``, ``close``.
+    """
 
     dt = 0.001
+    paced = False
+    fault: str | None = None
+    """The simulated arm has no reflexes of its own (the environment's are in Fr3Env)."""
 
     def __init__(self, workspace: WorkspaceBox) -> None:
         self.driver = MujocoDriver(build_scene())
@@ -135,6 +144,9 @@ class SimBackend:
 
     def move_gripper(self, width: float) -> None:
         self.driver.move_gripper(width)
+
+    def recover(self) -> None:
+        """Nothing to recover from."""
 
     def close(self) -> None:
         self.controller.close()
@@ -178,7 +190,7 @@ class ArmNode:
         self._poll_gripper()
         self._timeouts(now)
         s = self.backend.tick()
-        if getattr(self.backend, "fault", None) is not None and self.mode != FAULT:
+        if self.backend.fault is not None and self.mode != FAULT:
             self.mode = FAULT  # the robot stopped itself (a reflex); recover, then enable
         self.ticks += 1
         if self.ticks % max(1, round(1000 / self.config.state_hz)) == 0:
@@ -190,7 +202,7 @@ class ArmNode:
         """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt."""
         spin = self.config.pacing == "spin"
         # A robot that paces the loop itself (its readOnce blocks until the next state).
-        robot_paced = getattr(self.backend, "paced", False)
+        robot_paced = self.backend.paced
         t0 = time.monotonic()
         deadline = t0
         last = t0
@@ -199,7 +211,7 @@ class ArmNode:
                 deadline += self.backend.dt
                 now = time.monotonic()
                 if robot_paced:
-                    if getattr(self.backend, "fault", None) is not None:
+                    if self.backend.fault is not None:
                         time.sleep(self.backend.dt)  # the robot stopped: it paces nothing now
                 elif now < deadline:
                     if spin:
@@ -292,11 +304,9 @@ class ArmNode:
             self.mode = READY
         elif name == "recover":
             if self.mode == FAULT:
-                reason = getattr(self.backend, "fault", None) or "a fault"
-                recover = getattr(self.backend, "recover", None)
+                reason = self.backend.fault or "a fault"
                 try:
-                    if recover is not None:
-                        recover()
+                    self.backend.recover()
                 except Exception as exc:  # the robot refused: stay in the fault, say why
                     return CommandReply(False, self.mode, f"recovery failed: {exc}")
                 self.mode = STOPPED

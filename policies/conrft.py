@@ -171,29 +171,37 @@ class ConRFTAgent(MoRIAgent):
 
     # -- the two stages --
 
+    def _stage_update(self, state: MoRIState, batch: Batch, critic_step, beta: float, eta: float):
+        """One critic step, then one BC + Q policy step, on a normalised ``batch``."""
+        rng, k_c, k_pi = jax.random.split(state.rng, 3)
+        state = state.replace(rng=rng)
+        batch = self._normalized_batch(state, batch)
+        state, m_c = critic_step(state, batch, k_c)
+        state, m_pi = self._policy_step(state, batch, k_pi, beta, eta)
+        return state, {**m_c, **m_pi}
+
     def _offline_update(self, state: MoRIState, demo: Batch) -> tuple[MoRIState, dict]:
         """Stage I (Cal-ConRFT): Cal-QL critic, BC + Q policy (beta 1.0, eta 0.1) on D_demo."""
         cfg = self.config
-        rng, k_c, k_pi = jax.random.split(state.rng, 3)
-        state = state.replace(rng=rng)
-        demo = self._normalized_batch(state, demo)
-        state, m_c = self._calql_critic_step(state, demo, k_c)
-        state, m_pi = self._policy_step(
-            state, demo, k_pi, cfg.conrft_bc_weight_offline, cfg.conrft_q_weight_offline
+        return self._stage_update(
+            state,
+            demo,
+            self._calql_critic_step,
+            cfg.conrft_bc_weight_offline,
+            cfg.conrft_q_weight_offline,
         )
-        return state, {**m_c, **m_pi}
 
     def _online_update(
         self, state: MoRIState, bc_batch: Batch, rl_batch: Batch
     ) -> tuple[MoRIState, dict]:
-        """Stage II (HIL-ConRFT): TD critic and BC + Q policy (beta 0.5, eta 1.0) on D_rl."""
+        """Stage II (HIL-ConRFT): TD critic and BC + Q policy (beta 0.5, eta 1.0) on D_rl.
+
+        ConRFT samples D_demo and D_replay symmetrically, which is D_rl; D_bc is unused."""
         cfg = self.config
-        del bc_batch  # ConRFT samples D_demo and D_replay symmetrically: that is D_rl
-        rng, k_c, k_pi = jax.random.split(state.rng, 3)
-        state = state.replace(rng=rng)
-        rl_batch = self._normalized_batch(state, rl_batch)
-        state, m_c = self._critic_step(state, rl_batch, k_c)
-        state, m_pi = self._policy_step(
-            state, rl_batch, k_pi, cfg.conrft_bc_weight_online, cfg.conrft_q_weight_online
+        return self._stage_update(
+            state,
+            rl_batch,
+            self._critic_step,
+            cfg.conrft_bc_weight_online,
+            cfg.conrft_q_weight_online,
         )
-        return state, {**m_c, **m_pi}

@@ -278,7 +278,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
     if args.backend == "franka":
         if not args.robot_ip:
             raise ConfigError("--backend franka needs --robot-ip")
-        from mori.drivers.franka import FrankaBackend
+        from mori.franka_backend import FrankaBackend
 
         _raise_priority(args.nice)
         backend = FrankaBackend(args.robot_ip, config.workspace)
