@@ -76,17 +76,20 @@ def test_unstepped_optimisers_keep_their_state(agent):
         assert int(newer.steps[head]) == int(new.steps[head]) + 1
 
 
+def _assert_polyak(target_new, target_old, params, agent) -> None:
+    """target_new = (1 - tau) target_old + tau params, leaf by leaf."""
+    tau = agent.config.polyak
+    for t_new, t_old, p in zip(
+        jax.tree.leaves(target_new), jax.tree.leaves(target_old), jax.tree.leaves(params),
+        strict=True,
+    ):  # fmt: skip
+        np.testing.assert_allclose(t_new, (1 - tau) * t_old + tau * p, rtol=1e-6, atol=1e-7)
+
+
 def test_target_network_is_a_polyak_average(agent):
     state = agent.init(jax.random.PRNGKey(0))
     new, _ = jax.jit(agent._critic_step)(state, _batch(5), jax.random.PRNGKey(1))
-    tau = agent.config.polyak
-    for t_new, t_old, p in zip(
-        jax.tree.leaves(new.target_critic),
-        jax.tree.leaves(state.target_critic),
-        jax.tree.leaves(new.params["critic"]),
-        strict=True,
-    ):
-        np.testing.assert_allclose(t_new, (1 - tau) * t_old + tau * p, rtol=1e-6, atol=1e-7)
+    _assert_polyak(new.target_critic, state.target_critic, new.params["critic"], agent)
 
 
 def test_hard_switch_eq8_is_exact():
@@ -219,14 +222,7 @@ def test_the_dqn_gripper_learns_which_mode_pays_and_tracks_its_target():
     )
     first, metrics = agent.offline_update(state, batch)
     assert "dqn_loss" in metrics and "dbc_loss" not in metrics
-    tau = agent.config.polyak
-    for t_new, t_old, p in zip(
-        jax.tree.leaves(first.target_gripper),
-        jax.tree.leaves(state.target_gripper),
-        jax.tree.leaves(first.params["gripper"]),
-        strict=True,
-    ):
-        np.testing.assert_allclose(t_new, (1 - tau) * t_old + tau * p, rtol=1e-6, atol=1e-7)
+    _assert_polyak(first.target_gripper, state.target_gripper, first.params["gripper"], agent)
     stacked = jax.tree.map(lambda x: jnp.stack([x] * 200), batch)
     trained, _ = agent.offline_scan(first, stacked)
     out = agent.act(trained.params, batch.obs, jax.random.PRNGKey(0))
