@@ -215,8 +215,9 @@ class Cia402Gripper(Gripper):
         deadline = time.monotonic() + cfg.timeout_s
         last, still = None, 0
         while True:
-            self._width = self._read_width()
+            # Status before position: a width read after "target reached" is the final one.
             status = self._status()
+            self._width = self._read_width()
             if status & SW_FAULT:
                 raise DriverError(f"the drive faulted: statusword {status:#06x}")
             if status & SW_TARGET_REACHED:

@@ -1,5 +1,7 @@
+import fcntl
 import os
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,11 @@ def pytest_configure(config) -> None:
     # One XLA compilation cache for the whole run, shared by the xdist workers (they inherit
     # the controller's environment): many tests jit the same update functions, and compiling
     # them is most of what those tests cost on two cores. It starts empty every run.
+    config.addinivalue_line(
+        "markers", "realtime: runs alone (no other test on the machine): it holds a 1 kHz loop"
+    )
+    if "MORI_TEST_LOCK_DIR" not in os.environ:
+        os.environ["MORI_TEST_LOCK_DIR"] = tempfile.mkdtemp(prefix="mori-test-locks-")
     if "MORI_TEST_JAX_CACHE" not in os.environ:
         os.environ["MORI_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="mori-jax-cache-")
     import jax
@@ -26,3 +33,47 @@ def pytest_configure(config) -> None:
     jax.config.update("jax_compilation_cache_dir", os.environ["MORI_TEST_JAX_CACHE"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _locks():
+    lock_dir = Path(os.environ["MORI_TEST_LOCK_DIR"])
+    return open(lock_dir / "gate", "a"), open(lock_dir / "machine", "a")
+
+
+@pytest.fixture(scope="module")
+def machine_alone():
+    """The whole machine for a module of ``realtime`` tests (see ``_machine_share``)."""
+    gate, machine = _locks()
+    with gate, machine:
+        fcntl.flock(gate, fcntl.LOCK_EX)  # no shared test starts from now on
+        fcntl.flock(machine, fcntl.LOCK_EX)  # and the running ones have ended
+        try:
+            yield
+        finally:
+            fcntl.flock(machine, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)
+
+
+@pytest.fixture(autouse=True)
+def _machine_share(request):
+    """A readers-writer lock across the xdist workers: ``realtime`` tests run alone.
+
+    On two cores a JAX test beside the 1 kHz node and the simulated robot costs the node its
+    cycles, and 20 lost cycles in a row are the robot's communication reflex. Other tests share
+    the machine; a realtime module takes it whole, once (waiting for the running tests to end
+    costs a core, so not once per test). The gate keeps a waiting realtime module from being
+    overtaken by the next shared test.
+    """
+    if request.node.get_closest_marker("realtime") is not None:
+        request.getfixturevalue("machine_alone")
+        yield
+        return
+    gate, machine = _locks()
+    with gate, machine:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(machine, fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(machine, fcntl.LOCK_UN)

@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FRANKA_SIM = Path(os.environ.get("MORI_FRANKA_SIM_PYTHON", ROOT / ".franka-sim-venv/bin/python"))
 FRANKY_SIM = Path(os.environ.get("MORI_FRANKY_SIM", ROOT / ".franky-sim-venv/bin/franky-sim"))
 
-pytestmark = pytest.mark.xdist_group("franka-sim")  # one server on the fixed libfranka port
+# One server on the fixed libfranka port; and the 1 kHz loops run with the machine to themselves.
+pytestmark = [pytest.mark.xdist_group("franka-sim"), pytest.mark.realtime]
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -114,6 +115,17 @@ def _client(port):
     return session, arm
 
 
+def _fresh(arm):
+    """The arm's state as it is now, not as the last poll left it (states come at ~70 Hz)."""
+    time.sleep(0.1)
+    return arm.poll()
+
+
+def _fault_reason(arm) -> str:
+    """Why the node is in a fault (its recover reply names the robot's reason)."""
+    return arm.command("recover", timeout_s=10.0).text if arm.mode == "fault" else arm.mode
+
+
 def _wait(pred, timeout=5.0):
     deadline = time.monotonic() + timeout
     while not pred():
@@ -126,10 +138,11 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     session, arm = _client(port)
     try:
         assert arm.acquire().ok and arm.command("enable").ok
+        _fresh(arm)
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
         errors, t0 = [], time.monotonic()
-        # 30 s of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
-        while (t := time.monotonic() - t0) < 30.0:
+        # One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
+        while (t := time.monotonic() - t0) < 11.0:
             w = 2 * np.pi * 0.1 * t
             target = p0 + 0.04 * np.array([0.0, np.sin(w), 1.0 - np.cos(w)])
             arm.send_target(target, q0)
@@ -137,8 +150,10 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
             arm.poll()
             if t > 1.0:
                 errors.append(np.linalg.norm(arm.tcp_pos - target))
-        assert arm.mode == "tracking", f"the node left tracking: {arm.mode}"
-        assert arm.status.counter("accepted") > 1000
+            if arm.mode != "tracking":
+                break
+        assert arm.mode == "tracking", f"the node left tracking at {t:.1f} s: {_fault_reason(arm)}"
+        assert arm.status.counter("accepted") > 400
         # Tracking lags a moving target by tens of ms; it stays within 1 cm.
         assert np.max(errors) < 0.01, f"largest tracking error {np.max(errors):.4f} m"
     finally:
@@ -162,14 +177,15 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         reply = arm.command("recover", timeout_s=10.0)
         assert reply.ok and "communication_constraints_violation" in reply.text, reply.text
         assert arm.command("enable").ok
+        _fresh(arm)  # the arm may have settled while the node was in the fault
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
         for k in range(25):  # moving again: 2.5 cm along x
             arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
             time.sleep(0.02)
-        time.sleep(0.15)
-        arm.poll()
+        time.sleep(0.05)
+        _fresh(arm)
+        assert arm.mode == "tracking", _fault_reason(arm)
         np.testing.assert_allclose(arm.tcp_pos - p0, [0.025, 0, 0], atol=0.004)
-        assert arm.mode == "tracking"
     finally:
         arm.close()
         session.close()

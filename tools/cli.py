@@ -120,7 +120,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import env_commands
 
         result = env_commands.bench_env(
-            args.task, steps=args.steps, seed=args.seed, random_episodes=args.random_episodes
+            args.task,
+            steps=args.steps,
+            seed=args.seed,
+            random_episodes=args.random_episodes,
+            expert_episodes=args.expert_episodes,
         )
     elif args.what == "learner":
         from mori.tools import bench_learner
@@ -340,6 +344,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="env: also run this many seeded episodes of a uniform random policy",
+    )
+    bench.add_argument(
+        "--expert-episodes",
+        type=int,
+        default=0,
+        help="env: also run this many seeded episodes of the task's scripted expert",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")

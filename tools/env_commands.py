@@ -48,7 +48,25 @@ def record_demos(
     }
 
 
-def bench_env(task: str, *, steps: int = 300, seed: int = 0, random_episodes: int = 0) -> dict:
+def _episode_success(env, policy, seed: int) -> bool:
+    obs, _ = env.reset(seed=seed)
+    while True:
+        obs, _, term, trunc, info = env.step(policy(obs))
+        if term or trunc:
+            return bool(info["is_success"])
+
+
+def bench_env(
+    task: str,
+    *,
+    steps: int = 300,
+    seed: int = 0,
+    random_episodes: int = 0,
+    expert_episodes: int = 0,
+) -> dict:
+    """Policy steps per second under a uniform random policy (one core), one offscreen frame's
+    cost, and the success rates of the random policy and the scripted expert over seeded
+    episodes (seeds ``seed``, ``seed + 1``, ...)."""
     env = Fr3Env(make_task(task))
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
@@ -62,15 +80,17 @@ def bench_env(task: str, *, steps: int = 300, seed: int = 0, random_episodes: in
     rate = done / (time.perf_counter() - t0)
     result = {"task": task, "env_steps_per_s": round(rate, 1), "render_ms": _render_ms(task)}
     if random_episodes > 0:
-        wins = 0
-        for episode in range(random_episodes):
-            env.reset(seed=seed + episode)
-            while True:
-                _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
-                if term or trunc:
-                    break
-            wins += bool(info["is_success"])
+        wins = sum(
+            _episode_success(env, lambda o: rng.uniform(-1, 1, 7).astype(np.float32), seed + k)
+            for k in range(random_episodes)
+        )
         result["random_success_rate"] = wins / random_episodes
+    if expert_episodes > 0:
+        wins = 0
+        for k in range(expert_episodes):
+            expert = env.task.expert(np.random.default_rng(seed + k))
+            wins += _episode_success(env, lambda o, ex=expert: ex(env.view()), seed + k)
+        result["expert_success_rate"] = wins / expert_episodes
     env.close()
     return result
 
