@@ -176,6 +176,7 @@ class Fr3Env(gym.Env):
         reflex = self._run_ticks(self.ticks_per_step)
         self._steps += 1
         view = self.view()
+        self.task.after_step(view)
         detector = self.task.success(view)
         safety = self.controller.counters.bad_states + self.driver.refused_torques > bad_before
         safety = safety or reflex is not None

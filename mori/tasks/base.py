@@ -79,6 +79,10 @@ class Task(abc.ABC):
     def randomize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator):
         """Place the task's objects for a new episode (after the robot has been reset)."""
 
+    def after_step(self, view: SimView) -> None:  # noqa: B027 - optional hook
+        """Mechanics the simulator does not model, run after each policy step's control ticks
+        (the towel's pinch grasp); the next step's physics sees what it changed."""
+
     @abc.abstractmethod
     def object_state(self, view: SimView) -> np.ndarray:
         """The privileged object state in the observation, (object_state_dim,)."""

@@ -1,0 +1,147 @@
+"""The towel tasks: the pinch grasp on the simulated FR3, the success detectors on hand-made
+towel states (their measures re-derived from the geometry of a fold), and the box task's expert."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from helpers import expert_wins
+from mori.env import Fr3Env
+from mori.tasks import make_task
+from mori.tasks.base import toward
+from mori.tasks.towel_box import BOX_XY, INNER_HALF, LID_ASIDE_XY, LID_REST_Z
+from mori.tasks.towel_fold import TOWEL
+
+
+@pytest.fixture(scope="module")
+def fold_env():
+    env = Fr3Env(make_task("towel_fold"))
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def box_env():
+    env = Fr3Env(make_task("towel_box"))
+    yield env
+    env.close()
+
+
+def _drive(env, target, grip, steps):
+    obs = None
+    for _ in range(steps):
+        obs, *_ = env.step(toward(env.view(), target, grip=grip))
+    return obs
+
+
+def test_closing_fingers_pinch_the_vertex_between_them_and_opening_lets_go(fold_env):
+    env, towel = fold_env, fold_env.task.towel
+    obs, _ = env.reset(seed=0)
+    assert obs["object"].shape == (env.task.object_state_dim,)
+    corner = towel.vertex(TOWEL.count - 1, 0)
+    pick = towel.pick_point(env.driver.data, (corner,))
+    _drive(env, pick + (0, 0, 0.05), 1.0, 25)
+    _drive(env, pick, 1.0, 10)
+    assert len(towel.pinched(env.driver.data)) == 0  # open fingers hold nothing
+    _drive(env, pick, -1.0, 10)
+    assert towel.pinched(env.driver.data).tolist() == [corner]
+    offset = towel.positions(env.driver.data)[corner] - env.view().tcp_pos
+    obs = _drive(env, pick + (0, 0, 0.06), -1.0, 10)
+    # The held corner keeps its offset from the TCP while the hand lifts it 6 cm.
+    lifted = towel.positions(env.driver.data)[corner]
+    assert lifted[2] > 0.05
+    np.testing.assert_allclose(lifted - env.view().tcp_pos, offset, atol=0.005)
+    assert obs["object"][-1] == 1  # the observation says how many vertices are held
+    _drive(env, env.view().tcp_pos, 1.0, 10)
+    assert len(towel.pinched(env.driver.data)) == 0
+    assert towel.positions(env.driver.data)[corner][2] < 0.01  # it fell back
+
+
+def test_closed_fingers_arriving_on_the_towel_take_nothing(fold_env):
+    env, towel = fold_env, fold_env.task.towel
+    env.reset(seed=1)
+    pick = towel.pick_point(env.driver.data, (towel.vertex(0, 0),))
+    _drive(env, pick + (0, 0, 0.05), -1.0, 25)  # fingers closed on the way
+    _drive(env, pick, -1.0, 10)
+    assert len(towel.pinched(env.driver.data)) == 0
+
+
+def _folded(flat: np.ndarray, side: float, folds: int) -> np.ndarray:
+    """The vertices after folding the x > side/2 half onto the other (folds >= 1), then the
+    y > side/2 half (folds == 2), each upper layer 6 mm above the one below."""
+    x = flat.copy()
+    lo = flat[:, :2].min(axis=0)
+    for axis in range(folds):
+        u = x[:, axis] - lo[axis]
+        upper = u > side / 2 + 1e-9
+        x[upper, axis] = lo[axis] + side - u[upper]
+        x[upper, 2] += 0.006 * 2**axis
+    return x
+
+
+def _set_towel(env, positions):
+    env.task.towel.set_positions(env.driver.model, env.driver.data, positions)
+    mujoco.mj_forward(env.driver.model, env.driver.data)
+
+
+def test_the_fold_detector_on_hand_made_towels(fold_env, rng):
+    env, task = fold_env, fold_env.task
+    env.reset(seed=2)
+    flat = task.towel.positions(env.driver.data)
+    L = TOWEL.size
+    cases = {0: (L * math.sqrt(2), 1.0), 1: (L, 0.5), 2: (0.0, 0.25)}
+    for folds, (spread, ratio) in cases.items():
+        _set_towel(env, _folded(flat, L, folds))
+        m = task.fold_measures(env.driver.data)
+        assert m["corner_spread"] == pytest.approx(spread, abs=1e-6)
+        assert m["footprint_ratio"] == pytest.approx(ratio, abs=1e-6)
+        assert task.success(env.view()) == (folds == 2)
+    # A double fold a few millimetres off still counts; one corner left out does not.
+    noisy = _folded(flat, L, 2) + rng.normal(0.0, 0.003, flat.shape) * [1, 1, 0]
+    _set_towel(env, noisy)
+    assert task.success(env.view())
+    noisy[task.towel.corners[3], 0] += 0.06
+    _set_towel(env, noisy)
+    assert not task.success(env.view())
+    # Folded but still in the hand: not done.
+    _set_towel(env, _folded(flat, L, 2))
+    env.driver.data.eq_active[task.towel._eq[task.towel.corners[0]]] = 1
+    assert not task.success(env.view())
+
+
+def _set_lid(env, xy, z, tilt=0.0):
+    task, data = env.task, env.driver.data
+    a = task._lid_qadr
+    data.qpos[a : a + 7] = (*xy, z, math.cos(tilt / 2), math.sin(tilt / 2), 0.0, 0.0)
+    mujoco.mj_forward(env.driver.model, data)
+
+
+def test_the_box_detector_on_hand_made_states(box_env):
+    env, task = box_env, box_env.task
+    env.reset(seed=0)
+    flat = task.towel.positions(env.driver.data)
+    # The towel moved into the box, 1 cm above its bottom; then half of it over the wall.
+    inside = flat - flat.mean(axis=0) + (*BOX_XY, 0.02)
+    _set_towel(env, inside)
+    assert task.inside_fraction(env.driver.data) == 1.0
+    _set_lid(env, BOX_XY, LID_REST_Z)
+    assert task.success(env.view())
+    _set_lid(env, LID_ASIDE_XY, 0.006)
+    assert not task.success(env.view())
+    _set_lid(env, (BOX_XY[0] + 0.03, BOX_XY[1]), LID_REST_Z)  # 3 cm off the axis
+    assert not task.success(env.view())
+    _set_lid(env, BOX_XY, LID_REST_Z + 0.01, tilt=math.radians(10))
+    assert not task.success(env.view())
+    _set_lid(env, BOX_XY, LID_REST_Z)
+    over = inside + (INNER_HALF + 0.005, 0.0, 0.0)  # 3 of its 5 columns past the wall
+    _set_towel(env, over)
+    assert task.inside_fraction(env.driver.data) == pytest.approx(0.4)
+    assert not task.success(env.view())
+
+
+def test_the_box_expert_solves_seeded_episodes(box_env):
+    # Two episodes here; the 20-episode rate is `mori bench env --task towel_box
+    # --expert-episodes 20`.
+    assert expert_wins(box_env, range(2)) == 2
