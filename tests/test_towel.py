@@ -145,3 +145,9 @@ def test_the_box_expert_solves_seeded_episodes(box_env):
     # Two episodes here; the 20-episode rate is `mori bench env --task towel_box
     # --expert-episodes 20`.
     assert expert_wins(box_env, range(2)) == 2
+
+
+def test_the_fold_expert_double_folds_seeded_towels(fold_env):
+    # Two episodes here; the 20-episode rate is `mori bench env --task towel_fold
+    # --expert-episodes 20`.
+    assert expert_wins(fold_env, range(2)) == 2

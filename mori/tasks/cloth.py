@@ -14,8 +14,9 @@ fingers, and not itself (self-collision would double the cost; folded layers the
 plane, which the shape measures below, all in the table's plane, do not need).
 
 Grasping is a documented approximation, *weld-on-pinch*: when the fingers close (their width
-falls below ``PINCH_WIDTH``), the towel vertex nearest the TCP within the pads' reach, and every
-vertex lying on it (the layers of a fold), is connected to the hand by an equality constraint
+falls below ``PINCH_WIDTH``), the towel vertex nearest the TCP within the pads' reach, and the
+towel-edge vertices lying with it (a fold's stacked edges; the interior of a lower layer is
+covered by the upper one), are connected to the hand by an equality constraint
 made at that instant (so the vertex keeps its offset); opening the fingers past
 ``RELEASE_WIDTH`` lets go. Contact-only pinching of a 2-D flex between the pads was not
 attempted: with no thickness to squeeze, it needs a finer mesh than this budget allows.
@@ -39,8 +40,8 @@ the pads' reach, less than the vertex spacing, so one vertex per layer of cloth.
 PINCH_RADIUS_Z = 0.025
 """m above or below the TCP (the pads reach 11 mm below it)."""
 PINCH_PATCH = 0.012
-"""m: with the nearest vertex in reach, the pads take every vertex this close to it (the layers
-of a fold lying on one another), and no other."""
+"""m: with the nearest vertex in reach, the pads take every towel-edge vertex this close to it
+(the stacked edges of a fold), and no other."""
 PINCH_WIDTH = 0.01
 """Finger opening, m, below which a closing hand pinches."""
 RELEASE_WIDTH = 0.02
@@ -123,6 +124,7 @@ class Towel:
         ij = np.array([(k // n, k % n) for k in range(num)])
         self.flat_xy = ij * towel.spacing
         self._ij = {tuple(v): k for k, v in enumerate(ij)}
+        self._boundary = np.any((ij == 0) | (ij == n - 1), axis=1)
         self._pinching = False
         rest = mujoco.MjData(model)
         mujoco.mj_kinematics(model, rest)
@@ -191,9 +193,11 @@ class Towel:
         )
         if not reach.any():
             return
-        # The pads close on the nearest vertex in reach and whatever lies on it.
+        # The pads close on the nearest vertex in reach, and on the edges of other layers that
+        # lie along with it (a fold's stacked corners); a lower layer's interior is covered.
         nearest = np.flatnonzero(reach)[np.argmin(np.linalg.norm(d[reach], axis=1))]
-        near = reach & (np.linalg.norm(x - x[nearest], axis=1) < PINCH_PATCH)
+        near = reach & (np.linalg.norm(x - x[nearest], axis=1) < PINCH_PATCH) & self._boundary
+        near[nearest] = True
         R_hand = data.xmat[self._hand].reshape(3, 3)
         p_hand = data.xpos[self._hand]
         for k in np.flatnonzero(near):

@@ -125,6 +125,7 @@ class TowelFoldTask(Task):
             # First fold: the i = m edge onto the i = 0 edge, corner by corner.
             carry((v(m, 0),), v(0, 0)),
             carry((v(m, m),), v(0, m)),
+            carry((v(m, h),), v(0, h)),
             # Second fold: the j = m edge (two layers now) onto the j = 0 edge.
             carry((v(0, m), v(m, m)), v(0, 0)),
             carry((v(h, m),), v(h, 0)),
