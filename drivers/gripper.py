@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import abc
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -276,17 +277,21 @@ def cia402_object_dictionary():
 # -- the Franka Hand --------------------------------------------------------------------------
 
 
-def _franka_hand_process(robot_ip: str, commands, states) -> None:  # pragma: no cover - child
+def _franka_hand_process(robot_ip: str, commands, states, parent: int) -> None:  # pragma: no cover
     import pylibfranka
 
-    gripper = pylibfranka.Gripper(robot_ip)
+    try:
+        gripper = pylibfranka.Gripper(robot_ip)
+    except Exception as exc:
+        states.put(("failed", f"{type(exc).__name__}: {exc}"))
+        return
     error = None
     while True:
         try:
             command = commands.get(timeout=0.1)
         except queue.Empty:
             command = None
-        if command == "close":
+        if command == "close" or os.getppid() != parent:  # closed, or orphaned: let go
             return
         if command is not None:
             kind, width, speed, force = command
@@ -315,12 +320,28 @@ class FrankaHandGripper(Gripper):
         self._commands, self._states = ctx.Queue(), ctx.Queue()
         self._proc = ctx.Process(
             target=_franka_hand_process,
-            args=(robot_ip, self._commands, self._states),
+            args=(robot_ip, self._commands, self._states, os.getpid()),
             daemon=True,
         )
         self._proc.start()
         self._state = GripperState(0.0)
         self._pending = 0
+        self._connected = False
+        self._failed: str | None = None
+        self._ip = robot_ip
+
+    def wait_connected(self, timeout_s: float = 10.0) -> None:
+        """Block until the hand has reported a state; a DriverError if it cannot be reached."""
+        deadline = time.monotonic() + timeout_s
+        while not self._connected:
+            self._drain()
+            if self._failed is not None:
+                raise DriverError(f"cannot reach the Franka Hand at {self._ip}: {self._failed}")
+            if not self._proc.is_alive():
+                raise DriverError("the Franka Hand's process exited")
+            if time.monotonic() > deadline:
+                raise DriverError(f"no state from the Franka Hand within {timeout_s:.0f} s")
+            time.sleep(0.02)
 
     def _drain(self) -> None:
         while True:
@@ -328,12 +349,15 @@ class FrankaHandGripper(Gripper):
                 kind, value = self._states.get_nowait()
             except queue.Empty:
                 return
-            if kind == "busy":
+            if kind == "failed":
+                self._failed = value
+            elif kind == "busy":
                 self._pending -= 1
                 self._state = GripperState(self._state.width, self._state.grasped, True)
             else:
                 width, grasped, error = value
                 self._state = GripperState(width, grasped, self._pending > 0, error)
+                self._connected = True
 
     def move(self, width: float, speed: float = 0.1) -> None:
         _check(width, speed, self.max_width)

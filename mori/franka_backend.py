@@ -12,6 +12,10 @@ a torque discontinuity, a joint limit...) ends torque control: the robot brakes,
 keeps serving the last state and reports ``fault``; ``recover`` runs the robot's automatic
 error recovery and restarts torque control holding the measured pose.
 
+Gripper targets go to a :class:`~mori.drivers.gripper.Gripper` (the Franka Hand, in a process of
+its own so that its blocking calls never stall the 1 kHz loop): opening is a move, closing a
+grasp.
+
 ``pylibfranka`` is an optional dependency (``pip install 'mori[franka]'``); it cannot share a
 process with ``franky``.
 """
@@ -26,6 +30,7 @@ from mori.control.controller import CartesianController, ControllerConfig
 from mori.control.model import Fr3Model
 from mori.control.trajectory import WorkspaceBox
 from mori.description import fr3
+from mori.drivers.gripper import Gripper
 from mori.errors import ConfigError
 
 # Collision thresholds (Nm per joint, N/Nm per Cartesian axis): libfranka's examples' values.
@@ -55,7 +60,19 @@ class FrankaBackend:
     dt = 0.001
     paced = True
 
-    def __init__(self, robot_ip: str, workspace: WorkspaceBox) -> None:
+    GRIPPER_READ_EVERY = 16
+    """Ticks between reads of the hand's state (it changes at ~10 Hz; a read drains a queue)."""
+    GRASP_FORCE = 20.0
+    """N with which a closing command grasps."""
+    GRASP_BELOW = 0.005
+    """m: a gripper target narrower than this is a command to close (the environment sends
+    0 or the full opening)."""
+
+    def __init__(
+        self, robot_ip: str, workspace: WorkspaceBox, gripper: Gripper | None = None
+    ) -> None:
+        """``gripper`` (e.g. :class:`FrankaHandGripper`) takes the node's gripper targets;
+        without one they are ignored and counted."""
         plf = _import_pylibfranka()
         self._plf = plf
         try:
@@ -75,6 +92,10 @@ class FrankaBackend:
         self.faults = 0
         self._control = None
         self._last = None
+        self.gripper = gripper
+        self.gripper_width = 0.0 if gripper is None else gripper.state().width
+        self.gripper_ignored = 0
+        self._ticks = 0
         self._start()
 
     def _start(self) -> None:
@@ -103,7 +124,10 @@ class FrankaBackend:
             self.fault, self.faults = str(exc), self.faults + 1
             self.tau = np.zeros(7)
             return self._last
-        self._last = FrankaReading(self.time, q, dq)
+        self._ticks += 1
+        if self.gripper is not None and self._ticks % self.GRIPPER_READ_EVERY == 0:
+            self.gripper_width = self.gripper.state().width
+        self._last = FrankaReading(self.time, q, dq, self.gripper_width)
         return self._last
 
     def recover(self) -> None:
@@ -132,10 +156,22 @@ class FrankaBackend:
         return self._home
 
     def move_gripper(self, width: float) -> None:
-        """The Franka Hand is not driven by this backend yet: its commands are ignored."""
+        """Move the fingers to ``width``; a command to close them (below ``GRASP_BELOW``) is a
+        grasp: the Franka Hand's move ends in an error on an object in the way, its grasp
+        holds it (at any width up to 8 cm)."""
+        g = self.gripper
+        if g is None:
+            self.gripper_ignored += 1
+            return
+        if width < self.GRASP_BELOW:
+            g.grasp(width, speed=fr3.GRIPPER_MAX_SPEED, force=self.GRASP_FORCE)
+        else:
+            g.move(width, speed=fr3.GRIPPER_MAX_SPEED)
 
     def close(self) -> None:
         try:
             self.robot.stop()
         finally:
             self.controller.close()
+            if self.gripper is not None:
+                self.gripper.close()

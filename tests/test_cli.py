@@ -107,5 +107,8 @@ def test_the_franka_node_without_a_robot_is_a_clear_error(capsys):
     pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
     # No peer serves libfranka's port here (the franka-sim tests start theirs later, in this
     # worker): refused at once.
-    assert main(["node", "--backend", "franka", "--robot-ip", "127.0.0.1", "--nice", "0"]) == 2
+    argv = ["node", "--backend", "franka", "--robot-ip", "127.0.0.1", "--nice", "0"]
+    assert main(argv) == 2  # the hand is reached first
+    assert "cannot reach the Franka Hand at 127.0.0.1" in capsys.readouterr().err
+    assert main([*argv, "--gripper", "none"]) == 2
     assert "cannot reach the FR3 at 127.0.0.1" in capsys.readouterr().err

@@ -97,7 +97,8 @@ def node(peer):
     port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--backend", "franka",
-         "--robot-ip", "127.0.0.1", "--port", str(port)],
+         "--robot-ip", "127.0.0.1", "--port", str(port),
+         "--gripper", "franka" if peer == "franka-sim" else "none"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -186,6 +187,30 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         _fresh(arm)
         assert arm.mode == "tracking", _fault_reason(arm)
         np.testing.assert_allclose(arm.tcp_pos - p0, [0.025, 0, 0], atol=0.004)
+    finally:
+        arm.close()
+        session.close()
+
+
+def test_the_node_drives_the_franka_hand(peer, node):
+    if peer != "franka-sim":
+        pytest.skip(f"the hand is served by franka-sim's gripper server, not {peer}'s")
+    _, port = node
+    session, arm = _client(port)
+    try:
+        assert arm.acquire().ok and arm.command("enable").ok
+        _fresh(arm)
+        p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+
+        def width_reaches(width):  # the arm is told to stay put meanwhile (or it would stop)
+            arm.send_target(p0, q0)
+            return arm.poll() and abs(arm.state.gripper_width - width) < 2e-3
+
+        arm.move_gripper(0.03)  # opening (or narrowing) is a move
+        _wait(lambda: width_reaches(0.03), timeout=15.0)
+        arm.move_gripper(0.0)  # closing is a grasp; on nothing it closes fully
+        _wait(lambda: width_reaches(0.0), timeout=15.0)
+        assert arm.mode == "tracking", _fault_reason(arm)
     finally:
         arm.close()
         session.close()

@@ -15,7 +15,7 @@ from mori.tools.cli import build_parser, main, resolve_train_config
 
 
 def test_presets_load_and_unknown_keys_are_errors_that_name_the_key(tmp_path):
-    for name in ("drawer", "sockets"):
+    for name in ("drawer", "sockets", "towel_box", "towel_fold"):
         config = run_config.load(run_config.preset_path(name))
         assert config.run.task == name
     bad = tmp_path / "bad.toml"

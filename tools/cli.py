@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -273,21 +274,43 @@ def _raise_priority(nice: int) -> None:
         )
 
 
+def _raise_keyboard_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def _cmd_node(args: argparse.Namespace) -> int:
     from mori.arm_node import ArmNode, NodeConfig, SimBackend
-    from mori.errors import ConfigError
+    from mori.errors import ConfigError, DriverError
     from mori.net.zenoh_session import open_session
 
     config = NodeConfig(name=args.name, pacing=args.pacing)
     if args.backend == "franka":
         if not args.robot_ip:
             raise ConfigError("--backend franka needs --robot-ip")
+        from mori.drivers.gripper import FrankaHandGripper
         from mori.franka_backend import FrankaBackend
 
         _raise_priority(args.nice)
-        backend = FrankaBackend(args.robot_ip, config.workspace)
+        gripper = None
+        if args.gripper == "franka":
+            # The hand connects before the arm's torque control starts (franka-sim serves it
+            # only then).
+            gripper = FrankaHandGripper(args.robot_ip)
+            try:
+                gripper.wait_connected()
+            except DriverError as exc:
+                gripper.close()
+                raise ConfigError(f"{exc}; --gripper none runs the arm without it") from exc
+        try:
+            backend = FrankaBackend(args.robot_ip, config.workspace, gripper)
+        except BaseException:
+            if gripper is not None:
+                gripper.close()
+            raise
     else:
         backend = SimBackend(config.workspace)
+    # SIGTERM ends the node like Ctrl-C: the robot's control and the hand's connection close.
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     session = open_session(listen=args.port, config_file=args.zenoh_config)
     node = ArmNode(backend, session, config)
     print(f"serving mori/arm/{args.name}/** on tcp/127.0.0.1:{args.port}", flush=True)
@@ -429,6 +452,12 @@ def build_parser() -> argparse.ArgumentParser:
     nd = sub.add_parser("node", help="serve the FR3 (simulated or real) over Zenoh at 1 kHz")
     nd.add_argument("--backend", choices=["sim", "franka"], default="sim", help="which arm")
     nd.add_argument("--robot-ip", default=None, help="franka: the robot's address")
+    nd.add_argument(
+        "--gripper",
+        choices=["franka", "none"],
+        default="franka",
+        help="franka: the hand the gripper targets drive (none: ignore them)",
+    )
     nd.add_argument(
         "--nice", type=int, default=-10, help="franka: the loop's CPU priority (where allowed)"
     )
