@@ -11,6 +11,7 @@ creates them from PyPI); without one, or without pylibfranka here, its tests are
 why. libfranka always uses port 1337, so the tests share one server at a time.
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -109,11 +110,18 @@ def node(peer):
     _stop(proc)
 
 
-def _client(port):
+@contextlib.contextmanager
+def _enabled_arm(port):
+    """A client of the node on ``port`` holding its lease, the arm enabled."""
     session = open_session(connect=port)
     arm = ZenohArm(session)
-    arm.wait_state(10)
-    return session, arm
+    try:
+        arm.wait_state(10)
+        assert arm.acquire().ok and arm.command("enable").ok
+        yield arm
+    finally:
+        arm.close()
+        session.close()
 
 
 def _fresh(arm):
@@ -136,9 +144,7 @@ def _wait(pred, timeout=5.0):
 
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     _, port = node
-    session, arm = _client(port)
-    try:
-        assert arm.acquire().ok and arm.command("enable").ok
+    with _enabled_arm(port) as arm:
         _fresh(arm)
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
         errors, t0 = [], time.monotonic()
@@ -157,18 +163,13 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
         assert arm.status.counter("accepted") > 400
         # Tracking lags a moving target by tens of ms; it stays within 1 cm.
         assert np.max(errors) < 0.01, f"largest tracking error {np.max(errors):.4f} m"
-    finally:
-        arm.close()
-        session.close()
 
 
 def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
     if peer != "franka-sim":
         pytest.skip(f"{peer} enforces no communication limits: a stall raises no reflex")
     proc, port = node
-    session, arm = _client(port)
-    try:
-        assert arm.acquire().ok and arm.command("enable").ok
+    with _enabled_arm(port) as arm:
         # Freeze the node's process for 0.3 s: hundreds of lost command cycles.
         os.kill(proc.pid, signal.SIGSTOP)
         time.sleep(0.3)
@@ -187,18 +188,13 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         _fresh(arm)
         assert arm.mode == "tracking", _fault_reason(arm)
         np.testing.assert_allclose(arm.tcp_pos - p0, [0.025, 0, 0], atol=0.004)
-    finally:
-        arm.close()
-        session.close()
 
 
 def test_the_node_drives_the_franka_hand(peer, node):
     if peer != "franka-sim":
         pytest.skip(f"the hand is served by franka-sim's gripper server, not {peer}'s")
     _, port = node
-    session, arm = _client(port)
-    try:
-        assert arm.acquire().ok and arm.command("enable").ok
+    with _enabled_arm(port) as arm:
         _fresh(arm)
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
 
@@ -211,9 +207,6 @@ def test_the_node_drives_the_franka_hand(peer, node):
         arm.move_gripper(0.0)  # closing is a grasp; on nothing it closes fully
         _wait(lambda: width_reaches(0.0), timeout=15.0)
         assert arm.mode == "tracking", _fault_reason(arm)
-    finally:
-        arm.close()
-        session.close()
 
 
 def _settle(hand, width, seconds=15.0):
