@@ -147,9 +147,12 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     with _enabled_arm(port) as arm:
         _fresh(arm)
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        errors, t0 = [], time.monotonic()
-        # One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
-        while (t := time.monotonic() - t0) < 11.0:
+        errors = []
+        # One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz. The
+        # circle advances per target sent, not by the clock: a client scheduled late sends the
+        # next point of the circle, not a jump (the node's tracking is what is measured).
+        for k in range(550):
+            t = 0.02 * k
             w = 2 * np.pi * 0.1 * t
             target = p0 + 0.04 * np.array([0.0, np.sin(w), 1.0 - np.cos(w)])
             arm.send_target(target, q0)
