@@ -122,7 +122,6 @@ class Towel:
         n = towel.count
         # Grid index (i along x, j along y) of each vertex: flexcomp numbers a grid x-major.
         ij = np.array([(k // n, k % n) for k in range(num)])
-        self.flat_xy = ij * towel.spacing
         self._ij = {tuple(v): k for k, v in enumerate(ij)}
         self._boundary = np.any((ij == 0) | (ij == n - 1), axis=1)
         self._pinching = False
