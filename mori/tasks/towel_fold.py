@@ -15,9 +15,10 @@ Success, from the vertices (grid index i along x, j along y, corners (0,0), (4,0
 - *let go*: the hand holds no vertex and none is higher than 8 cm (a limp, inextensible coarse
   towel keeps ridges of a few cm along its folds; higher, something still lifts it).
 
-The scripted expert makes four pinch-and-carry moves, each swinging what it holds over the fold
-line on a half circle: corner (4,0) onto (0,0) and corner (4,4) onto (0,4) (the first fold), then
-the stacked corners at (0,4) onto (0,0) and the fold's end (2,4) onto (2,0) (the second); then,
+The scripted expert makes five pinch-and-carry moves, each swinging what it holds over the fold
+line on a half circle: corner (4,0) onto (0,0), corner (4,4) onto (0,4) and the edge's middle
+(4,2) onto (0,2) (the first fold), then the stacked corners at (0,4) onto (0,0) and the fold's
+end (2,4) onto (2,0) (the second); then,
 while the corners are more than 2 cm apart, up to three corrective moves, each carrying the corner
 farthest from the others onto their mean.
 """
@@ -122,7 +123,8 @@ class TowelFoldTask(Task):
             )
 
         moves = (
-            # First fold: the i = m edge onto the i = 0 edge, corner by corner.
+            # First fold: the i = m edge onto the i = 0 edge, its corners, then its middle (a
+            # limp edge carried by its corners alone sags back between them).
             carry((v(m, 0),), v(0, 0)),
             carry((v(m, m),), v(0, m)),
             carry((v(m, h),), v(0, h)),
