@@ -93,39 +93,19 @@ class NodeConfig:
             raise ConfigError("0 < hold_after_ms <= stop_after_ms is required")
 
 
-class SimBackend:
-    """The MuJoCo FR3 with our controller, one 1 ms tick per call.
+class ControlledBackend:
+    """What every backend shares: our Cartesian controller on the arm, and the home pose.
 
-    The backend interface of :class:`ArmNode` (also :class:`mori.franka_backend.FrankaBackend`):
-    ``dt``, ``paced`` (the robot's own clock paces ``tick``), ``fault`` (the reason the robot
-    stopped itself, or None), ``recover()``, ``tick()``, ``pose``, ``set_target``, ``hold``,
-    ``home_pose``, ``move_gripper``, ``close``.
+    The backend interface of :class:`ArmNode`: ``dt``, ``paced`` (the robot's own clock paces
+    ``tick``), ``fault`` (the reason the robot stopped itself, or None), ``recover()``,
+    ``tick()``, ``pose``, ``set_target``, ``hold``, ``home_pose``, ``move_gripper``, ``close``.
     """
 
-    dt = 0.001
-    paced = False
-    fault: str | None = None
-    """The simulated arm has no reflexes of its own (the environment's are in Fr3Env)."""
-
     def __init__(self, workspace: WorkspaceBox) -> None:
-        self.driver = MujocoDriver(build_scene())
         self.controller = CartesianController(ControllerConfig(workspace=workspace))
         home = Fr3Model()
         home.update(fr3.Q_HOME, np.zeros(7))
         self._home = (home.p_tcp.copy(), home.R_tcp.copy())
-        self.reset()
-
-    def reset(self) -> None:
-        self.driver.reset(fr3.Q_HOME)
-        s = self.driver.read()
-        self.controller.reset(s.q, s.dq, s.time)
-        self.tau = np.zeros(7)
-
-    def tick(self):
-        s = self.driver.read()
-        self.tau = self.controller.tick(s.time, s.q, s.dq)
-        self.driver.write(self.tau)
-        return s
 
     @property
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -141,6 +121,33 @@ class SimBackend:
 
     def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self._home
+
+
+class SimBackend(ControlledBackend):
+    """The MuJoCo FR3 with our controller, one 1 ms tick per call (the real arm's is
+    :class:`mori.franka_backend.FrankaBackend`)."""
+
+    dt = 0.001
+    paced = False
+    fault: str | None = None
+    """The simulated arm has no reflexes of its own (the environment's are in Fr3Env)."""
+
+    def __init__(self, workspace: WorkspaceBox) -> None:
+        self.driver = MujocoDriver(build_scene())
+        super().__init__(workspace)
+        self.reset()
+
+    def reset(self) -> None:
+        self.driver.reset(fr3.Q_HOME)
+        s = self.driver.read()
+        self.controller.reset(s.q, s.dq, s.time)
+        self.tau = np.zeros(7)
+
+    def tick(self):
+        s = self.driver.read()
+        self.tau = self.controller.tick(s.time, s.q, s.dq)
+        self.driver.write(self.tau)
+        return s
 
     def move_gripper(self, width: float) -> None:
         self.driver.move_gripper(width)

@@ -26,8 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mori.control.controller import CartesianController, ControllerConfig
-from mori.control.model import Fr3Model
+from mori.arm_node import ControlledBackend
 from mori.control.trajectory import WorkspaceBox
 from mori.description import fr3
 from mori.drivers.gripper import Gripper
@@ -54,7 +53,7 @@ def _import_pylibfranka():
     return pylibfranka
 
 
-class FrankaBackend:
+class FrankaBackend(ControlledBackend):
     """One FR3 in torque control at the robot's own 1 kHz."""
 
     dt = 0.001
@@ -82,10 +81,7 @@ class FrankaBackend:
         self.robot.set_collision_behavior(
             TORQUE_THRESHOLDS, TORQUE_THRESHOLDS, FORCE_THRESHOLDS, FORCE_THRESHOLDS
         )
-        self.controller = CartesianController(ControllerConfig(workspace=workspace))
-        home = Fr3Model()
-        home.update(fr3.Q_HOME, np.zeros(7))
-        self._home = (home.p_tcp.copy(), home.R_tcp.copy())
+        super().__init__(workspace)
         self.tau = np.zeros(7)
         self.time = 0.0
         self.fault: str | None = None
@@ -139,21 +135,6 @@ class FrankaBackend:
         self.robot.automatic_error_recovery()
         self.fault = None
         self._start()
-
-    @property
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        m = self.controller.model
-        return m.p_tcp, m.R_tcp
-
-    def set_target(self, p: np.ndarray, R: np.ndarray) -> bool:
-        return self.controller.set_target(p, R)
-
-    def hold(self) -> None:
-        p, R = self.pose
-        self.controller.set_target(p.copy(), R.copy())
-
-    def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._home
 
     def move_gripper(self, width: float) -> None:
         """Move the fingers to ``width``; a command to close them (below ``GRASP_BELOW``) is a
