@@ -58,7 +58,7 @@ def machine_alone():
 def _machine_share(request):
     """A readers-writer lock across the xdist workers: ``realtime`` tests run alone.
 
-    On two cores a JAX test beside the 1 kHz node and the simulated robot costs the node its
+    On two cores a JAX test beside the 1 kHz node and the simulated robot can cost the node its
     cycles, and 20 lost cycles in a row are the robot's communication reflex. Other tests share
     the machine; a realtime module takes it whole, once (waiting for the running tests to end
     costs a core, so not once per test). The gate keeps a waiting realtime module from being
