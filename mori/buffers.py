@@ -190,14 +190,16 @@ class MoRIBuffers:
 
     def add_online_episode(self, episode: list[Transition], success: bool) -> None:
         """Route an online episode: all of it to D_replay, its interventions to D_demo (and so
-        D_success), and, if it succeeded, the rest of it to D_success."""
+        D_success), and, if it succeeded, the policy's own steps to D_success. The human's
+        steps that are not corrections (the device at rest while the switch holds) go to
+        D_replay only: they are what happened, not what to imitate."""
         for t in episode:
             self.replay.add(t)
             if t.intervened:
                 self.demo.add(t)
                 self.success.add(t)
                 self.intervention_transitions += 1
-            elif success:
+            elif success and t.expert != HUMAN:
                 self.success.add(t)
                 self.autonomous_success_transitions += 1
 

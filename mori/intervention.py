@@ -6,8 +6,11 @@ turns that into an intervention: input above the dead-band (or a gripper button)
 lasts while input continues and for ``hold_s`` after it stops, and it ends at once when the
 stream is lost (no accepted message for ``stream_timeout_s``). The gymnasium wrapper executes the
 human's action instead of the policy's while an intervention is active and reports, per step,
-``info["intervened"]``, ``info["executed_action"]``, ``info["policy_action"]`` and
-``info["intervention_event"]`` (a start or end, for the episode log).
+``info["intervened"]`` (the human's action was executed), ``info["human_input"]`` (and the
+device was moved or a button pressed: a correction the learner may learn from, unlike the
+device at rest during ``hold_s``, which only holds the arm still), ``info["executed_action"]``,
+``info["policy_action"]`` and ``info["intervention_event"]`` (a start or end, for the episode
+log).
 """
 
 from __future__ import annotations
@@ -153,12 +156,15 @@ class InterventionSwitch:
     last_input: float = -np.inf
     started: int = 0
     steps: int = 0
+    input: bool = False
+    """The latest message is input (above the dead-band or a button), not the device at rest."""
 
     def update(self, receiver: SpacemouseReceiver, now: float) -> tuple[np.ndarray | None, str]:
         """(the human's action or None, event): event is "start", "end:<why>" or ""."""
         msg, live = receiver.latest, receiver.live()
         was, why = self.active, ""
-        if msg is not None and live and input_active(msg, self.config):
+        self.input = msg is not None and live and input_active(msg, self.config)
+        if self.input:
             self.last_input = now
             self.active = True
         elif not live:
@@ -177,7 +183,7 @@ class InterventionSwitch:
         return twist_to_action(msg, self.config), event
 
     def reset(self) -> None:
-        self.active, self.last_input = False, -np.inf
+        self.active, self.input, self.last_input = False, False, -np.inf
 
 
 class InterventionWrapper(gym.Wrapper):
@@ -225,6 +231,7 @@ class InterventionWrapper(gym.Wrapper):
         executed = proposal if human_action is None else human_action.astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info["intervened"] = human_action is not None
+        info["human_input"] = human_action is not None and self.switch.input
         info["executed_action"] = executed
         info["policy_action"] = proposal
         info["intervention_event"] = event

@@ -359,8 +359,13 @@ class MoRILearner:
             human = intervene(obs, proposed) if intervene is not None else None
             executed = proposed if human is None else np.asarray(human, np.float32)
             next_obs, reward, terminated, truncated, info = self.env.step(executed)
+            correction = human is not None
             if info.get("intervened"):  # the environment's own channel: a spacemouse
                 human = executed = np.asarray(info["executed_action"], np.float32)
+                # The device at rest in the hold window holds the arm still; it is not a
+                # correction to learn from (as a demonstration it taught the policy to stop
+                # exactly where the human lets go).
+                correction = bool(info.get("human_input", True))
             if human is None:
                 policy_steps += 1
                 rl_steps += expert == 1
@@ -374,7 +379,7 @@ class MoRILearner:
                     reward,
                     next_obs,
                     terminated,
-                    intervened=human is not None,
+                    intervened=correction,
                     expert=HUMAN if human is not None else expert,
                     policy_action=None if human is None else proposed,
                 )

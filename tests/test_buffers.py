@@ -50,6 +50,11 @@ def test_routing_of_stage_two():
     r = bufs.ratios()
     assert r["demo_ratio"] == (2 + 1) / 5
     assert r["auto_success_ratio"] == 2 / 5
+    # A successful episode in which the human held the arm still (the device at rest while
+    # the switch holds): that step is what happened (D_replay), not a correction to imitate.
+    bufs.add_online_episode([_t(3.0, expert=HUMAN), _t(3.1, expert=0, done=True)], success=True)
+    assert (len(bufs.demo), len(bufs.success), len(bufs.replay)) == (3, 6, 7)
+    assert 3.0 not in bufs.success.obs[: len(bufs.success), 0]
 
 
 def test_batches_are_half_and_half():

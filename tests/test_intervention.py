@@ -122,9 +122,16 @@ def test_a_stream_takes_over_within_one_policy_step_and_the_buttons_drive_the_gr
         # The dead-band zeroes the tiny rotation; the close button commands -1.
         np.testing.assert_allclose(info["executed_action"], [0, 0.6, 0, 0, 0, 0, -1], atol=1e-6)
         np.testing.assert_array_equal(info["policy_action"], policy)
+        assert info["human_input"]
         link.receiver.poll(until=link.send((0, 0, 0, 0, 0, 0), BUTTON_OPEN))
         _, _, _, _, info = env.step(policy)
-        assert info["intervened"] and info["executed_action"][6] == 1.0
+        assert info["intervened"] and info["human_input"] and info["executed_action"][6] == 1.0
+        # The device at rest: the switch holds the arm still for hold_s, and says this step
+        # is no correction (the learner must not imitate it).
+        link.receiver.poll(until=link.send())
+        _, _, _, _, info = env.step(policy)
+        assert info["intervened"] and not info["human_input"]
+        np.testing.assert_array_equal(info["executed_action"], np.zeros(7))
     finally:
         env.close()
 

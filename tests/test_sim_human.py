@@ -69,7 +69,7 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
                     reward,
                     spaces.state(next_obs),
                     terminated,
-                    intervened=info["intervened"],
+                    intervened=info["human_input"],
                     expert=HUMAN if info["intervened"] else 0,
                     policy_action=info["policy_action"] if info["intervened"] else None,
                 )
@@ -86,6 +86,12 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
         assert events.count("start") == human.takeovers
         assert all(e in ("start", "end:released") for e in events)
         assert 0 < len(marked) < len(episode)
+        # After each release the switch held the arm still (the device at rest) for hold_s:
+        # executed, but not corrections, so no zero action is taught as a demonstration.
+        held = [t for t in episode if t.expert == HUMAN and not t.intervened]
+        assert len(held) >= human.takeovers
+        assert all(not np.any(t.action) for t in held)
+        assert all(np.any(t.action) for t in marked)
         for t in marked:
             np.testing.assert_array_equal(t.policy_action, idle)  # the proposal is kept
         buffers.add_online_episode(episode, success=True)
