@@ -18,6 +18,8 @@ from mori.net.codec import (
     CommandReply,
     DecodeError,
     GripperTargetMsg,
+    SceneResetMsg,
+    SceneStateMsg,
     StatusMsg,
     TargetMsg,
 )
@@ -34,12 +36,16 @@ class ZenohArm:
         ring = zenoh.handlers.RingChannel
         self._state = session.declare_subscriber(k["state"], ring(8))
         self._status = session.declare_subscriber(k["status"], ring(8))
+        self._scene = session.declare_subscriber(k["scene"], ring(8))
         self._target = session.declare_publisher(k["target"])
         self._gripper = session.declare_publisher(k["gripper"])
         self.seq = 0
         self._gripper_seq = 0
         self.state: ArmStateMsg | None = None
         self.status: StatusMsg | None = None
+        self.scene: SceneStateMsg | None = None
+        self.refused = 0
+        """Messages from the node this build could not decode (another version)."""
 
     def command(self, name: str, timeout_s: float = 2.0) -> CommandReply:
         if name not in COMMANDS:
@@ -51,6 +57,14 @@ class ZenohArm:
             if reply.ok is not None:
                 return CommandReply.decode(reply.ok.payload.to_bytes())
         raise DriverError(f"no reply to {name!r} from the arm node within {timeout_s} s")
+
+    def reset_scene(self, seed: int, timeout_s: float = 5.0) -> CommandReply:
+        """A new episode's simulated scene drawn from ``seed`` (the node stops; enable)."""
+        payload = SceneResetMsg(self.client, seed).encode()
+        for reply in self.session.get(self.keys["reset"], payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                return CommandReply.decode(reply.ok.payload.to_bytes())
+        raise DriverError(f"no reply to a scene reset from the arm node within {timeout_s} s")
 
     def acquire(self, timeout_s: float = 5.0) -> CommandReply:
         """Take the lease (retrying while the node has not yet seen this client's token)."""
@@ -83,17 +97,18 @@ class ZenohArm:
         self._gripper.put(GripperTargetMsg(self.client, self._gripper_seq, width, speed).encode())
 
     def poll(self) -> ArmStateMsg | None:
-        """Drain the state and status channels; returns the newest state."""
+        """Drain the state, status and scene channels; returns the newest state."""
         for channel, decode, attr in (
             (self._state, ArmStateMsg.decode, "state"),
             (self._status, StatusMsg.decode, "status"),
+            (self._scene, SceneStateMsg.decode, "scene"),
         ):
             sample = channel.try_recv()
             while sample is not None:
                 try:
                     setattr(self, attr, decode(sample.payload.to_bytes()))
                 except DecodeError:
-                    pass  # a node of another version: its counters say so
+                    self.refused += 1  # a node of another version
                 sample = channel.try_recv()
         return self.state
 
@@ -115,7 +130,7 @@ class ZenohArm:
 
     def close(self) -> None:
         self._token.undeclare()
-        for h in (self._state, self._status):
+        for h in (self._state, self._status, self._scene):
             h.undeclare()
         self._target.undeclare()
         self._gripper.undeclare()

@@ -8,7 +8,13 @@ Key expressions (``<name>`` defaults to ``fr3``), every payload a :mod:`mori.net
 - ``mori/arm/<name>/gripper/target``: :class:`GripperTargetMsg`;
 - ``mori/arm/<name>/cmd/<command>``: a queryable per command (acquire, release, enable, stop,
   recover, home) taking a :class:`CommandMsg`, answering a :class:`CommandReply`;
-- ``mori/arm/<name>/lease/<client id>``: the client's liveliness token, its lease.
+- ``mori/arm/<name>/lease/<client id>``: the client's liveliness token, its lease;
+- ``mori/arm/<name>/scene/state``: :class:`SceneStateMsg`, the task's object state and success
+  detector, at ``state_hz`` with the state (a simulated node serving a task; on the real arm a
+  perception process publishes it);
+- ``mori/arm/<name>/scene/reset``: a queryable taking a :class:`SceneResetMsg` (seed) from the
+  lease holder: a new episode's scene, drawn as :meth:`mori.env.Fr3Env.reset` draws it, the arm
+  at home, the node stopped (``enable`` to move).
 
 Everything Zenoh delivers is polled from ring channels inside the loop (no Python callbacks on
 Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it waits). A target is accepted
@@ -26,6 +32,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 import zenoh
@@ -47,9 +54,12 @@ from mori.net.codec import (
     CommandReply,
     DecodeError,
     GripperTargetMsg,
+    SceneResetMsg,
+    SceneStateMsg,
     StatusMsg,
     TargetMsg,
 )
+from mori.tasks.base import SimView, Task
 
 IDLE, READY, TRACKING, HOLDING, STOPPED, FAULT = range(len(MODES))
 ENABLED = (READY, TRACKING, HOLDING)
@@ -64,6 +74,8 @@ def arm_keys(name: str) -> dict[str, str]:
         "gripper": f"{base}/gripper/target",
         "cmd": f"{base}/cmd",
         "lease": f"{base}/lease",
+        "scene": f"{base}/scene/state",
+        "reset": f"{base}/scene/reset",
     }
 
 
@@ -125,21 +137,39 @@ class ControlledBackend:
 
 class SimBackend(ControlledBackend):
     """The MuJoCo FR3 with our controller, one 1 ms tick per call (the real arm's is
-    :class:`mori.franka_backend.FrankaBackend`)."""
+    :class:`mori.franka_backend.FrankaBackend`); with a ``task``, its scene too."""
 
     dt = 0.001
     paced = False
     fault: str | None = None
     """The simulated arm has no reflexes of its own (the environment's are in Fr3Env)."""
+    STEP_TICKS = 100
+    """Ticks between the task's ``after_step`` calls: one 10 Hz policy step, as in Fr3Env."""
 
-    def __init__(self, workspace: WorkspaceBox) -> None:
-        self.driver = MujocoDriver(build_scene())
+    def __init__(self, workspace: WorkspaceBox, task: Task | None = None) -> None:
+        self.task = task
+        model = build_scene([] if task is None else [task.add_to_scene])
+        if task is not None:
+            task.bind(model)
+        self.driver = MujocoDriver(model)
         super().__init__(workspace)
+        self._rng = np.random.default_rng()
+        self._ticks = 0
         self.reset()
 
-    def reset(self) -> None:
-        self.driver.reset(fr3.Q_HOME)
-        s = self.driver.read()
+    def reset(self, seed: int | None = None) -> None:
+        """The arm at home, fingers open; with a task, its scene drawn from ``seed`` by the
+        generator gymnasium's ``reset(seed=...)`` makes (the same scene as Fr3Env's)."""
+        from gymnasium.utils import seeding
+
+        drv = self.driver
+        drv.reset(fr3.Q_HOME, fr3.GRIPPER_MAX_WIDTH)
+        if self.task is not None:
+            if seed is not None:
+                self._rng, _ = seeding.np_random(seed)
+            self.task.randomize(drv.model, drv.data, self._rng)
+            mujoco.mj_forward(drv.model, drv.data)
+        s = drv.read()
         self.controller.reset(s.q, s.dq, s.time)
         self.tau = np.zeros(7)
 
@@ -147,7 +177,22 @@ class SimBackend(ControlledBackend):
         s = self.driver.read()
         self.tau = self.controller.tick(s.time, s.q, s.dq)
         self.driver.write(self.tau)
+        self._ticks += 1
+        if self.task is not None and self._ticks % self.STEP_TICKS == 0:
+            self.task.after_step(self.view())
         return s
+
+    def view(self) -> SimView:
+        drv = self.driver
+        p, R = drv.tcp_pose()
+        return SimView(drv.model, drv.data, p, R, drv.read().gripper_width)
+
+    def scene_state(self) -> tuple[np.ndarray, bool] | None:
+        """(the task's object state, its success detector), or None without a task."""
+        if self.task is None:
+            return None
+        view = self.view()
+        return self.task.object_state(view), bool(self.task.success(view))
 
     def move_gripper(self, width: float) -> None:
         self.driver.move_gripper(width)
@@ -170,8 +215,10 @@ class ArmNode:
         self._gripper = session.declare_subscriber(k["gripper"], ring(8))
         self._commands = session.declare_queryable(f"{k['cmd']}/*", ring(16))
         self._leases = session.liveliness().declare_subscriber(f"{k['lease']}/*", ring(64))
+        self._resets = session.declare_queryable(k["reset"], ring(4))
         self._state_pub = session.declare_publisher(k["state"])
         self._status_pub = session.declare_publisher(k["status"])
+        self._scene_pub = session.declare_publisher(k["scene"])
         self.counters = dict.fromkeys(STATUS_COUNTERS, 0)
         self.mode = IDLE
         self.holder = 0
@@ -193,6 +240,7 @@ class ArmNode:
     def step(self, now: float) -> None:
         self._poll_leases(now)
         self._poll_commands(now)
+        self._poll_resets()
         self._poll_targets(now)
         self._poll_gripper()
         self._timeouts(now)
@@ -328,6 +376,33 @@ class ArmNode:
             self.mode = TRACKING
         return CommandReply(True, self.mode, name)
 
+    def _poll_resets(self) -> None:
+        query = self._resets.try_recv()
+        while query is not None:
+            try:
+                msg = SceneResetMsg.decode(query.payload.to_bytes() if query.payload else b"")
+                reply = self._reset_scene(msg)
+            except DecodeError as exc:
+                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+                reply = CommandReply(False, self.mode, str(exc))
+            query.reply(query.key_expr, reply.encode())
+            query.drop()
+            query = self._resets.try_recv()
+
+    def _reset_scene(self, msg: SceneResetMsg) -> CommandReply:
+        if msg.client != self.holder or self.holder == 0:
+            self.counters["not_holder"] += 1
+            return CommandReply(False, self.mode, "only the lease holder may reset the scene")
+        if getattr(self.backend, "scene_state", lambda: None)() is None:
+            return CommandReply(False, self.mode, "this node serves no simulated scene")
+        if self.mode == FAULT:
+            return CommandReply(False, self.mode, "recover from the fault first")
+        self.backend.reset(seed=msg.seed)
+        self._pending = None
+        self._target_p, self._target_R = None, None
+        self.mode = STOPPED
+        return CommandReply(True, self.mode, f"scene reset (seed {msg.seed}); enable to move")
+
     def _poll_targets(self, now: float) -> None:
         sample = self._targets.try_recv()
         while sample is not None:
@@ -435,8 +510,17 @@ class ArmNode:
             tuple(float(v) for v in p),
             tuple(float(v) for v in rotation_to_quat_xyzw(R)),
             float(s.gripper_width),
+            tuple(float(v) for v in s.tau_ext),
         )
         self._state_pub.put(msg.encode())
+        scene = getattr(self.backend, "scene_state", lambda: None)()
+        if scene is not None:
+            values, success = scene
+            self._scene_pub.put(
+                SceneStateMsg(
+                    self._state_seq, float(s.time), success, tuple(float(v) for v in values)
+                ).encode()
+            )
 
     def _publish_status(self, now: float) -> None:
         self._status_seq += 1
@@ -450,8 +534,8 @@ class ArmNode:
         self._status_pub.put(msg.encode())
 
     def close(self) -> None:
-        for handle in (self._targets, self._gripper, self._commands, self._leases):
+        for handle in (self._targets, self._gripper, self._commands, self._resets, self._leases):
             handle.undeclare()
-        self._state_pub.undeclare()
-        self._status_pub.undeclare()
+        for pub in (self._state_pub, self._status_pub, self._scene_pub):
+            pub.undeclare()
         self.backend.close()

@@ -81,6 +81,40 @@ def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return np.array([q[1], q[2], q[3], q[0]])
 
 
+def observation_space(task: Task, cameras: tuple[str, ...] = (), image_size: int = 128):
+    """The Dict observation space of a task on the FR3 (see the module docstring)."""
+    box, inf = gym.spaces.Box, np.inf
+    return gym.spaces.Dict(
+        {
+            "tcp_pos": box(-inf, inf, (3,), np.float32),
+            "tcp_quat": box(-1.0, 1.0, (4,), np.float32),
+            "tcp_vel": box(-inf, inf, (6,), np.float32),
+            "gripper_width": box(0.0, 0.1, (1,), np.float32),
+            "wrench": box(-inf, inf, (6,), np.float32),
+            "object": box(-inf, inf, (task.object_state_dim,), np.float32),
+            **{f"image_{c}": box(0, 255, (image_size, image_size, 3), np.uint8) for c in cameras},
+        }
+    )
+
+
+def arm_observation(
+    model, q: np.ndarray, dq: np.ndarray, tau_ext: np.ndarray, gripper_width: float
+) -> dict[str, np.ndarray]:
+    """The arm's part of the observation from a measured state, through the Pinocchio model
+    (:class:`mori.control.model.Fr3Model`, updated here)."""
+    model.update(q, dq)
+    J = model.J
+    # External wrench at the TCP from tau_ext = J^T F (damped least squares).
+    wrench = np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ tau_ext)
+    return {
+        "tcp_pos": model.p_tcp.astype(np.float32),
+        "tcp_quat": rotation_to_quat_xyzw(model.R_tcp).astype(np.float32),
+        "tcp_vel": (J @ dq).astype(np.float32),
+        "gripper_width": np.array([gripper_width], np.float32),
+        "wrench": wrench.astype(np.float32),
+    }
+
+
 class Fr3Env(gym.Env):
     """A task on the simulated FR3 behind the gymnasium API."""
 
@@ -113,27 +147,11 @@ class Fr3Env(gym.Env):
         self.controller = CartesianController(cfg)
         self.ticks_per_step = round(1.0 / (policy_hz * self.driver.dt))
         self.settle_ticks = settle_ticks
-        k = task.object_state_dim
-        box = gym.spaces.Box
-        inf = np.inf
-        self.observation_space = gym.spaces.Dict(
-            {
-                "tcp_pos": box(-inf, inf, (3,), np.float32),
-                "tcp_quat": box(-1.0, 1.0, (4,), np.float32),
-                "tcp_vel": box(-inf, inf, (6,), np.float32),
-                "gripper_width": box(0.0, 0.1, (1,), np.float32),
-                "wrench": box(-inf, inf, (6,), np.float32),
-                "object": box(-inf, inf, (k,), np.float32),
-                **{
-                    f"image_{c}": box(0, 255, (image_size, image_size, 3), np.uint8)
-                    for c in self.cameras
-                },
-            }
-        )
+        self.observation_space = observation_space(task, self.cameras, image_size)
         self._renderer = (
             mujoco.Renderer(self.driver.model, image_size, image_size) if self.cameras else None
         )
-        self.action_space = box(-1.0, 1.0, (7,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
         self._gripper_target = GRIPPER_OPEN_WIDTH
         box = self.controller.config.workspace
@@ -259,18 +277,9 @@ class Fr3Env(gym.Env):
         return SimView(self.driver.model, self.driver.data, p, R, self.driver.read().gripper_width)
 
     def _observation(self) -> dict[str, np.ndarray]:
-        drv, model = self.driver, self.controller.model
-        s = drv.read()
-        model.update(s.q, s.dq)
-        J = model.J
-        # External wrench at the TCP from tau_ext = J^T F (damped least squares).
-        wrench = np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), J @ s.tau_ext)
+        s = self.driver.read()
         return {
-            "tcp_pos": model.p_tcp.astype(np.float32),
-            "tcp_quat": rotation_to_quat_xyzw(model.R_tcp).astype(np.float32),
-            "tcp_vel": (J @ s.dq).astype(np.float32),
-            "gripper_width": np.array([s.gripper_width], np.float32),
-            "wrench": wrench.astype(np.float32),
+            **arm_observation(self.controller.model, s.q, s.dq, s.tau_ext, s.gripper_width),
             "object": self.task.object_state(self.view()).astype(np.float32),
             **{f"image_{c}": self.render_camera(c) for c in self.cameras},
         }

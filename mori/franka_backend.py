@@ -22,7 +22,7 @@ process with ``franky``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,6 +43,8 @@ class FrankaReading:
     q: np.ndarray
     dq: np.ndarray
     gripper_width: float = 0.0
+    tau_ext: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    """The robot's estimated external torque (tau_ext_hat_filtered), Nm."""
 
 
 def _import_pylibfranka():
@@ -123,7 +125,8 @@ class FrankaBackend(ControlledBackend):
         self._ticks += 1
         if self.gripper is not None and self._ticks % self.GRIPPER_READ_EVERY == 0:
             self.gripper_width = self.gripper.state().width
-        self._last = FrankaReading(self.time, q, dq, self.gripper_width)
+        tau_ext = np.asarray(state.tau_ext_hat_filtered, float)
+        self._last = FrankaReading(self.time, q, dq, self.gripper_width, tau_ext)
         return self._last
 
     def recover(self) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -30,6 +31,7 @@ from mori.plots import pyplot, save_figure
 from mori.run_config import NOT_BUILT, TrainConfig
 from mori.sim_human import SimulatedHuman
 from mori.tasks import make_task
+from mori.zenoh_env import ZenohFr3Env, check_arm_url
 
 FORCE_EXPERT = {
     "mori": None,
@@ -46,11 +48,14 @@ CONVERGED = 0.95
 def check_buildable(config: TrainConfig) -> None:
     if config.run.algo in NOT_BUILT:
         raise ConfigError(f"--algo {config.run.algo}: {NOT_BUILT[config.run.algo]}")
-    if config.run.arm != "sim":
-        raise ConfigError(
-            f"--arm {config.run.arm}: only the simulated arm exists yet (the Zenoh arm node "
-            "is a later issue)"
-        )
+    r = config.run
+    if r.arm != "sim":
+        check_arm_url(r.arm, r.zenoh_config)  # a bad address fails here, before any work
+        if r.human and r.spacemouse_port == 0 and not r.zenoh_config:
+            raise ConfigError(
+                f"--arm {r.arm}: the simulated human judges the in-process simulation; with "
+                "an arm node use --no-human or a spacemouse (run.spacemouse_port)"
+            )
 
 
 @contextmanager
@@ -76,7 +81,20 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
     task = make_task(config.run.task)
     if config.run.max_episode_steps is not None:
         task.max_steps = config.run.max_episode_steps
-    env = InterventionWrapper(Fr3Env(task), receiver, human=person)
+    try:
+        base = (
+            Fr3Env(task)
+            if r.arm == "sim"
+            # A deployment's one Zenoh file names every peer: the spacemouse's session
+            # reaches the arm node too.
+            else ZenohFr3Env(task, r.arm, session=env_session if r.zenoh_config else None)
+        )
+    except BaseException:
+        for handle in (person, receiver, env_session, human_session):
+            if handle is not None:
+                handle.close()
+        raise
+    env = InterventionWrapper(base, receiver, human=person)
     try:
         yield env
     finally:
@@ -264,6 +282,15 @@ def train(
 
 
 def _record_demos(config: TrainConfig, out: Path) -> None:
+    """D_demo for a new run: ``run.demos_file`` if given, else the task's scripted expert in
+    the in-process simulation (also for ``--arm zenoh://``: the node simulates the same
+    scene; on a real arm, record demonstrations with the spacemouse and give the file)."""
+    if config.run.demos_file:
+        src = Path(config.run.demos_file)
+        if not src.exists():
+            raise ConfigError(f"run.demos_file {src} does not exist")
+        shutil.copyfile(src, out)
+        return
     from mori.tools.env_commands import record_demos
 
     result = record_demos(

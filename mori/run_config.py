@@ -40,8 +40,11 @@ class RunSection:
     conrft (ConRFT: Cal-QL offline, one consistency policy on BC + Q, continuous gripper)."""
     seed: int = 0
     arm: str = "sim"
+    """sim: the in-process simulation; zenoh://HOST:PORT/NAME: an arm node (`mori node`)."""
     demos: int = 20
     """Scripted demonstrations recorded into D_demo before Stage I."""
+    demos_file: str = ""
+    """A :mod:`mori.demos` file to use as D_demo instead of recording scripted ones."""
     demo_noise: float = 0.0
     """Std of noise on the expert's recorded actions (its labels), in action units."""
     demo_execution_noise: float = 0.0

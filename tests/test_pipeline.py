@@ -59,9 +59,13 @@ def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
         run_config.parse_override("discount=0.9")
 
 
-def test_an_arm_that_is_not_built_yet_says_so(capsys, tmp_path):
-    assert main(["train", "--arm", "zenoh://127.0.0.1:7447/fr3", "--runs-dir", str(tmp_path)]) == 2
-    assert "only the simulated arm" in capsys.readouterr().err
+def test_a_malformed_or_remote_arm_address_is_refused_before_any_work(capsys, tmp_path):
+    assert main(["train", "--arm", "zenoh:/fr3", "--runs-dir", str(tmp_path)]) == 2
+    assert "zenoh://HOST:PORT/NAME" in capsys.readouterr().err
+    assert main(["train", "--arm", "zenoh://192.0.2.1:7447/fr3", "--no-human",
+                 "--runs-dir", str(tmp_path)]) == 2  # fmt: skip
+    assert "authentication" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
 
 
 TINY = [

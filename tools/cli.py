@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -283,7 +284,16 @@ def _cmd_node(args: argparse.Namespace) -> int:
     from mori.errors import ConfigError, DriverError
     from mori.net.zenoh_session import open_session
 
+    task = None
+    if args.task is not None:
+        if args.backend != "sim":
+            raise ConfigError("--task serves a simulated scene: --backend sim only")
+        from mori.tasks import make_task
+
+        task = make_task(args.task)
     config = NodeConfig(name=args.name, pacing=args.pacing)
+    if task is not None:
+        config = dataclasses.replace(config, workspace=task.workspace)
     if args.backend == "franka":
         if not args.robot_ip:
             raise ConfigError("--backend franka needs --robot-ip")
@@ -308,7 +318,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
                 gripper.close()
             raise
     else:
-        backend = SimBackend(config.workspace)
+        backend = SimBackend(config.workspace, task)
     # SIGTERM ends the node like Ctrl-C: the robot's control and the hand's connection close.
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     session = open_session(listen=args.port, config_file=args.zenoh_config)
@@ -460,6 +470,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     nd.add_argument(
         "--nice", type=int, default=-10, help="franka: the loop's CPU priority (where allowed)"
+    )
+    nd.add_argument(
+        "--task",
+        default=None,
+        help="sim: serve this task's scene too (object state, success, reset per episode), "
+        "for `--arm zenoh://...`",
     )
     nd.add_argument("--name", default="fr3", help="key: mori/arm/<name>/**")
     nd.add_argument("--port", type=int, default=7447, help="listen on tcp/127.0.0.1:PORT")

@@ -1,11 +1,13 @@
-"""The binary wire format of mori's Zenoh messages: little-endian, versioned, fixed size.
+"""The binary wire format of mori's Zenoh messages: little-endian, versioned, fixed size
+(the scene state: a fixed head and a counted array).
 
 Every message starts with a 2-byte magic and a 1-byte version; a decoder refuses any other
 size, magic or version, and any non-finite or out-of-range value, with a :class:`DecodeError`
 whose ``reason`` is the counter the receiver increments.
 
-The arm node's messages (state, target, gripper target, status, command) follow at the end of
-this module; their layouts are the ``struct`` formats next to each class.
+The arm node's messages (state, target, gripper target, status, command, scene state, scene
+reset) follow at the end of this module; their layouts are the ``struct`` formats next to each
+class.
 
 Spacemouse twist, key ``mori/spacemouse/<name>/twist``, version 1, 48 bytes::
 
@@ -92,7 +94,8 @@ def decode_spacemouse(data: bytes) -> SpacemouseMsg:
 
 # -- the arm node protocol (see mori/arm_node.py for the key expressions) --
 
-ARM_VERSION = 1
+ARM_VERSION = 2
+"""2: the state carries the estimated external torque; scene state and scene reset added."""
 STATE_MAGIC, TARGET_MAGIC, GRIPPER_MAGIC, STATUS_MAGIC, COMMAND_MAGIC = (
     0x5341,  # "AS"
     0x5441,  # "AT"
@@ -100,6 +103,7 @@ STATE_MAGIC, TARGET_MAGIC, GRIPPER_MAGIC, STATUS_MAGIC, COMMAND_MAGIC = (
     0x5541,  # "AU"
     0x4341,  # "AC"
 )
+SCENE_MAGIC, RESET_MAGIC = 0x4F41, 0x5A41  # "AO", "AZ"
 MODES = ("idle", "ready", "tracking", "holding", "stopped", "fault")
 COMMANDS = ("acquire", "release", "enable", "stop", "recover", "home")
 STATUS_COUNTERS = (
@@ -117,11 +121,14 @@ STATUS_COUNTERS = (
     "dropped",
 )
 
-_STATE = struct.Struct("<HBBIQd7d7d7d3d4dd")
+_STATE = struct.Struct("<HBBIQd7d7d7d3d4dd7d")
 _TARGET = struct.Struct("<HBBIQd3d4d")
 _GRIPPER = struct.Struct("<HBBIQdd")
 _STATUS = struct.Struct(f"<HBBIQd{len(STATUS_COUNTERS)}Q")
 _COMMAND = struct.Struct("<HBBI")
+_SCENE_HEAD = struct.Struct("<HBBIdH")
+_RESET = struct.Struct("<HBBIQ")
+SCENE_MAX_VALUES = 1024
 
 
 def _check(data: bytes, st: struct.Struct, magic: int, name: str) -> tuple:
@@ -157,6 +164,8 @@ class ArmStateMsg:
     tcp_quat: tuple[float, float, float, float]
     """xyzw."""
     gripper_width: float
+    tau_ext: tuple[float, ...] = (0.0,) * 7
+    """Estimated external joint torque, Nm (the real FR3's tau_ext_hat_filtered)."""
 
     def encode(self) -> bytes:
         return _STATE.pack(
@@ -172,6 +181,7 @@ class ArmStateMsg:
             *self.tcp_pos,
             *self.tcp_quat,
             self.gripper_width,
+            *self.tau_ext,
         )
 
     @staticmethod
@@ -179,8 +189,9 @@ class ArmStateMsg:
         f = _check(data, _STATE, STATE_MAGIC, "state")
         _finite(f[5:], "state")
         return ArmStateMsg(
-            f[2], f[3], f[4], f[5], f[6:13], f[13:20], f[20:27], f[27:30], f[30:34], f[34]
-        )
+            f[2], f[3], f[4], f[5], f[6:13], f[13:20], f[20:27], f[27:30], f[30:34], f[34],
+            f[35:42],
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -300,3 +311,55 @@ class CommandReply:
         if version != ARM_VERSION:
             raise DecodeError("version", f"reply: version {version}")
         return CommandReply(bool(ok), mode, data[_REPLY.size :].decode(errors="replace"))
+
+
+@dataclass(frozen=True)
+class SceneStateMsg:
+    """Node -> clients: the task's object state (:meth:`mori.tasks.base.Task.object_state`)
+    and its success detector, at ``time`` (node clock, s). The simulated node publishes it
+    from its scene; on the real arm a perception process would."""
+
+    seq: int
+    time: float
+    success: bool
+    values: tuple[float, ...]
+
+    def encode(self) -> bytes:
+        n = len(self.values)
+        if n > SCENE_MAX_VALUES:
+            raise ValueError(f"scene state: {n} values, at most {SCENE_MAX_VALUES}")
+        head = _SCENE_HEAD.pack(SCENE_MAGIC, ARM_VERSION, int(self.success), self.seq, self.time, n)
+        return head + struct.pack(f"<{n}d", *self.values)
+
+    @staticmethod
+    def decode(data: bytes) -> SceneStateMsg:
+        if len(data) < _SCENE_HEAD.size:
+            raise DecodeError("malformed", f"scene: {len(data)} bytes")
+        magic, version, success, seq, t, n = _SCENE_HEAD.unpack_from(data)
+        if magic != SCENE_MAGIC:
+            raise DecodeError("malformed", f"scene: magic {magic:#06x}")
+        if version != ARM_VERSION:
+            raise DecodeError("version", f"scene: version {version}, reads {ARM_VERSION}")
+        if len(data) != _SCENE_HEAD.size + 8 * n or success > 1:
+            raise DecodeError("malformed", f"scene: {len(data)} bytes for {n} values")
+        values = struct.unpack_from(f"<{n}d", data, _SCENE_HEAD.size)
+        _finite((t, *values), "scene")
+        return SceneStateMsg(seq, t, bool(success), values)
+
+
+@dataclass(frozen=True)
+class SceneResetMsg:
+    """Client -> node (a query): put the simulated scene in a new episode's state, drawn from
+    ``seed`` exactly as :meth:`mori.env.Fr3Env.reset` draws it; answered by a
+    :class:`CommandReply`."""
+
+    client: int
+    seed: int
+
+    def encode(self) -> bytes:
+        return _RESET.pack(RESET_MAGIC, ARM_VERSION, 0, self.client, self.seed)
+
+    @staticmethod
+    def decode(data: bytes) -> SceneResetMsg:
+        f = _check(data, _RESET, RESET_MAGIC, "reset")
+        return SceneResetMsg(f[3], f[4])
