@@ -172,6 +172,7 @@ class Cia402Gripper(Gripper):
     def __init__(self, network, config: Cia402Config | None = None) -> None:
         import canopen
 
+        self._own_network = None
         self.config = cfg = config or Cia402Config()
         self.max_width = cfg.max_width
         self._node = canopen.RemoteNode(cfg.node_id, cia402_object_dictionary())
@@ -181,6 +182,31 @@ class Cia402Gripper(Gripper):
         self._enable()
         self._width = self._read_width()
         self._worker = _Worker(self._execute, f"cia402-{cfg.node_id}")
+
+    @classmethod
+    def connect(
+        cls, interface: str, channel: str, config: Cia402Config | None = None, **bus_kwargs
+    ) -> Cia402Gripper:
+        """Open a CANopen network on a python-can bus (e.g. ``socketcan``, ``can0``) for one
+        gripper; closing the gripper disconnects it."""
+        import canopen
+
+        network = canopen.Network()
+        try:
+            network.connect(interface=interface, channel=channel, **bus_kwargs)
+        except Exception as exc:  # python-can raises per-interface error types
+            raise DriverError(f"cannot open the CAN bus {interface}:{channel}: {exc}") from exc
+        node_id = (config or Cia402Config()).node_id
+        try:
+            gripper = cls(network, config)
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+            network.disconnect()
+            raise DriverError(f"the CiA 402 drive (node {node_id}) did not answer: {exc}") from exc
+        except BaseException:
+            network.disconnect()
+            raise
+        gripper._own_network = network
+        return gripper
 
     # -- device access (worker thread, and start-up) --
 
@@ -249,6 +275,9 @@ class Cia402Gripper(Gripper):
 
     def close(self) -> None:
         self._worker.close()
+        if self._own_network is not None:
+            self._own_network.disconnect()
+            self._own_network = None
 
 
 def cia402_object_dictionary():

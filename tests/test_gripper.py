@@ -90,3 +90,28 @@ def test_the_simulated_hand_behind_the_same_interface():
         driver.write(np.zeros(7))
     assert hand.state().width == pytest.approx(0.03, abs=2e-3)
     driver.close()
+
+
+def test_the_node_builds_its_canopen_gripper_from_the_command_line():
+    from mori.tools.cli import build_parser, node_canopen_gripper
+
+    channel = f"mori-{uuid.uuid4().hex[:8]}"
+    drive = SimulatedCia402Drive(channel, node_id=5, position=80_000)
+    args = build_parser().parse_args(
+        ["node", "--backend", "franka", "--gripper", "canopen", "--can-interface", "virtual",
+         "--can-channel", channel, "--can-node", "5"]
+    )  # fmt: skip
+    gripper = node_canopen_gripper(args)
+    try:
+        assert drive.state == ENABLED
+        gripper.move(0.06, speed=0.1)
+        _wait(lambda: not gripper.state().busy)
+        assert gripper.state().width == pytest.approx(0.06, abs=1e-5) and drive.target == 60_000
+    finally:
+        gripper.close()
+        drive.close()
+    # The network went with the gripper; a drive that never answers is a one-line error.
+    assert gripper._own_network is None
+    args.can_node = 9
+    with pytest.raises(ConfigError, match="--gripper none"):
+        node_canopen_gripper(args)

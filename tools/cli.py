@@ -279,6 +279,18 @@ def _raise_keyboard_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def node_canopen_gripper(args: argparse.Namespace):
+    """The CiA 402 gripper `mori node --gripper canopen` drives (its own CAN network)."""
+    from mori.drivers.gripper import Cia402Config, Cia402Gripper
+    from mori.errors import ConfigError, DriverError
+
+    config = Cia402Config(node_id=args.can_node, counts_per_m=args.can_counts_per_m)
+    try:
+        return Cia402Gripper.connect(args.can_interface, args.can_channel, config)
+    except DriverError as exc:
+        raise ConfigError(f"{exc}; --gripper none runs the arm without it") from exc
+
+
 def _cmd_node(args: argparse.Namespace) -> int:
     from mori.arm_node import ArmNode, NodeConfig, SimBackend
     from mori.errors import ConfigError, DriverError
@@ -311,6 +323,8 @@ def _cmd_node(args: argparse.Namespace) -> int:
             except DriverError as exc:
                 gripper.close()
                 raise ConfigError(f"{exc}; --gripper none runs the arm without it") from exc
+        elif args.gripper == "canopen":
+            gripper = node_canopen_gripper(args)
         try:
             backend = FrankaBackend(args.robot_ip, config.workspace, gripper)
         except BaseException:
@@ -464,9 +478,19 @@ def build_parser() -> argparse.ArgumentParser:
     nd.add_argument("--robot-ip", default=None, help="franka: the robot's address")
     nd.add_argument(
         "--gripper",
-        choices=["franka", "none"],
+        choices=["franka", "canopen", "none"],
         default="franka",
-        help="franka: the hand the gripper targets drive (none: ignore them)",
+        help="franka: the gripper targets drive the Franka Hand, canopen: a CiA 402 gripper "
+        "on a CAN bus (--can-*), none: they are ignored",
+    )
+    nd.add_argument("--can-interface", default="socketcan", help="canopen: python-can interface")
+    nd.add_argument("--can-channel", default="can0", help="canopen: the bus's channel")
+    nd.add_argument("--can-node", type=int, default=1, help="canopen: the drive's node id")
+    nd.add_argument(
+        "--can-counts-per-m",
+        type=float,
+        default=1e6,
+        help="canopen: position units per metre of finger opening",
     )
     nd.add_argument(
         "--nice", type=int, default=-10, help="franka: the loop's CPU priority (where allowed)"
