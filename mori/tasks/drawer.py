@@ -49,6 +49,8 @@ BLOCK_AREA = 0.05
 CLOSED_TOL = 0.01
 SAFE_Z = 0.22
 """TCP height at which the hand clears the drawer and the cabinet, m."""
+PREGRASP_Z = 0.1
+"""TCP height above the block's centre from which the hand descends onto it, m."""
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -253,18 +255,22 @@ class DrawerExpert(ScriptedExpert):
                     continue
                 target = (hook_x - 0.03, 0.0, bar[2])
                 return self._toward(view, target, 0.0, close)
-            if ph == 3:  # up and away from the handle
-                target = (view.tcp_pos[0], 0.0, bar[2] + 0.12)
-                if view.tcp_pos[2] > bar[2] + 0.1:
+            if ph == 3:  # up and away from the handle, above the height of the pre-grasp
+                # From above it, the approach to the pre-grasp and the descent to the block
+                # both move down: climbing to it and then descending through the same heights
+                # would give a learned policy two opposite actions in one state to average.
+                lift = max(bar[2] + 0.12, block_p[2] + PREGRASP_Z + 0.03)
+                target = (view.tcp_pos[0], 0.0, lift + 0.02)
+                if view.tcp_pos[2] > lift:
                     self.phase = 4
                     self.yaw = square_yaw(block_q)
                     continue
                 return self._toward(view, target, 0.0, close)
             if ph == 4:  # above the block, open, yaw aligned
-                target = (block_p[0], block_p[1], block_p[2] + 0.1)
+                target = (block_p[0], block_p[1], block_p[2] + PREGRASP_Z)
                 if (
-                    self._at(view, target, 0.008)
-                    and abs(yaw_of(view.tcp_rot @ R_DOWN.T) - self.yaw) < 0.05
+                    self._at(view, target, 0.012)
+                    and abs(yaw_of(view.tcp_rot @ R_DOWN.T) - self.yaw) < 0.08
                 ):
                     self.phase = 5
                     continue
