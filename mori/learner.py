@@ -430,6 +430,20 @@ class MoRILearner:
             transitions, success, len(transitions), total, interventions, rl_steps, policy_steps
         )
 
+    def add_online_episode(self, transitions: list[Transition], success: bool) -> int:
+        """A Stage II episode run elsewhere (an actor process, :mod:`mori.actor_learner`)
+        into the buffers, counted as ``run_episode(train=True)`` counts its own; returns the
+        updates it makes due (``updates_per_step`` per step), for the caller to run."""
+        self.buffers.add_online_episode(
+            with_mc_returns(transitions, self.config.agent.discount), success
+        )
+        self.counters["episodes"] += 1
+        self.counters["env_steps"] += len(transitions)
+        self._pending_updates += self.config.updates_per_step * len(transitions)
+        n = int(self._pending_updates)
+        self._pending_updates -= n
+        return n
+
     def finetune(
         self,
         env_steps: int,

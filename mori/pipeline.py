@@ -305,8 +305,19 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
         raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")
 
 
-def final_report(learner, env, config: TrainConfig, metrics: Metrics, train_s: float) -> dict:
+def final_report(
+    learner,
+    env,
+    config: TrainConfig,
+    metrics: Metrics,
+    train_s: float,
+    *,
+    learner_stats: dict | None = None,
+) -> dict:
+    """Final evaluations and the paper's metrics. ``learner_stats`` (an actor's report):
+    counters and buffer ratios as the learner process reported them."""
     r = config.run
+    stats = learner_stats or {**learner.counters, **learner.buffers.ratios()}
     det = _evaluate(learner, env, r.final_eval_episodes, r.algo)
     sto = _evaluate(learner, env, r.final_eval_episodes, r.algo, deterministic=False)
     history = metrics.read()
@@ -317,13 +328,14 @@ def final_report(learner, env, config: TrainConfig, metrics: Metrics, train_s: f
         "task": r.task,
         "algo": r.algo,
         "seed": r.seed,
-        "env_steps": learner.counters["env_steps"],
-        "episodes": learner.counters["episodes"],
-        "updates": learner.counters["updates"],
+        "env_steps": stats["env_steps"],
+        "episodes": stats["episodes"],
+        "updates": stats["updates"],
         "train_s": train_s,
         "deterministic": det,
         "stochastic": sto,
-        **learner.buffers.ratios(),
+        "demo_ratio": stats["demo_ratio"],
+        "auto_success_ratio": stats["auto_success_ratio"],
         "interventions": sum(m["interventions"] for m in episodes),
         "steps_to_converge": converged,
     }

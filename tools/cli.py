@@ -231,8 +231,26 @@ def resolve_train_config(args: argparse.Namespace):
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from mori import pipeline
+    from mori.errors import ConfigError
 
-    if args.resume is not None:
+    if args.role != "both":
+        from mori import split_train
+
+        if args.resume is not None and args.role == "actor":
+            raise ConfigError("--resume continues a learner; an actor starts afresh")
+        resumed = args.resume is not None
+        config = pipeline.load_run(args.resume) if resumed else resolve_train_config(args)
+        if args.role == "learner":
+            report = split_train.serve_learner(
+                config,
+                args.learner_port,
+                args.resume,
+                resume=args.resume is not None,
+                progress=not args.json,
+            )
+        else:
+            report = split_train.run_actor(config, args.learner_port, progress=not args.json)
+    elif args.resume is not None:
         config = pipeline.load_run(args.resume)
         report = pipeline.train(config, args.resume, resume=True, progress=not args.json)
     else:
@@ -444,6 +462,18 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--algo", default=None, choices=ALGOS, help="algorithm or baseline")
     tr.add_argument("--seed", type=int, default=None, help="seed of the whole run")
     tr.add_argument("--arm", default=None, help="sim (default) or zenoh://HOST:PORT/NAME")
+    tr.add_argument(
+        "--role",
+        choices=["both", "learner", "actor"],
+        default="both",
+        help="both: one process (default); learner / actor: the two halves over Zenoh",
+    )
+    tr.add_argument(
+        "--learner-port",
+        type=int,
+        default=7450,
+        help="learner / actor: the learner listens on tcp/127.0.0.1:PORT",
+    )
     tr.add_argument("--env-steps", type=int, default=None, help="Stage II environment steps")
     tr.add_argument(
         "--budget", type=float, default=None, help="scale demos, iterations and steps, (0, 1]"

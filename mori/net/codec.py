@@ -23,6 +23,7 @@ Spacemouse twist, key ``mori/spacemouse/<name>/twist``, version 1, 48 bytes::
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 from dataclasses import dataclass
@@ -363,3 +364,137 @@ class SceneResetMsg:
     def decode(data: bytes) -> SceneResetMsg:
         f = _check(data, _RESET, RESET_MAGIC, "reset")
         return SceneResetMsg(f[3], f[4])
+
+
+# -- actor <-> learner (see mori/actor_learner.py for the key expressions) --
+
+LEARNER_VERSION = 1
+EPISODE_MAGIC, PARAMS_MAGIC = 0x454C, 0x504C  # "LE", "LP"
+_EPISODE_HEAD = struct.Struct("<HBBIIIHH")
+_PARAMS_HEAD = struct.Struct("<HBBQQI")
+PARAMS_FINAL = 0x01
+
+
+@dataclass(frozen=True)
+class EpisodeMsg:
+    """Actor -> learner: one finished episode, every step as the learner stores it.
+
+    Layout: a head (magic, version, success, actor id, seq, steps T, obs_dim O, action_dim A)
+    then, little-endian and in this order: obs (T, O) f32, next_obs (T, O) f32, action (T, A)
+    f32, policy_action (T, A) f32 (zeros where the policy's own action was executed), reward
+    (T,) f32, done (T,) u8, intervened (T,) u8, has_policy_action (T,) u8, expert (T,) i8.
+    """
+
+    actor: int
+    seq: int
+    success: bool
+    obs: np.ndarray
+    next_obs: np.ndarray
+    action: np.ndarray
+    policy_action: np.ndarray
+    reward: np.ndarray
+    done: np.ndarray
+    intervened: np.ndarray
+    has_policy_action: np.ndarray
+    expert: np.ndarray
+
+    _FLOATS = ("obs", "next_obs", "action", "policy_action", "reward")
+    _BYTES = (
+        ("done", "<u1"),
+        ("intervened", "<u1"),
+        ("has_policy_action", "<u1"),
+        ("expert", "<i1"),
+    )
+
+    def encode(self) -> bytes:
+        t, o = self.obs.shape
+        a = self.action.shape[1]
+        head = _EPISODE_HEAD.pack(
+            EPISODE_MAGIC, LEARNER_VERSION, int(self.success), self.actor, self.seq, t, o, a
+        )
+        parts = [np.ascontiguousarray(getattr(self, k), "<f4").tobytes() for k in self._FLOATS]
+        parts += [np.ascontiguousarray(getattr(self, k), dt).tobytes() for k, dt in self._BYTES]
+        return head + b"".join(parts)
+
+    @staticmethod
+    def decode(data: bytes, obs_dim: int, action_dim: int) -> EpisodeMsg:
+        """Refuses another version, a wrong size, other dimensions, non-finite values and
+        expert codes other than -1 (human), 0 (BC) and 1 (RL)."""
+        if len(data) < _EPISODE_HEAD.size:
+            raise DecodeError("malformed", f"episode: {len(data)} bytes")
+        magic, version, success, actor, seq, t, o, a = _EPISODE_HEAD.unpack_from(data)
+        if magic != EPISODE_MAGIC or success > 1:
+            raise DecodeError("malformed", f"episode: magic {magic:#06x}")
+        if version != LEARNER_VERSION:
+            raise DecodeError("version", f"episode: version {version}, reads {LEARNER_VERSION}")
+        if (o, a) != (obs_dim, action_dim) or t == 0:
+            raise DecodeError(
+                "malformed", f"episode: {t} steps of ({o}, {a}), expected ({obs_dim}, {action_dim})"
+            )
+        shapes = {"obs": (t, o), "next_obs": (t, o), "action": (t, a), "policy_action": (t, a)}
+        size = _EPISODE_HEAD.size + 4 * t * (2 * o + 2 * a + 1) + 4 * t
+        if len(data) != size:
+            raise DecodeError("malformed", f"episode: {len(data)} bytes, expected {size}")
+        fields, off = {}, _EPISODE_HEAD.size
+        for k in EpisodeMsg._FLOATS:
+            shape = shapes.get(k, (t,))
+            n = int(np.prod(shape))
+            fields[k] = np.frombuffer(data, "<f4", n, off).reshape(shape).astype(np.float32)
+            off += 4 * n
+        for k, dt in EpisodeMsg._BYTES:
+            fields[k] = np.frombuffer(data, dt, t, off).copy()
+            off += t
+        if not all(np.all(np.isfinite(fields[k])) for k in EpisodeMsg._FLOATS):
+            raise DecodeError("nonfinite", "episode: a non-finite value")
+        if np.any(np.abs(fields["action"]) > 1.0 + 1e-6) or not np.all(
+            np.isin(fields["expert"], (-1, 0, 1))
+        ):
+            raise DecodeError("range", "episode: an action outside [-1, 1] or an unknown expert")
+        for k in ("done", "intervened", "has_policy_action"):
+            fields[k] = fields[k].astype(bool)
+        fields["expert"] = fields["expert"].astype(np.int8)
+        return EpisodeMsg(actor, seq, bool(success), **fields)
+
+
+@dataclass(frozen=True)
+class ParamsMsg:
+    """Learner -> actors: the agent's parameters (flax ``to_bytes`` of the parameter tree)
+    after ``updates`` updates and ``env_steps`` received steps; ``final`` after the last.
+
+    Layout: a head (magic, version, flags, updates u64, env_steps u64, stats length u32), the
+    learner's statistics as UTF-8 JSON (buffer sizes and ratios), then the parameter bytes.
+    """
+
+    updates: int
+    env_steps: int
+    final: bool
+    stats: dict
+    blob: bytes
+
+    def encode(self) -> bytes:
+        flags = PARAMS_FINAL if self.final else 0
+        stats = json.dumps(self.stats).encode()
+        head = _PARAMS_HEAD.pack(
+            PARAMS_MAGIC, LEARNER_VERSION, flags, self.updates, self.env_steps, len(stats)
+        )
+        return head + stats + self.blob
+
+    @staticmethod
+    def decode(data: bytes) -> ParamsMsg:
+        if len(data) <= _PARAMS_HEAD.size:
+            raise DecodeError("malformed", f"params: {len(data)} bytes")
+        magic, version, flags, updates, steps, n = _PARAMS_HEAD.unpack_from(data)
+        if magic != PARAMS_MAGIC or flags & ~PARAMS_FINAL:
+            raise DecodeError("malformed", f"params: magic {magic:#06x}")
+        if version != LEARNER_VERSION:
+            raise DecodeError("version", f"params: version {version}, reads {LEARNER_VERSION}")
+        start = _PARAMS_HEAD.size
+        if len(data) <= start + n:
+            raise DecodeError("malformed", f"params: {len(data)} bytes, stats of {n}")
+        try:
+            stats = json.loads(data[start : start + n].decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DecodeError("malformed", f"params: stats are not JSON ({exc})") from exc
+        if not isinstance(stats, dict):
+            raise DecodeError("malformed", "params: stats are not an object")
+        return ParamsMsg(updates, steps, bool(flags & PARAMS_FINAL), stats, data[start + n :])

@@ -1,0 +1,255 @@
+"""`mori train --role learner` and `--role actor`: the MoRI procedure split over two
+processes (or machines) joined by :mod:`mori.actor_learner`.
+
+The learner records (or loads) the demonstrations, runs Stage I, then serves Stage II: it
+takes in the actor's episodes, updates as the single process would (``updates_per_step`` per
+received step) and publishes its parameters; its run folder holds the checkpoints, the metrics
+of every received episode and ``learner.json``. The actor runs the environment with the human,
+acts with the newest parameters, evaluates every ``eval_every`` steps and, once the learner's
+final parameters arrive, writes the final report; its run folder holds the MCAP logs, its
+metrics, the report and the plots. Both read the same configuration (preset and overrides).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from mori.actor_learner import ActorClient, LearnerService
+from mori.checkpoint import CheckpointError
+from mori.env import Fr3Env
+from mori.episode_log import EpisodeLog
+from mori.errors import ConfigError
+from mori.learner import MoRILearner
+from mori.net.codec import EpisodeMsg
+from mori.net.zenoh_session import open_session
+from mori.pipeline import (
+    FORCE_EXPERT,
+    Metrics,
+    _evaluate,
+    _progress,
+    _record_demos,
+    check_buildable,
+    final_report,
+    new_run_dir,
+    plot_learning_curves,
+    simulated_setup,
+)
+from mori.run_config import TrainConfig, save
+from mori.tasks import make_task
+
+UPDATE_CHUNK = 50
+"""Updates between two looks at the episode channel (and two parameter publications)."""
+
+
+def _run_dir(config: TrainConfig, run_dir: Path | None, resume: bool) -> Path:
+    if resume:
+        if run_dir is None or not (run_dir / "config.toml").exists():
+            raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
+        return run_dir
+    run_dir = run_dir or new_run_dir(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save(config, run_dir / "config.toml")
+    return run_dir
+
+
+def _episode_metrics(msg: EpisodeMsg) -> dict:
+    human = int((msg.expert == -1).sum())
+    return {
+        "success": msg.success,
+        "length": len(msg.reward),
+        "interventions": human,
+        "rl_steps": int((msg.expert == 1).sum()),
+        "policy_steps": len(msg.reward) - human,
+    }
+
+
+def serve_learner(
+    config: TrainConfig,
+    port: int,
+    run_dir: Path | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    name: str = "mori",
+) -> dict:
+    """The learner process: Stage I, then Stage II on the episodes actors send; listens on
+    tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine)."""
+    check_buildable(config)
+    r = config.run
+    run_dir = _run_dir(config, run_dir, resume)
+    metrics = Metrics(run_dir / "metrics.jsonl")
+    ckpt_dir = run_dir / "checkpoints"
+    # The task's environment gives the learner its spaces; the learner never steps it.
+    env = Fr3Env(make_task(r.task))
+    session = open_session(
+        listen=port, config_file=Path(r.zenoh_config) if r.zenoh_config else None
+    )
+    service = None
+    try:
+        learner = MoRILearner(env, config.learner_config())
+        restored = False
+        if resume:
+            try:
+                learner.restore(ckpt_dir)
+                restored = True
+            except CheckpointError:
+                restored = False
+        if not restored:
+            demos = run_dir / "demos.npz"
+            if not demos.exists():
+                _record_demos(config, demos)
+            learner.add_demonstration_file(demos)
+            t0 = time.perf_counter()
+            stage1 = learner.pretrain()
+            learner.save(ckpt_dir)
+            metrics.write(
+                "stage1",
+                wall_s=time.perf_counter() - t0,
+                iterations=learner.counters["offline_updates"],
+                demo_transitions=len(learner.buffers.demo),
+                **{k: v for k, v in stage1.items() if k in ("bc_loss", "critic_loss")},
+            )
+        service = LearnerService(learner, session, name)
+        service.publish()
+        bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
+        pending, last_publish = 0, time.monotonic()
+        while learner.counters["env_steps"] < r.env_steps or pending > 0:
+            for msg in service.poll():
+                pending += service.ingest(msg)
+                learner.save(ckpt_dir)
+                metrics.write(
+                    "episode",
+                    episode=learner.counters["episodes"] - 1,
+                    env_steps=learner.counters["env_steps"],
+                    actor=msg.actor,
+                    updates=learner.counters["updates"],
+                    **_episode_metrics(msg),
+                    **learner.buffers.ratios(),
+                )
+                bar.update(min(len(msg.reward), max(0, r.env_steps - bar.n)))
+            if pending > 0:
+                n = min(pending, UPDATE_CHUNK)
+                learner.update(n)
+                pending -= n
+                service.publish()
+                last_publish = time.monotonic()
+            else:
+                if time.monotonic() - last_publish > 1.0:
+                    service.publish()  # an actor that joins late gets parameters too
+                    last_publish = time.monotonic()
+                time.sleep(0.005)
+        bar.close()
+        learner.save(ckpt_dir)
+        service.publish(final=True)
+        summary = {
+            "run": str(run_dir),
+            **learner.counters,
+            **learner.buffers.ratios(),
+            "demo": len(learner.buffers.demo),
+            "replay": learner.buffers.replay.added,
+            "refused": {k: v for k, v in service.counters.items() if k != "episodes"},
+            "replayed": service.replayed,
+        }
+        (run_dir / "learner.json").write_text(json.dumps(summary, indent=2))
+        # The final parameters must reach the actor before this session closes.
+        time.sleep(1.0)
+        return summary
+    finally:
+        if service is not None:
+            service.close()
+        session.close()
+        env.close()
+
+
+def run_actor(
+    config: TrainConfig,
+    port: int,
+    run_dir: Path | None = None,
+    *,
+    progress: bool = True,
+    name: str = "mori",
+    wait_s: float = 3600.0,
+) -> dict:
+    """The actor process: Stage II episodes with the human, sent to the learner at
+    tcp/127.0.0.1:``port``; periodic and final evaluation with the learner's parameters.
+    ``wait_s`` bounds the wait for the learner's first (after its Stage I) and final
+    parameters."""
+    check_buildable(config)
+    r = config.run
+    run_dir = _run_dir(config, run_dir, False)
+    metrics = Metrics(run_dir / "metrics.jsonl")
+    force = FORCE_EXPERT[r.algo]
+    session = open_session(
+        connect=port, config_file=Path(r.zenoh_config) if r.zenoh_config else None
+    )
+    try:
+        with simulated_setup(config, human=r.human) as env:
+            learner = MoRILearner(env, config.learner_config())
+            client = ActorClient(learner, session, name)
+            try:
+                if not client.wait_for_learner(wait_s):
+                    raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
+                client.wait_params(wait_s)
+                bar = _progress(r.env_steps, 0, progress)
+                steps, episode, train_s = 0, 0, 0.0
+                next_eval = r.eval_every
+                # The learner's total is the one that counts (a resumed learner needs fewer).
+                while steps < r.env_steps and not client.params.final:
+                    t0 = time.perf_counter()
+                    log = (
+                        EpisodeLog(run_dir / "logs" / f"episode-{episode:05d}.mcap")
+                        if r.log_episodes
+                        else None
+                    )
+                    try:
+                        result = learner.run_episode(
+                            train=False,
+                            deterministic=False,
+                            seed=r.seed * 1_000_003 + episode,
+                            force_expert=force,
+                            log=log,
+                            on_step=lambda _: client.poll_params(),
+                        )
+                    finally:
+                        if log is not None:
+                            log.close()
+                    client.send(result)
+                    wall = time.perf_counter() - t0
+                    train_s += wall
+                    steps += result.length
+                    metrics.write(
+                        "episode",
+                        episode=episode,
+                        env_steps=steps,
+                        success=result.success,
+                        length=result.length,
+                        interventions=result.interventions,
+                        rl_steps=result.rl_steps,
+                        policy_steps=result.policy_steps,
+                        updates=client.params.updates,
+                        wall_s=wall,
+                        # the learner's buffers, as of the parameters acted with
+                        demo_ratio=client.params.stats.get("demo_ratio", 0.0),
+                        auto_success_ratio=client.params.stats.get("auto_success_ratio", 0.0),
+                    )
+                    episode += 1
+                    bar.update(min(result.length, max(0, r.env_steps - bar.n)))
+                    if steps >= next_eval and steps < r.env_steps:
+                        ev = _evaluate(learner, env, r.eval_episodes, r.algo)
+                        metrics.write("eval", env_steps=steps, **ev)
+                        next_eval += r.eval_every
+                bar.close()
+                final = client.wait_params(wait_s, final=True)
+                report = final_report(
+                    learner, env, config, metrics, train_s, learner_stats=final.stats
+                )
+            finally:
+                client.close()
+    finally:
+        session.close()
+    report["params_refused"] = client.refused
+    (run_dir / "report.json").write_text(json.dumps(report, indent=2))
+    plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
+    return {"run": str(run_dir), **report}

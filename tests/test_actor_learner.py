@@ -1,0 +1,133 @@
+"""Actor and learner in two processes over loopback Zenoh: the wire format of episodes and
+parameters, and `mori train --role learner` / `--role actor` end to end."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mori.actor_learner import episode_message, episode_transitions
+from mori.buffers import HUMAN, Transition
+from mori.learner import EpisodeResult
+from mori.net.codec import DecodeError, EpisodeMsg, ParamsMsg
+from mori.net.zenoh_session import free_port
+from mori.tools.cli import main
+
+OBS, ACT = 5, 3
+
+
+def _episode(steps=4) -> EpisodeResult:
+    rng = np.random.default_rng(0)
+    ts = [
+        Transition(
+            obs=rng.normal(size=OBS).astype(np.float32),
+            action=rng.uniform(-1, 1, ACT).astype(np.float32),
+            reward=float(i == steps - 1),
+            next_obs=rng.normal(size=OBS).astype(np.float32),
+            done=i == steps - 1,
+            intervened=i == 1,
+            expert=HUMAN if i in (1, 2) else i % 2,
+            policy_action=rng.uniform(-1, 1, ACT).astype(np.float32) if i == 1 else None,
+        )
+        for i in range(steps)
+    ]
+    return EpisodeResult(ts, True, steps, 1.0, 2, 0, 2)
+
+
+def test_an_episode_crosses_the_wire_intact_and_bad_ones_are_refused():
+    result = _episode()
+    data = episode_message(7, 3, result).encode()
+    # head 20 bytes; 4 steps of (2 x 5 + 2 x 3 + 1) f32 and 4 x 4 flag bytes
+    assert len(data) == 20 + 4 * 4 * 17 + 16
+    msg = EpisodeMsg.decode(data, OBS, ACT)
+    assert (msg.actor, msg.seq, msg.success) == (7, 3, True)
+    for a, b in zip(episode_transitions(msg), result.transitions, strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.next_obs, b.next_obs)
+        np.testing.assert_array_equal(a.action, b.action)
+        fields = ("reward", "done", "intervened", "expert")
+        assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
+        if b.policy_action is None:
+            assert a.policy_action is None
+        else:
+            np.testing.assert_array_equal(a.policy_action, b.policy_action)
+    bad_action = episode_message(7, 3, result)
+    bad_action.action[0, 0] = 1.5
+    nan = episode_message(7, 3, result)
+    nan.obs[2, 1] = np.nan
+    for raw, dims, reason in (
+        (data[:-1], (OBS, ACT), "malformed"),
+        (data, (OBS + 1, ACT), "malformed"),
+        (data[:2] + b"\x07" + data[3:], (OBS, ACT), "version"),
+        (nan.encode(), (OBS, ACT), "nonfinite"),
+        (bad_action.encode(), (OBS, ACT), "range"),
+    ):
+        with pytest.raises(DecodeError) as err:
+            EpisodeMsg.decode(raw, *dims)
+        assert err.value.reason == reason
+    params = ParamsMsg(120, 300, True, {"demo_ratio": 0.5}, b"\x01\x02")
+    assert ParamsMsg.decode(params.encode()) == params
+    with pytest.raises(DecodeError):
+        ParamsMsg.decode(params.encode()[:-2])
+
+
+TINY = [
+    "--set", "agent.hidden=[32, 32]",
+    "--set", "agent.gate_hidden=[16, 16]",
+    "--set", "run.demos=2",
+    "--set", "run.env_steps=60",
+    "--set", "run.eval_every=1000",
+    "--set", "run.max_episode_steps=30",
+    "--set", "run.final_eval_episodes=1",
+    "--set", "learner.offline_iterations=20",
+    "--set", "learner.batch_size=32",
+]  # fmt: skip
+
+
+def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_path, capsys):
+    port = free_port()
+    learner = subprocess.Popen(
+        [sys.executable, "-P", "-m", "mori.tools.cli", "train", "--role", "learner",
+         "--learner-port", str(port), "--runs-dir", str(tmp_path / "learner"), "--json", *TINY],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )  # fmt: skip
+    try:
+        code = main(
+            ["train", "--role", "actor", "--learner-port", str(port),
+             "--runs-dir", str(tmp_path / "actor"), "--json", *TINY]
+        )  # fmt: skip
+        out, _ = learner.communicate(timeout=120)
+    finally:
+        if learner.poll() is None:
+            learner.kill()
+            learner.wait()
+    assert code == 0 and learner.returncode == 0
+    actor_report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    learned = json.loads(out.strip().splitlines()[-1])
+    actor_dir = next((tmp_path / "actor").iterdir())
+    episodes = [
+        json.loads(line)
+        for line in (actor_dir / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "episode"
+    ]
+    sent = sum(m["length"] for m in episodes)
+    # Every step the actor ran reached the learner, and was learned from at 1 update a step.
+    assert sent >= 60 and learned["env_steps"] == sent == learned["replay"]
+    assert learned["updates"] == sent and learned["episodes"] == len(episodes)
+    assert learned["refused"] == {"malformed": 0, "version": 0, "nonfinite": 0, "range": 0}
+    # The human's corrections joined D_demo on the learner's side.
+    interventions = sum(m["interventions"] for m in episodes)
+    assert interventions > 0
+    # The actor acted on the learner's parameters (each episode records the update count of
+    # the newest it had; how many arrive mid-episode depends on timing) and evaluated the
+    # final ones: its report carries the learner's final counters and ratios.
+    assert episodes[-1]["updates"] >= episodes[0]["updates"] >= 0
+    assert actor_report["updates"] == learned["updates"]
+    assert actor_report["demo_ratio"] == pytest.approx(learned["demo_ratio"])
+    assert (actor_dir / "report.json").exists() and list((actor_dir / "logs").glob("*.mcap"))
+    learner_dir = next((tmp_path / "learner").iterdir())
+    assert (learner_dir / "learner.json").exists() and list((learner_dir / "checkpoints").iterdir())
