@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 import zenoh
+from gymnasium.utils import seeding
 
 from mori.control.controller import CartesianController, ControllerConfig
 from mori.control.model import Fr3Model
@@ -160,8 +161,6 @@ class SimBackend(ControlledBackend):
     def reset(self, seed: int | None = None) -> None:
         """The arm at home, fingers open; with a task, its scene drawn from ``seed`` by the
         generator gymnasium's ``reset(seed=...)`` makes (the same scene as Fr3Env's)."""
-        from gymnasium.utils import seeding
-
         drv = self.driver
         drv.reset(fr3.Q_HOME, fr3.GRIPPER_MAX_WIDTH)
         if self.task is not None:
