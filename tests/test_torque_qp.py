@@ -141,7 +141,9 @@ def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
         # limit: a loaded machine stops it early) finds the same torque.
         converged = full.stats.fallbacks == falls and full.stats.inexact == inexact
         if fast.stats.box_optimal > shortcuts and converged:
-            np.testing.assert_allclose(a, b, atol=2e-3)
+            # OSQP stops on residuals relative to the problem's size (eps_rel), so its iterate
+            # is that far from the exact box solution: a CI run saw 2.5e-3 Nm at 60 Nm.
+            np.testing.assert_allclose(a, b, atol=2e-3, rtol=1e-4)
             compared += 1
     assert compared > 150
     assert 0 < fast.stats.box_optimal < fast.stats.solves
