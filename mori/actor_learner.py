@@ -115,17 +115,21 @@ class LearnerService:
         """One received episode into the buffers; returns the updates it makes due."""
         return self.learner.add_online_episode(episode_transitions(msg), msg.success)
 
-    def publish(self, *, final: bool = False) -> None:
+    def stats(self) -> dict:
+        """The learner's counters, buffer sizes and ratios, and the refused episodes."""
         lr = self.learner
-        stats = {
+        return {
             **lr.counters,
             **lr.buffers.ratios(),
             "demo": len(lr.buffers.demo),
             "replay": lr.buffers.replay.added,
             "refused": {k: v for k, v in self.counters.items() if k != "episodes"},
         }
+
+    def publish(self, *, final: bool = False) -> None:
+        lr = self.learner
         blob = serialization.to_bytes(lr.state.params)
-        msg = ParamsMsg(lr.counters["updates"], lr.counters["env_steps"], final, stats, blob)
+        msg = ParamsMsg(lr.counters["updates"], lr.counters["env_steps"], final, self.stats(), blob)
         self._params.put(msg.encode())
 
     def close(self) -> None:

@@ -135,6 +135,13 @@ class ControlledBackend:
     def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self._home
 
+    serves_scene = False
+    """True for a backend that simulates a task's scene (``scene_state``, ``reset(seed)``)."""
+
+    def scene_state(self) -> tuple[np.ndarray, bool] | None:
+        """(the task's object state, its success detector); None without a simulated scene."""
+        return None
+
 
 class SimBackend(ControlledBackend):
     """The MuJoCo FR3 with our controller, one 1 ms tick per call (the real arm's is
@@ -149,6 +156,7 @@ class SimBackend(ControlledBackend):
 
     def __init__(self, workspace: WorkspaceBox, task: Task | None = None) -> None:
         self.task = task
+        self.serves_scene = task is not None
         model = build_scene([] if task is None else [task.add_to_scene])
         if task is not None:
             task.bind(model)
@@ -187,7 +195,6 @@ class SimBackend(ControlledBackend):
         return SimView(drv.model, drv.data, p, R, drv.read().gripper_width)
 
     def scene_state(self) -> tuple[np.ndarray, bool] | None:
-        """(the task's object state, its success detector), or None without a task."""
         if self.task is None:
             return None
         view = self.view()
@@ -317,18 +324,29 @@ class ArmNode:
             self.backend.hold()
             self.mode = HOLDING
 
-    def _poll_commands(self, now: float) -> None:
-        query = self._commands.try_recv()
+    def _refused(self, exc: DecodeError) -> None:
+        self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+
+    def _answer(self, queryable, handle) -> None:
+        """Answer every pending query with ``handle(payload) -> CommandReply``; a payload that
+        does not decode is refused, counted and answered with the reason."""
+        query = queryable.try_recv()
         while query is not None:
             try:
-                cmd = CommandMsg.decode(query.payload.to_bytes() if query.payload else b"")
-                reply = self._command(COMMANDS[cmd.command], cmd.client, now)
+                reply = handle(query.payload.to_bytes() if query.payload else b"")
             except DecodeError as exc:
-                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+                self._refused(exc)
                 reply = CommandReply(False, self.mode, str(exc))
             query.reply(query.key_expr, reply.encode())
             query.drop()
-            query = self._commands.try_recv()
+            query = queryable.try_recv()
+
+    def _poll_commands(self, now: float) -> None:
+        def handle(data: bytes) -> CommandReply:
+            cmd = CommandMsg.decode(data)
+            return self._command(COMMANDS[cmd.command], cmd.client, now)
+
+        self._answer(self._commands, handle)
 
     def _command(self, name: str, client: int, now: float) -> CommandReply:
         if name == "acquire":
@@ -376,23 +394,13 @@ class ArmNode:
         return CommandReply(True, self.mode, name)
 
     def _poll_resets(self) -> None:
-        query = self._resets.try_recv()
-        while query is not None:
-            try:
-                msg = SceneResetMsg.decode(query.payload.to_bytes() if query.payload else b"")
-                reply = self._reset_scene(msg)
-            except DecodeError as exc:
-                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
-                reply = CommandReply(False, self.mode, str(exc))
-            query.reply(query.key_expr, reply.encode())
-            query.drop()
-            query = self._resets.try_recv()
+        self._answer(self._resets, lambda data: self._reset_scene(SceneResetMsg.decode(data)))
 
     def _reset_scene(self, msg: SceneResetMsg) -> CommandReply:
         if msg.client != self.holder or self.holder == 0:
             self.counters["not_holder"] += 1
             return CommandReply(False, self.mode, "only the lease holder may reset the scene")
-        if getattr(self.backend, "scene_state", lambda: None)() is None:
+        if not self.backend.serves_scene:
             return CommandReply(False, self.mode, "this node serves no simulated scene")
         if self.mode == FAULT:
             return CommandReply(False, self.mode, "recover from the fault first")
@@ -426,7 +434,7 @@ class ArmNode:
         try:
             msg = TargetMsg.decode(data)
         except DecodeError as exc:
-            c[exc.reason if exc.reason in c else "malformed"] += 1
+            self._refused(exc)
             return None
         if msg.client != self.holder or self.holder == 0:
             c["not_holder"] += 1
@@ -472,7 +480,7 @@ class ArmNode:
             try:
                 msg = GripperTargetMsg.decode(sample.payload.to_bytes())
             except DecodeError as exc:
-                self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+                self._refused(exc)
             else:
                 if msg.client == self.holder and self.mode in ENABLED:
                     self.backend.move_gripper(msg.width)
@@ -512,7 +520,7 @@ class ArmNode:
             tuple(float(v) for v in s.tau_ext),
         )
         self._state_pub.put(msg.encode())
-        scene = getattr(self.backend, "scene_state", lambda: None)()
+        scene = self.backend.scene_state() if self.backend.serves_scene else None
         if scene is not None:
             values, success = scene
             self._scene_pub.put(

@@ -35,7 +35,9 @@ class Transition:
     done: bool
     """The episode reached a terminal state (success or failure): no bootstrapping past it."""
     intervened: bool = False
-    """A human executed this action instead of the policy."""
+    """A human's correction (input given, executed instead of the policy's action): it joins
+    D_demo. A human step without input (the intervention switch holding the arm still) has
+    ``expert == HUMAN`` and ``intervened`` False: D_replay only."""
     expert: int = HUMAN
     """Who chose the action: -1 the human or demonstrator, 0 the BC expert, 1 the RL expert."""
     policy_action: np.ndarray | None = None

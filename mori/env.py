@@ -115,6 +115,33 @@ def arm_observation(
     }
 
 
+def gripper_width_command(command: float) -> float | None:
+    """The finger width a gripper command asks for: open (>= 0.5), close (<= -0.5), or None
+    to hold (in between, or not finite)."""
+    if not np.isfinite(command):
+        return None
+    if command >= 0.5:
+        return GRIPPER_OPEN_WIDTH
+    if command <= -0.5:
+        return GRIPPER_CLOSED_WIDTH
+    return None
+
+
+def step_outcome(
+    obs: dict, success: bool, detector: bool, safety: bool, steps: int, max_steps: int
+) -> tuple[float, bool, bool, dict[str, Any]]:
+    """(reward, terminated, truncated, info) of one step: success ends the episode, so does a
+    safety stop (or a non-finite observation), the step limit truncates it."""
+    if not all(np.all(np.isfinite(v)) for v in obs.values()):
+        safety = True
+    end = "success" if success else "safety_stop" if safety else None
+    truncated = end is None and steps >= max_steps
+    if truncated:
+        end = "time_limit"
+    info: dict[str, Any] = {"is_success": success, "end": end, "detector_success": detector}
+    return float(success), success or safety, truncated, info
+
+
 class Fr3Env(gym.Env):
     """A task on the simulated FR3 behind the gymnasium API."""
 
@@ -183,12 +210,10 @@ class Fr3Env(gym.Env):
         if a.shape != (7,):
             raise ValueError(f"action must have shape (7,), got {a.shape}")
         self.controller.apply_action(a[:6])  # refuses (and counts) a non-finite pose part
-        g = a[6]
-        if np.isfinite(g):
-            if g >= 0.5:
-                self._gripper_target = GRIPPER_OPEN_WIDTH
-            elif g <= -0.5:
-                self._gripper_target = GRIPPER_CLOSED_WIDTH
+        width = gripper_width_command(a[6])
+        if width is not None:
+            self._gripper_target = width
+        if np.isfinite(a[6]):
             self.driver.move_gripper(self._gripper_target)
         bad_before = self.controller.counters.bad_states + self.driver.refused_torques
         reflex = self._run_ticks(self.ticks_per_step)
@@ -200,17 +225,13 @@ class Fr3Env(gym.Env):
         safety = safety or reflex is not None
         obs = self._observation()
         success = detector if self.success_classifier is None else self.success_classifier(obs)
-        if not all(np.all(np.isfinite(v)) for v in obs.values()):
-            safety = True
-        end = "success" if success else "safety_stop" if safety else None
-        truncated = end is None and self._steps >= self.task.max_steps
-        if truncated:
-            end = "time_limit"
-        info: dict[str, Any] = {"is_success": success, "end": end, "detector_success": detector}
+        reward, terminated, truncated, info = step_outcome(
+            obs, success, detector, safety, self._steps, self.task.max_steps
+        )
         if reflex is not None:
             info["reflex"] = reflex
             self.reflexes[reflex] = self.reflexes.get(reflex, 0) + 1
-        return obs, float(success), success or safety, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
         if self._renderer is not None:

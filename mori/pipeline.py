@@ -182,44 +182,16 @@ def train(
     ``max_episodes`` stops Stage II early (tests of the resume path)."""
     check_buildable(config)
     r = config.run
-    if resume:
-        if run_dir is None or not (run_dir / "config.toml").exists():
-            raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
-    else:
-        run_dir = run_dir or new_run_dir(config)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        run_config.save(config, run_dir / "config.toml")
+    run_dir = prepare_run_dir(config, run_dir, resume)
     metrics = Metrics(run_dir / "metrics.jsonl")
     ckpt_dir = run_dir / "checkpoints"
     force = FORCE_EXPERT[r.algo]
     with simulated_setup(config, human=r.human) as env:
         learner = MoRILearner(env, config.learner_config())
-        restored = False
-        if resume:
-            try:
-                learner.restore(ckpt_dir)
-                restored = True
-            except CheckpointError:
-                restored = False  # killed before Stage I finished: start it again
         history = metrics.read()
-        train_s = _train_seconds(history)
-        if not restored:
-            demos = run_dir / "demos.npz"
-            if not demos.exists():
-                _record_demos(config, demos)
-            learner.add_demonstration_file(demos)
-            t0 = time.perf_counter()
-            stage1 = learner.pretrain()
-            wall = time.perf_counter() - t0
-            train_s += wall
-            learner.save(ckpt_dir)
-            metrics.write(
-                "stage1",
-                wall_s=wall,
-                iterations=learner.counters["offline_updates"],
-                demo_transitions=len(learner.buffers.demo),
-                **{k: v for k, v in stage1.items() if k in ("bc_loss", "critic_loss")},
-            )
+        train_s = _train_seconds(history) + restore_or_pretrain(
+            learner, config, run_dir, metrics, resume=resume
+        )
         bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
         next_eval = (learner.counters["env_steps"] // r.eval_every + 1) * r.eval_every
         episodes_now = 0
@@ -279,6 +251,49 @@ def train(
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
+
+
+def prepare_run_dir(config: TrainConfig, run_dir: Path | None, resume: bool) -> Path:
+    """The run folder: an existing one to resume, or a new one with the resolved config."""
+    if resume:
+        if run_dir is None or not (run_dir / "config.toml").exists():
+            raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
+        return run_dir
+    run_dir = run_dir or new_run_dir(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run_config.save(config, run_dir / "config.toml")
+    return run_dir
+
+
+def restore_or_pretrain(
+    learner: MoRILearner, config: TrainConfig, run_dir: Path, metrics: Metrics, *, resume: bool
+) -> float:
+    """With ``resume``, the run's last checkpoint; otherwise (or if the run was killed before
+    Stage I finished) the demonstrations and Stage I, checkpointed. Returns Stage I's seconds
+    (0 when restored)."""
+    ckpt_dir = run_dir / "checkpoints"
+    if resume:
+        try:
+            learner.restore(ckpt_dir)
+            return 0.0
+        except CheckpointError:
+            pass  # killed before Stage I finished: start it again
+    demos = run_dir / "demos.npz"
+    if not demos.exists():
+        _record_demos(config, demos)
+    learner.add_demonstration_file(demos)
+    t0 = time.perf_counter()
+    stage1 = learner.pretrain()
+    wall = time.perf_counter() - t0
+    learner.save(ckpt_dir)
+    metrics.write(
+        "stage1",
+        wall_s=wall,
+        iterations=learner.counters["offline_updates"],
+        demo_transitions=len(learner.buffers.demo),
+        **{k: v for k, v in stage1.items() if k in ("bc_loss", "critic_loss")},
+    )
+    return wall
 
 
 def _record_demos(config: TrainConfig, out: Path) -> None:

@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 from mori.actor_learner import ActorClient, LearnerService
-from mori.checkpoint import CheckpointError
 from mori.env import Fr3Env
 from mori.episode_log import EpisodeLog
 from mori.errors import ConfigError
@@ -29,29 +28,18 @@ from mori.pipeline import (
     Metrics,
     _evaluate,
     _progress,
-    _record_demos,
     check_buildable,
     final_report,
-    new_run_dir,
     plot_learning_curves,
+    prepare_run_dir,
+    restore_or_pretrain,
     simulated_setup,
 )
-from mori.run_config import TrainConfig, save
+from mori.run_config import TrainConfig
 from mori.tasks import make_task
 
 UPDATE_CHUNK = 50
 """Updates between two looks at the episode channel (and two parameter publications)."""
-
-
-def _run_dir(config: TrainConfig, run_dir: Path | None, resume: bool) -> Path:
-    if resume:
-        if run_dir is None or not (run_dir / "config.toml").exists():
-            raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
-        return run_dir
-    run_dir = run_dir or new_run_dir(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save(config, run_dir / "config.toml")
-    return run_dir
 
 
 def _episode_metrics(msg: EpisodeMsg) -> dict:
@@ -78,7 +66,7 @@ def serve_learner(
     tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine)."""
     check_buildable(config)
     r = config.run
-    run_dir = _run_dir(config, run_dir, resume)
+    run_dir = prepare_run_dir(config, run_dir, resume)
     metrics = Metrics(run_dir / "metrics.jsonl")
     ckpt_dir = run_dir / "checkpoints"
     # The task's environment gives the learner its spaces; the learner never steps it.
@@ -89,28 +77,7 @@ def serve_learner(
     service = None
     try:
         learner = MoRILearner(env, config.learner_config())
-        restored = False
-        if resume:
-            try:
-                learner.restore(ckpt_dir)
-                restored = True
-            except CheckpointError:
-                restored = False
-        if not restored:
-            demos = run_dir / "demos.npz"
-            if not demos.exists():
-                _record_demos(config, demos)
-            learner.add_demonstration_file(demos)
-            t0 = time.perf_counter()
-            stage1 = learner.pretrain()
-            learner.save(ckpt_dir)
-            metrics.write(
-                "stage1",
-                wall_s=time.perf_counter() - t0,
-                iterations=learner.counters["offline_updates"],
-                demo_transitions=len(learner.buffers.demo),
-                **{k: v for k, v in stage1.items() if k in ("bc_loss", "critic_loss")},
-            )
+        restore_or_pretrain(learner, config, run_dir, metrics, resume=resume)
         service = LearnerService(learner, session, name)
         service.publish()
         bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
@@ -143,15 +110,7 @@ def serve_learner(
         bar.close()
         learner.save(ckpt_dir)
         service.publish(final=True)
-        summary = {
-            "run": str(run_dir),
-            **learner.counters,
-            **learner.buffers.ratios(),
-            "demo": len(learner.buffers.demo),
-            "replay": learner.buffers.replay.added,
-            "refused": {k: v for k, v in service.counters.items() if k != "episodes"},
-            "replayed": service.replayed,
-        }
+        summary = {"run": str(run_dir), **service.stats(), "replayed": service.replayed}
         (run_dir / "learner.json").write_text(json.dumps(summary, indent=2))
         # The final parameters must reach the actor before this session closes.
         time.sleep(1.0)
@@ -178,7 +137,7 @@ def run_actor(
     parameters."""
     check_buildable(config)
     r = config.run
-    run_dir = _run_dir(config, run_dir, False)
+    run_dir = prepare_run_dir(config, run_dir, False)
     metrics = Metrics(run_dir / "metrics.jsonl")
     force = FORCE_EXPERT[r.algo]
     session = open_session(

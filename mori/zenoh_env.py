@@ -15,7 +15,8 @@ would publish the same message, and an environment without it refuses to start.
 from __future__ import annotations
 
 import time
-from typing import Any, ClassVar
+from pathlib import Path
+from typing import ClassVar
 from urllib.parse import urlparse
 
 import gymnasium as gym
@@ -26,14 +27,15 @@ from mori.arm_client import ZenohArm
 from mori.control.model import Fr3Model
 from mori.control.trajectory import ActionScale, DeltaPoseTargets
 from mori.env import (
-    GRIPPER_CLOSED_WIDTH,
-    GRIPPER_OPEN_WIDTH,
     arm_observation,
+    gripper_width_command,
     observation_space,
     rotation_to_quat_xyzw,
+    step_outcome,
 )
 from mori.errors import ConfigError, DriverError
 from mori.net.codec import MODES
+from mori.net.zenoh_session import open_session
 from mori.tasks.base import Task
 
 LOOPBACK = ("127.0.0.1", "localhost")
@@ -64,10 +66,6 @@ def check_arm_url(url: str, zenoh_config: str = "") -> tuple[str, int, str]:
 
 def open_arm_session(url: str, zenoh_config: str = ""):
     """The client session for ``url``: loopback only unless a Zenoh file says otherwise."""
-    from pathlib import Path
-
-    from mori.net.zenoh_session import open_session
-
     _, port, _ = check_arm_url(url, zenoh_config)
     if zenoh_config:
         return open_session(config_file=Path(zenoh_config))
@@ -155,27 +153,22 @@ class ZenohFr3Env(gym.Env):
         # so the node keeps tracking instead of holding.
         self.targets.apply(a[:6], p, R)
         self.arm.send_target(self.targets.p, rotation_to_quat_xyzw(self.targets.R))
-        g = a[6]
-        if np.isfinite(g) and (g >= 0.5 or g <= -0.5):
-            width = GRIPPER_OPEN_WIDTH if g >= 0.5 else GRIPPER_CLOSED_WIDTH
-            if width != self._gripper_target:  # the hand takes a command, not a stream
-                self.arm.move_gripper(width)
-                self._gripper_target = width
+        width = gripper_width_command(a[6])
+        if width is not None and width != self._gripper_target:
+            self.arm.move_gripper(width)  # the hand takes a command, not a stream
+            self._gripper_target = width
         state = self._wait_until(state.time + self.period)
         self._steps += 1
         obs = self._observation()
         success = bool(self.arm.scene.success)
-        mode = MODES[state.mode]
-        safety = mode == "fault" or not all(np.all(np.isfinite(v)) for v in obs.values())
-        end = "success" if success else "safety_stop" if safety else None
-        truncated = end is None and self._steps >= self.task.max_steps
-        if truncated:
-            end = "time_limit"
-        info: dict[str, Any] = {"is_success": success, "end": end, "detector_success": success}
-        if mode == "fault":
+        fault = MODES[state.mode] == "fault"
+        reward, terminated, truncated, info = step_outcome(
+            obs, success, success, fault, self._steps, self.task.max_steps
+        )
+        if fault:
             info["reflex"] = "fault"
             self.reflexes["fault"] = self.reflexes.get("fault", 0) + 1
-        return obs, float(success), success or safety, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def clock(self) -> float:
         """The node's time, s (simulated time on a simulated node)."""

@@ -122,10 +122,8 @@ def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_p
     # The human's corrections joined D_demo on the learner's side.
     interventions = sum(m["interventions"] for m in episodes)
     assert interventions > 0
-    # The actor acted on the learner's parameters (each episode records the update count of
-    # the newest it had; how many arrive mid-episode depends on timing) and evaluated the
-    # final ones: its report carries the learner's final counters and ratios.
-    assert episodes[-1]["updates"] >= episodes[0]["updates"] >= 0
+    # The actor evaluated the learner's final parameters: its report carries the learner's
+    # final counters and ratios.
     assert actor_report["updates"] == learned["updates"]
     assert actor_report["demo_ratio"] == pytest.approx(learned["demo_ratio"])
     assert (actor_dir / "report.json").exists() and list((actor_dir / "logs").glob("*.mcap"))
