@@ -210,135 +210,127 @@ class DrawerTask(Task):
         return DrawerExpert(self, rng, noise)
 
 
-class DrawerExpert(ScriptedExpert):
-    """A waypoint state machine on privileged state (see the module docstring)."""
+def funnel_height(low: float, high: float, error: float, start: float, width: float) -> float:
+    """Target height that falls from ``high`` to ``low`` as a horizontal ``error`` closes from
+    ``start + width`` to ``start``: the descent is a continuous function of the state."""
+    return low + (high - low) * float(np.clip((error - start) / width, 0.0, 1.0))
 
-    POS_TOL = 0.006
+
+class DrawerExpert(ScriptedExpert):
+    """A sequence of feedback laws on privileged state (see the module docstring).
+
+    Written to be imitated: each phase's action is a continuous function of what the policy
+    observes, and each phase ends on an observed event (a height reached, the gripper's width),
+    never on a timer or at a standstill. Where the expert would stop at a waypoint and then turn,
+    a learned copy blends "stop" with "go on" near the switch and stalls there; so approaches
+    descend along funnels (lower as the horizontal error closes), the gripper starts to close
+    while the hand still descends, and the hand rises slowly while it lets go.
+    """
 
     def __init__(self, task: DrawerTask, rng: np.random.Generator, noise: float) -> None:
         self.task, self.rng, self.noise = task, rng, noise
         self.phase = 0
-        self.wait = 0
         self.yaw = 0.0
 
     def _toward(self, view: SimView, target, yaw: float, grip: float) -> np.ndarray:
         return toward(view, target, grip=grip, yaw=yaw, rng=self.rng, noise=self.noise)
-
-    def _at(self, view: SimView, target, tol: float | None = None) -> bool:
-        return bool(np.linalg.norm(np.asarray(target) - view.tcp_pos) < (tol or self.POS_TOL))
 
     def __call__(self, view: SimView) -> np.ndarray:
         t, data = self.task, view.data
         bar = t.bar_pos(data)
         block_p, block_q = t.block_pose(data)
         opening = t.opening(data)
+        tcp = view.tcp_pos
         hook_x = bar[0] + BAR_HALF + 0.014  # between the bar and the drawer face
         push_x = bar[0] - BAR_HALF - 0.012  # in front of the bar
+        drop_x = CABINET_FRONT_X - opening + 0.07
+        grasp_z = block_p[2] - 0.01  # below where the fingers rest: never a standstill
         close, open_ = -1.0, 1.0
         while True:
             ph = self.phase
-            if ph == 0:  # above the gap behind the bar, fingers closed
-                target = (hook_x, 0.0, bar[2] + 0.08)
-                if self._at(view, target, 0.01):
+            if ph == 0:  # over the gap behind the bar and down into it, fingers closed
+                err = float(np.hypot(tcp[0] - hook_x, tcp[1]))
+                z = funnel_height(bar[2] - 0.004, bar[2] + 0.08, err, 0.004, 0.03)
+                if err < 0.006 and tcp[2] < bar[2] + 0.004:
                     self.phase = 1
                     continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 1:  # down into the gap
-                target = (hook_x, 0.0, bar[2])
-                if self._at(view, target):
+                return self._toward(view, (hook_x, 0.0, z), 0.0, close)
+            if ph == 1:  # pull the drawer open
+                if opening > DRAWER_OPEN - 0.02:
                     self.phase = 2
                     continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 2:  # pull the drawer open
-                if opening > DRAWER_OPEN - 0.02:
-                    self.phase = 3
-                    continue
-                target = (hook_x - 0.03, 0.0, bar[2])
-                return self._toward(view, target, 0.0, close)
-            if ph == 3:  # up and away from the handle, above the height of the pre-grasp
-                # From above it, the approach to the pre-grasp and the descent to the block
-                # both move down: climbing to it and then descending through the same heights
-                # would give a learned policy two opposite actions in one state to average.
+                return self._toward(view, (hook_x - 0.03, 0.0, bar[2]), 0.0, close)
+            if ph == 2:  # up and away from the handle, above the height of the pre-grasp
+                # From above it, the approach and the descent onto the block both move down:
+                # climbing to it and then descending through the same heights would give a
+                # learned policy two opposite actions in one state to average.
                 lift = max(bar[2] + 0.12, block_p[2] + PREGRASP_Z + 0.03)
-                target = (view.tcp_pos[0], 0.0, lift + 0.02)
-                if view.tcp_pos[2] > lift:
-                    self.phase = 4
+                if tcp[2] > lift:
+                    self.phase = 3
                     self.yaw = square_yaw(block_q)
                     continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 4:  # above the block, open, yaw aligned
-                target = (block_p[0], block_p[1], block_p[2] + PREGRASP_Z)
-                if (
-                    self._at(view, target, 0.012)
-                    and abs(yaw_of(view.tcp_rot @ R_DOWN.T) - self.yaw) < 0.08
-                ):
+                return self._toward(view, (tcp[0], 0.0, lift + 0.02), 0.0, close)
+            if ph == 3:  # over the block, yaw aligned, open; down as both errors close
+                self.yaw = square_yaw(block_q)
+                err = float(np.hypot(*(tcp[:2] - block_p[:2])))
+                yaw_err = abs(grasp_yaw_error(block_q, view))
+                z = funnel_height(
+                    grasp_z, block_p[2] + PREGRASP_Z, max(err, 0.1 * yaw_err), 0.006, 0.03
+                )
+                # Close from the block's top down: a region the hand passes through at speed,
+                # not a point where it would have to stop.
+                if err < 0.01 and tcp[2] < block_p[2] + BLOCK_HALF:
+                    self.phase = 4
+                    continue
+                return self._toward(view, (block_p[0], block_p[1], z), self.yaw, open_)
+            if ph == 4:  # close on it, still pressing down to the grasp height
+                if view.gripper_width < 2 * BLOCK_HALF + 0.006:
                     self.phase = 5
                     continue
-                return self._toward(view, target, self.yaw, open_)
-            if ph == 5:  # down around the block
-                target = (block_p[0], block_p[1], block_p[2] + 0.002)
-                if self._at(view, target, 0.006):
-                    self.phase, self.wait = 6, 0
+                return self._toward(view, (block_p[0], block_p[1], grasp_z), self.yaw, close)
+            if ph == 5:  # lift
+                if np.linalg.norm(block_p - tcp) > 0.03:  # it slipped: grasp it again
+                    self.phase = 3
                     continue
-                return self._toward(view, target, self.yaw, open_)
-            if ph == 6:  # close on it
-                self.wait += 1
-                if self.wait > 8:
+                if tcp[2] > CABINET_HEIGHT + 0.1:
+                    self.phase = 6
+                    continue
+                return self._toward(view, (tcp[0], tcp[1], CABINET_HEIGHT + 0.12), self.yaw, close)
+            if ph == 6:  # over the open drawer and down into it
+                if np.linalg.norm(block_p - tcp) > 0.03:
+                    self.phase = 3
+                    continue
+                err = float(np.hypot(tcp[0] - drop_x, tcp[1]))
+                low = DRAWER_Z + 0.06
+                z = funnel_height(low - 0.01, CABINET_HEIGHT + 0.1, err, 0.008, 0.04)
+                if err < 0.01 and tcp[2] < low:
                     self.phase = 7
                     continue
-                return self._toward(
-                    view, (block_p[0], block_p[1], view.tcp_pos[2]), self.yaw, close
-                )
-            if ph == 7:  # lift
-                target = (view.tcp_pos[0], view.tcp_pos[1], CABINET_HEIGHT + 0.12)
-                if view.tcp_pos[2] > CABINET_HEIGHT + 0.1:
+                return self._toward(view, (drop_x, 0.0, z), 0.0, close)
+            if ph == 7:  # let go, rising slowly
+                if view.gripper_width > 2 * BLOCK_HALF + 0.02:
                     self.phase = 8
                     continue
-                return self._toward(view, target, self.yaw, close)
-            drop_x = CABINET_FRONT_X - opening + 0.07
-            if ph == 8:  # above the open drawer
-                target = (drop_x, 0.0, CABINET_HEIGHT + 0.1)
-                if self._at(view, target, 0.01):
+                return self._toward(view, (tcp[0], 0.0, tcp[2] + 0.004), 0.0, open_)
+            if ph == 8:  # straight up, well clear of the drawer's walls
+                if tcp[2] > SAFE_Z - 0.02:
                     self.phase = 9
                     continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 9:  # lower into it
-                target = (drop_x, 0.0, DRAWER_Z + 0.06)
-                if self._at(view, target, 0.008):
-                    self.phase, self.wait = 10, 0
+                return self._toward(view, (tcp[0], 0.0, SAFE_Z), 0.0, open_)
+            if ph == 9:  # over to the front of the bar and down to it, fingers closed
+                err = abs(tcp[0] - push_x) + abs(tcp[1])
+                z = funnel_height(bar[2], SAFE_Z, err, 0.005, 0.03)
+                if err < 0.008 and tcp[2] < bar[2] + 0.006:
+                    self.phase = 10
                     continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 10:  # let go
-                self.wait += 1
-                if self.wait > 6:
-                    self.phase = 11
-                    continue
-                return self._toward(view, view.tcp_pos, 0.0, open_)
-            if ph == 11:  # straight up, well clear of the drawer's walls
-                target = (view.tcp_pos[0], 0.0, SAFE_Z)
-                if view.tcp_pos[2] > SAFE_Z - 0.02:
-                    self.phase = 12
-                    continue
-                return self._toward(view, target, 0.0, open_)
-            if ph == 12:  # over to the front of the bar at that height, fingers closed
-                target = (push_x, 0.0, SAFE_Z)
-                if self._at(view, target, 0.01):
-                    self.phase = 13
-                    continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 13:  # down in front of the bar
-                target = (push_x, 0.0, bar[2])
-                if self._at(view, target):
-                    self.phase = 14
-                    continue
-                return self._toward(view, target, 0.0, close)
-            if ph == 14:  # push it shut
+                return self._toward(view, (push_x, 0.0, z), 0.0, close)
+            if ph == 10:  # push it shut
                 if opening < 0.002:
-                    self.phase = 15
+                    self.phase = 11
                     continue
                 return self._toward(view, (push_x + 0.03, 0.0, bar[2]), 0.0, close)
             if opening >= CLOSED_TOL:  # pulled open again (by a policy it handed over to)
-                self.phase = 13
+                self.phase = 9
                 continue
             # retreat
             return self._toward(view, (push_x - 0.05, 0.0, bar[2] + 0.1), 0.0, close)
