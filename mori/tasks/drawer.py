@@ -241,7 +241,9 @@ class DrawerExpert(ScriptedExpert):
         block_p, block_q = t.block_pose(data)
         opening = t.opening(data)
         tcp = view.tcp_pos
-        hook_x = bar[0] + BAR_HALF + 0.014  # between the bar and the drawer face
+        # Nearer the face than the bar: 9 mm between the fingers and the bar, 1.6 cm to the face,
+        # so a copy a little short of the gap still goes in rather than onto the bar.
+        hook_x = bar[0] + BAR_HALF + 0.018
         push_x = bar[0] - BAR_HALF - 0.012  # in front of the bar
         drop_x = CABINET_FRONT_X - opening + 0.07
         grasp_z = block_p[2] - 0.01  # below where the fingers rest: never a standstill
@@ -249,7 +251,10 @@ class DrawerExpert(ScriptedExpert):
         while True:
             ph = self.phase
             if ph == 0:  # over the gap behind the bar and down into it, fingers closed
-                err = float(np.hypot(tcp[0] - hook_x, tcp[1]))
+                # Coming from the robot's side the hand passes over the bar: a shortfall counts
+                # three times, so the funnel opens only once the fingers are past the bar.
+                short = hook_x - tcp[0]
+                err = float(np.hypot(3.0 * short if short > 0 else short, tcp[1]))
                 z = funnel_height(bar[2] - 0.004, bar[2] + 0.08, err, 0.004, 0.03)
                 if err < 0.006 and tcp[2] < bar[2] + 0.004:
                     self.phase = 1
@@ -259,7 +264,9 @@ class DrawerExpert(ScriptedExpert):
                 if opening > DRAWER_OPEN - 0.02:
                     self.phase = 2
                     continue
-                return self._toward(view, (hook_x - 0.03, 0.0, bar[2]), 0.0, close)
+                # A little above the bar's axis: a copy that overshoots the descent is lifted
+                # back rather than sliding under the bar.
+                return self._toward(view, (hook_x - 0.03, 0.0, bar[2] + 0.003), 0.0, close)
             if ph == 2:  # up and away from the handle, above the height of the pre-grasp
                 # From above it, the approach and the descent onto the block both move down:
                 # climbing to it and then descending through the same heights would give a
