@@ -32,6 +32,24 @@ def test_scripted_expert_solves_at_least_9_of_10_seeded_episodes(env):
     assert expert_wins(env, range(10)) >= 9
 
 
+def test_the_expert_never_stands_still_or_waits_on_a_timer(env):
+    # Written to be imitated: near a standstill followed by a turn, BC blends "stop" with
+    # "go on" and stalls. Every step moves the TCP by at least 2 mm (0.1 of a 2 cm unit),
+    # the gripper's closing and opening included.
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        expert = env.task.expert(np.random.default_rng(seed))
+        moves = []
+        while True:
+            action = expert(env.view())
+            moves.append(float(np.linalg.norm(action[:3])))
+            _, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        assert info["is_success"]
+        assert min(moves) >= 0.1, f"seed {seed}: a step of {min(moves):.3f} units"
+
+
 def test_a_random_policy_does_not_solve_it(env):
     # Three full-length episodes (the 20-episode rate is `mori bench env --random-episodes`).
     assert random_wins(env, range(3), rng_seed=0) == 0
