@@ -47,6 +47,10 @@ class Transition:
     next_images: np.ndarray | None = None
     mc_return: float = 0.0
     """Discounted return from this step to the end of its episode (Cal-QL's reference value)."""
+    label: np.ndarray | None = None
+    """The action BC imitates where it differs from the executed ``action`` (a DART
+    demonstration: noise was executed, the demonstrator's clean action is the label); None:
+    ``action`` itself."""
 
 
 def with_mc_returns(episode: list[Transition], discount: float) -> list[Transition]:
@@ -73,6 +77,7 @@ class ReplayBuffer:
         self.capacity = int(capacity)
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, action_dim), np.float32)
+        self.label = np.zeros((capacity, action_dim), np.float32)
         self.reward = np.zeros(capacity, np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.done = np.zeros(capacity, np.float32)
@@ -94,6 +99,7 @@ class ReplayBuffer:
         i = self.cursor
         self.obs[i] = t.obs
         self.action[i] = t.action
+        self.label[i] = t.action if t.label is None else t.label
         self.reward[i] = t.reward
         self.next_obs[i] = t.next_obs
         self.done[i] = float(t.done)
@@ -118,6 +124,7 @@ class ReplayBuffer:
         out = {
             "obs": self.obs[idx],
             "action": self.action[idx],
+            "label": self.label[idx],
             "reward": self.reward[idx],
             "next_obs": self.next_obs[idx],
             "done": self.done[idx],
@@ -134,6 +141,7 @@ class ReplayBuffer:
         d = {
             "obs": self.obs[:n],
             "action": self.action[:n],
+            "label": self.label[:n],
             "reward": self.reward[:n],
             "next_obs": self.next_obs[:n],
             "done": self.done[:n],
@@ -153,6 +161,7 @@ class ReplayBuffer:
         for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
             getattr(self, key)[:size] = d[key]
         self.mc_return[:size] = d.get("mc_return", 0.0)
+        self.label[:size] = d.get("label", d["action"])  # checkpoints from before labels
         if self.images is not None:
             self.images[:size] = d["images"]
             self.next_images[:size] = d["next_images"]

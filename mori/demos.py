@@ -4,7 +4,10 @@ Format (version 1). Arrays, N transitions in episode order:
 
 - ``obs`` (N, ...) for a Box observation, or ``obs/<key>`` (N, ...) per key of a Dict one;
   ``next_obs`` / ``next_obs/<key>`` likewise;
-- ``action`` (N, A) the executed action in the environment's own units;
+- ``action`` (N, A) the demonstrator's action in the environment's own units: what a learner
+  imitates;
+- ``executed`` (N, A), optional: the action executed where it differed from ``action`` (DART
+  execution noise); absent, ``action`` was executed;
 - ``reward`` (N,) float; ``terminated``, ``truncated``, ``intervened`` (N,) bool;
 - ``episode`` (N,) int, the episode each transition belongs to;
 - ``meta``: a JSON string with ``format`` ("mori-demos"), ``version`` (1), ``env`` (a name),
@@ -39,6 +42,8 @@ class RawStep:
     terminated: bool
     truncated: bool
     intervened: bool = False
+    executed: np.ndarray | None = None
+    """What was executed, where it differs from ``action`` (execution noise); None: ``action``."""
 
 
 def _stack(values: list, keys: list[str] | None, prefix: str) -> dict[str, np.ndarray]:
@@ -64,6 +69,10 @@ def save_demos(path: Path, episodes: list[list[RawStep]], *, env: gym.Env, name:
         "intervened": np.array([s.intervened for s in steps]),
         "episode": np.concatenate([np.full(len(ep), i) for i, ep in enumerate(episodes)]),
     }
+    if any(s.executed is not None for s in steps):
+        arrays["executed"] = np.stack(
+            [np.asarray(s.action if s.executed is None else s.executed, np.float32) for s in steps]
+        )
     meta = {
         "format": FORMAT,
         "version": VERSION,
@@ -110,6 +119,7 @@ def load_demos(path: Path) -> tuple[dict, list[list[RawStep]]]:
                     terminated=bool(data["terminated"][i]),
                     truncated=bool(data["truncated"][i]),
                     intervened=bool(data["intervened"][i]),
+                    executed=data["executed"][i] if "executed" in data else None,
                 )
                 for i in idx
             ]
@@ -179,7 +189,17 @@ def record(
                 action if execution_noise is None else execution_noise(action, env.action_space)
             )
             nxt, reward, term, trunc, info = env.step(executed)
-            steps.append(RawStep(obs, action, float(reward), nxt, bool(term), bool(trunc)))
+            steps.append(
+                RawStep(
+                    obs,
+                    action,
+                    float(reward),
+                    nxt,
+                    bool(term),
+                    bool(trunc),
+                    executed=None if execution_noise is None else executed,
+                )
+            )
             obs = nxt
             if term or trunc:
                 break

@@ -198,7 +198,9 @@ class MoRILearner:
         intervened: bool = False,
         expert: int = HUMAN,
         policy_action: np.ndarray | None = None,
+        label: np.ndarray | None = None,
     ) -> Transition:
+        """``env_action`` is what was executed; ``label``, where given, what BC imitates."""
         sp = self.spaces
         return Transition(
             obs=sp.state(obs),
@@ -211,6 +213,7 @@ class MoRILearner:
             policy_action=None if policy_action is None else sp.normalize(policy_action),
             images=sp.images(obs),
             next_images=sp.images(next_obs),
+            label=None if label is None else sp.normalize(label),
         )
 
     def add_demonstrations(self, episodes: list[list[Transition]]) -> None:
@@ -218,31 +221,35 @@ class MoRILearner:
             self.buffers.add_demonstration(with_mc_returns(episode, self.config.agent.discount))
 
     def add_demonstration_file(self, path: Path) -> int:
-        """Load a :mod:`mori.demos` file into D_demo; returns the number of episodes."""
+        """Load a :mod:`mori.demos` file into D_demo; returns the number of episodes.
+
+        With execution noise recorded, the critic learns from the executed action (what led to
+        the next state) and BC imitates the demonstrator's clean one.
+        """
         from mori.demos import load_demos
 
+        def transition(s):
+            if s.executed is None:
+                return self.transition(s.obs, s.action, s.reward, s.next_obs, s.terminated)
+            return self.transition(
+                s.obs, s.executed, s.reward, s.next_obs, s.terminated, label=s.action
+            )
+
         _, episodes = load_demos(path)
-        self.add_demonstrations(
-            [
-                [
-                    self.transition(s.obs, s.action, s.reward, s.next_obs, s.terminated)
-                    for s in episode
-                ]
-                for episode in episodes
-            ]
-        )
+        self.add_demonstrations([[transition(s) for s in episode] for episode in episodes])
         return len(episodes)
 
     def _batch(self, d: dict[str, np.ndarray]) -> Batch:
         sp, cfg = self.spaces, self.config
-        action = d["action"]
+        action, label = d["action"], d["label"]
         if sp.gripper_index is None:
             gripper = np.full(action.shape[0], 1, np.int32)
         else:
-            gripper = command_to_mode(action[:, sp.gripper_index], cfg.gripper_threshold)
+            gripper = command_to_mode(label[:, sp.gripper_index], cfg.gripper_threshold)
         return Batch(
             obs=d["obs"],
             action=action[:, sp.arm_idx],
+            label=label[:, sp.arm_idx],
             gripper=gripper,
             reward=d["reward"],
             next_obs=d["next_obs"],

@@ -158,6 +158,13 @@ class Batch:
     next_images: jax.Array | None = None
     mc_return: jax.Array | None = None
     """(B,) discounted reward-to-go of each transition's episode (ConRFT's Cal-QL)."""
+    label: jax.Array | None = None
+    """(B, action_dim) the arm action BC imitates, where it differs from the executed
+    ``action`` the critic learns from (DART demonstrations); None: ``action``."""
+
+    @property
+    def bc_target(self) -> jax.Array:
+        return self.action if self.label is None else self.label
 
 
 @flax.struct.dataclass
@@ -421,7 +428,7 @@ class MoRIAgent:
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)
-            return losses.bc_loss(heads, batch.action, mask.astype(jnp.float32)), heads
+            return losses.bc_loss(heads, batch.bc_target, mask.astype(jnp.float32)), heads
 
         (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
         # The heads before this step are returned so the gate can reuse them.

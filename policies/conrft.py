@@ -153,14 +153,15 @@ class ConRFTAgent(MoRIAgent):
         feat = jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs))
         k_m, k_z, k_pi = jax.random.split(rng, 3)
         # A noise level of the schedule above the smallest for each demonstrated action.
-        m = jax.random.randint(k_m, batch.action.shape[:-1], 1, cfg.conrft_levels)
+        target = batch.bc_target
+        m = jax.random.randint(k_m, target.shape[:-1], 1, cfg.conrft_levels)
         k = self.levels[m]
-        noisy = batch.action + k[..., None] * jax.random.normal(k_z, batch.action.shape)
+        noisy = target + k[..., None] * jax.random.normal(k_z, target.shape)
         critic = state.params["critic"]
 
         def loss_fn(actor_params):
             denoised = self.policy.apply({"params": actor_params}, feat, noisy, k)
-            bc = jnp.mean(jnp.sum((denoised - batch.action) ** 2, axis=-1))
+            bc = jnp.mean(jnp.sum((denoised - target) ** 2, axis=-1))
             a_pi = self.sample(actor_params, feat, k_pi)
             q = jnp.mean(jnp.min(self.critic.apply({"params": critic}, feat, a_pi), axis=0))
             return beta * bc - eta * q, (bc, q)

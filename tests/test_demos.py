@@ -50,3 +50,46 @@ def test_recorded_labels_are_clean_while_the_motion_follows_the_disturbed_action
     labels.clear()
     again, _ = record(env, policy, 1, seed=1, only_successes=False, execution_noise=noise)
     np.testing.assert_array_equal([s.next_obs for s in again[0]], [s.next_obs for s in steps])
+
+
+def test_the_critic_learns_from_the_executed_action_and_bc_from_the_clean_label(tmp_path):
+    # With execution noise, (s, clean label, s') would tell the critic that the label led to a
+    # state the disturbed action reached. The file keeps both; the learner routes each.
+    from mori.demos import load_demos, save_demos
+    from mori.learner import LearnerConfig, MoRILearner
+    from mori.policies.agent import MoRIConfig
+
+    env = PointMassGrasp()
+    rng = np.random.default_rng(0)
+    noise = ExecutionNoise(0.4, dims=2)
+    make = lambda seed: lambda _e, obs: scripted_action(obs, rng, 0.0)  # noqa: E731
+    episodes, _ = record(
+        env, None, 1, seed=1, only_successes=False, make_policy=make, execution_noise=noise
+    )
+    path = save_demos(tmp_path / "dart.npz", episodes, env=env, name="pointmass")
+    _, loaded = load_demos(path)
+    steps = loaded[0]
+    moved = [s for s in steps if s.obs[4] > 0 and s.next_obs[4] > 0]
+    # The executed action is the one the motion followed (an independent physical check).
+    np.testing.assert_allclose(
+        [s.next_obs[:2] - s.obs[:2] for s in moved],
+        [np.clip(s.executed[:2], -1, 1) * STEP for s in moved],
+        atol=1e-5,
+    )
+    assert any(np.abs(s.executed[:2] - s.action[:2]).max() > 0.05 for s in moved)
+
+    learner = MoRILearner(
+        env, LearnerConfig(agent=MoRIConfig(hidden=(16,), gate_hidden=(8,)), gripper_index=-1)
+    )
+    learner.add_demonstration_file(path)
+    demo = learner.buffers.demo
+    np.testing.assert_allclose(demo.action[: len(steps)], [s.executed for s in steps], atol=1e-6)
+    np.testing.assert_allclose(demo.label[: len(steps)], [s.action for s in steps], atol=1e-6)
+    batch = learner._batch(demo.gather(np.arange(len(steps))))
+    np.testing.assert_allclose(batch.action, [s.executed[:2] for s in steps], atol=1e-6)
+    np.testing.assert_allclose(batch.bc_target, [s.action[:2] for s in steps], atol=1e-6)
+
+    # Without noise nothing extra is stored, and the label is the executed action.
+    clean, _ = record(env, None, 1, seed=1, only_successes=False, make_policy=make)
+    _, again = load_demos(save_demos(tmp_path / "clean.npz", clean, env=env, name="pointmass"))
+    assert all(s.executed is None for s in again[0])
