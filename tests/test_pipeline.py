@@ -51,7 +51,9 @@ def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
     config = resolve_train_config(args)
     assert config.agent.hidden == (64, 64) and config.intervention.max_age_s is None
     assert config.run.task == "sockets" and config.run.seed == 7
-    assert config.run.env_steps == 10_000 and config.learner.offline_iterations == 1000
+    preset = run_config.load(run_config.preset_path("drawer"))  # the default, then --set
+    assert config.run.env_steps == round(preset.run.env_steps * 0.5)
+    assert config.learner.offline_iterations == round(preset.learner.offline_iterations * 0.5)
     run_config.save(config, tmp_path / "c.toml")
     assert run_config.load(tmp_path / "c.toml") == config
     assert config.learner_config().seed == 7

@@ -241,9 +241,11 @@ class DrawerExpert(ScriptedExpert):
         block_p, block_q = t.block_pose(data)
         opening = t.opening(data)
         tcp = view.tcp_pos
-        # Nearer the face than the bar: 9 mm between the fingers and the bar, 1.6 cm to the face,
-        # so a copy a little short of the gap still goes in rather than onto the bar.
-        hook_x = bar[0] + BAR_HALF + 0.018
+        # The middle of where the closed hand fits between the bar and the drawer's face: the
+        # finger pads (+-9 mm about the TCP) clear the bar from TCP x = bar + 1.5 cm, the palm
+        # (+-2.5 cm, from 4.3 cm above the TCP) clears the face up to bar + 2.5 cm. A learned
+        # copy more than 5 mm off lands on the bar (a joint-velocity reflex) or on the face.
+        hook_x = bar[0] + BAR_HALF + 0.014
         push_x = bar[0] - BAR_HALF - 0.012  # in front of the bar
         drop_x = CABINET_FRONT_X - opening + 0.07
         grasp_z = block_p[2] - 0.01  # below where the fingers rest: never a standstill
