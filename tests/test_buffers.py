@@ -84,3 +84,23 @@ def test_state_dict_round_trip():
         np.testing.assert_array_equal(a.obs, b.obs)
         np.testing.assert_array_equal(a.intervened, b.intervened)
     assert other.ratios() == bufs.ratios()
+
+
+def test_a_checkpoint_from_before_labels_loads_with_the_executed_action_as_label():
+    buf = ReplayBuffer(8, 2, 3)
+    for i in range(3):
+        buf.add(
+            Transition(
+                np.full(2, i, np.float32),
+                np.full(3, 0.1 * i, np.float32),
+                0.0,
+                np.zeros(2, np.float32),
+                False,
+                label=np.full(3, -0.5, np.float32),
+            )
+        )
+    old = {k: v for k, v in buf.state_dict().items() if k != "label"}
+    again = ReplayBuffer(8, 2, 3)
+    again.load_state_dict(old)
+    np.testing.assert_array_equal(again.label[:3], buf.action[:3])
+    np.testing.assert_array_equal(buf.label[:3], -0.5)  # a label given is kept apart

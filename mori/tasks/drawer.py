@@ -276,7 +276,6 @@ class DrawerExpert(ScriptedExpert):
                 lift = max(bar[2] + 0.12, block_p[2] + PREGRASP_Z + 0.03)
                 if tcp[2] > lift:
                     self.phase = 3
-                    self.yaw = square_yaw(block_q)
                     continue
                 return self._toward(view, (tcp[0], 0.0, lift + 0.02), 0.0, close)
             if ph == 3:  # over the block, yaw aligned, open; down as both errors close
@@ -297,18 +296,15 @@ class DrawerExpert(ScriptedExpert):
                     self.phase = 5
                     continue
                 return self._toward(view, (block_p[0], block_p[1], grasp_z), self.yaw, close)
+            if ph in (5, 6) and np.linalg.norm(block_p - tcp) > 0.03:
+                self.phase = 3  # the block slipped while carried: grasp it again
+                continue
             if ph == 5:  # lift
-                if np.linalg.norm(block_p - tcp) > 0.03:  # it slipped: grasp it again
-                    self.phase = 3
-                    continue
                 if tcp[2] > CABINET_HEIGHT + 0.1:
                     self.phase = 6
                     continue
                 return self._toward(view, (tcp[0], tcp[1], CABINET_HEIGHT + 0.12), self.yaw, close)
             if ph == 6:  # over the open drawer and down into it
-                if np.linalg.norm(block_p - tcp) > 0.03:
-                    self.phase = 3
-                    continue
                 err = float(np.hypot(tcp[0] - drop_x, tcp[1]))
                 low = DRAWER_Z + 0.06
                 z = funnel_height(low - 0.01, CABINET_HEIGHT + 0.1, err, 0.008, 0.04)
