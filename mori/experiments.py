@@ -2,20 +2,25 @@
 
 Every (algorithm, seed) pair is one `mori train` run (same preset, same budget); the tables
 give mean and standard deviation over seeds of the final deterministic and stochastic success,
-episode length, training time, demo ratio, auto-success ratio, RL-expert ratio, the
-environment steps to the first evaluation at >= 95% success, and, for the regularisation table,
-the end-effector jump across expert switches from the runs' MCAP logs.
+episode length, training time, demo ratio, auto-success ratio, RL-expert ratio, the share of
+Stage II steps the human drove, the environment steps to the first periodic evaluation at
+>= 90% and >= 95% success (resolution: ``run.eval_every``), and the end-effector jump across
+expert switches from the runs' MCAP logs.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from mori import pipeline, run_config
+from mori.errors import ConfigError
+from mori.plots import pyplot, save_figure
 from mori.run_config import NOT_BUILT, TrainConfig
 from mori.tools.log_tools import analyze_switches
 
@@ -33,33 +38,124 @@ COLUMNS = [
     ("demo ratio", lambda r: r["demo_ratio"]),
     ("auto-success ratio", lambda r: r["auto_success_ratio"]),
     ("RL-expert ratio", lambda r: r["deterministic"]["rl_ratio"]),
+    ("human share", lambda r: r["interventions"] / max(r["env_steps"], 1)),
+    ("steps to 90%", lambda r: steps_to(r, 0.9)),
     ("steps to 95%", lambda r: r["steps_to_converge"]),
     ("switch jump (m)", lambda r: r.get("switch_jump_mean_m")),
 ]
 
 
-def run(base: TrainConfig, seeds: list[int], out: Path, *, algos: list[str] | None = None) -> dict:
-    wanted = algos or sorted({a for t in TABLES.values() for a in t})
-    reports: dict[str, list[dict]] = {}
-    for algo in wanted:
-        if algo in NOT_BUILT:
+def steps_to(report: dict, success: float) -> float | None:
+    """Stage II steps at the first periodic evaluation with at least this success, or None."""
+    steps, rates = eval_curve(report["run"])
+    reached = np.flatnonzero(rates >= success)
+    return float(steps[reached[0]]) if len(reached) else None
+
+
+def planned(base: TrainConfig, algo: str, seed: int, out: Path) -> TrainConfig:
+    """The config of one (algorithm, seed) run: the base with only these three changed."""
+    run = dataclasses.replace(base.run, algo=algo, seed=seed, runs_dir=str(out / "runs"))
+    return dataclasses.replace(base, run=run)
+
+
+def find_run(config: TrainConfig) -> Path | None:
+    """An earlier run folder of exactly this config (the newest), finished or killed."""
+    r = config.run
+    found = []
+    for folder in sorted(Path(r.runs_dir).glob(f"*-{r.task}-{r.algo}-s{r.seed}*")):
+        try:
+            if pipeline.load_run(folder) == config:
+                found.append(folder)
+        except (ConfigError, ValueError):  # an unreadable config (TOML errors are ValueErrors)
             continue
-        for seed in seeds:
-            config = dataclasses.replace(
-                base,
-                run=dataclasses.replace(base.run, algo=algo, seed=seed, runs_dir=str(out / "runs")),
-            )
-            report = pipeline.train(config, progress=False)
-            logs = sorted(Path(report["run"]).glob("logs/*.mcap"))
-            if logs:
-                jumps = analyze_switches(logs)["switch_jump_m"]["all"]
-                report["switch_jump_mean_m"] = jumps["mean"]
-            reports.setdefault(algo, []).append(report)
+    return found[-1] if found else None
+
+
+def run_one(config: TrainConfig) -> dict:
+    """One run's report: read from its folder if it finished, resumed if it was killed, else
+    trained from scratch. Top level so that a worker process can import it."""
+    folder = find_run(config)
+    if folder is not None and (folder / "report.json").exists():
+        report = {"run": str(folder), **json.loads((folder / "report.json").read_text())}
+    elif folder is not None:
+        report = pipeline.train(config, folder, resume=True, progress=False)
+    else:
+        report = pipeline.train(config, progress=False)
+    logs = sorted(Path(report["run"]).glob("logs/*.mcap"))
+    if logs:
+        jumps = analyze_switches(logs)["switch_jump_m"]["all"]
+        report["switch_jump_mean_m"] = jumps["mean"]
+    return report
+
+
+def run(
+    base: TrainConfig,
+    seeds: list[int],
+    out: Path,
+    *,
+    algos: list[str] | None = None,
+    jobs: int = 1,
+) -> dict:
+    """Every (algorithm, seed) run, ``jobs`` at a time in separate processes; runs already in
+    ``out/runs`` with the same config are reused (finished) or resumed (killed), so a killed
+    or extended experiment loses at most one episode per run."""
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    wanted = algos or sorted({a for t in TABLES.values() for a in t})
+    configs = [planned(base, a, s, out) for a in wanted if a not in NOT_BUILT for s in seeds]
+    if jobs > 1:
+        # spawn, not fork: a forked JAX runtime deadlocks
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+            results = list(pool.map(run_one, configs))
+    else:
+        results = [run_one(c) for c in configs]
+    reports: dict[str, list[dict]] = {}
+    for config, report in zip(configs, results, strict=True):
+        reports.setdefault(config.run.algo, []).append(report)
     result = {"task": base.run.task, "seeds": seeds, "tables": tables(reports), "runs": reports}
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiments.json").write_text(json.dumps(result, indent=2))
     (out / "experiments.md").write_text(markdown(result))
+    plot_curves(reports, out / "curves.png")
     return result
+
+
+def eval_curve(run_folder: str) -> tuple[np.ndarray, np.ndarray]:
+    """(environment steps, deterministic success) of a run's periodic evaluations."""
+    history = pipeline.Metrics(Path(run_folder) / "metrics.jsonl").read()
+    evals = [m for m in history if m["kind"] == "eval"]
+    return (
+        np.array([m["env_steps"] for m in evals], dtype=float),
+        np.array([m["success_rate"] for m in evals], dtype=float),
+    )
+
+
+def plot_curves(reports: dict[str, list[dict]], out: Path) -> Path:
+    """One panel per table: mean evaluation success over seeds against environment steps,
+    shaded one standard deviation. Seeds are aligned on the evaluation index (every run of
+    an experiment evaluates on the same schedule)."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(TABLES), figsize=(4 * len(TABLES), 3.4), sharey=True)
+    for ax, (title, algos) in zip(axes, TABLES.items(), strict=True):
+        for algo in algos:
+            curves = [eval_curve(r["run"]) for r in reports.get(algo, [])]
+            curves = [c for c in curves if len(c[0])]
+            if not curves:
+                continue
+            n = min(len(c[0]) for c in curves)
+            steps = curves[0][0][:n]
+            success = np.stack([c[1][:n] for c in curves])
+            mean, std = success.mean(0), success.std(0)
+            ax.plot(steps, mean, "o-", label=f"{algo} ({len(curves)} seeds)")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("environment steps (Stage II)")
+        ax.set_ylim(-0.05, 1.05)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    axes[0].set_ylabel("evaluation success (deterministic)")
+    return save_figure(fig, out)
 
 
 def _mean_std(values: list) -> dict | None:
@@ -78,6 +174,7 @@ def tables(reports: dict[str, list[dict]]) -> dict:
                 rows[algo] = NOT_BUILT.get(algo, "not run")
                 continue
             rows[algo] = {name: _mean_std([f(r) for r in reports[algo]]) for name, f in COLUMNS}
+            rows[algo]["runs"] = len(reports[algo])
         out[title] = rows
     return out
 
@@ -91,13 +188,23 @@ def markdown(result: dict) -> str:
             if isinstance(row, str):
                 lines.append(f"| {algo} | {row} |" + " |" * (len(COLUMNS) - 1))
                 continue
-            cells = []
-            for name, _ in COLUMNS:
-                c = row[name]
-                cells.append("n/a" if c is None else f"{c['mean']:.3g} ± {c['std']:.2g}")
+            cells = [_cell(row[name], row["runs"]) for name, _ in COLUMNS]
             lines.append(f"| {algo} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _number(x: float) -> str:
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}"
+
+
+def _cell(stat: dict | None, runs: int) -> str:
+    """mean ± std; a column some runs have no value for (never reached 95%, no switches)
+    says over how many of the runs it is taken."""
+    if stat is None:
+        return f"n/a (0/{runs})"
+    text = f"{_number(stat['mean'])} ± {_number(stat['std'])}"
+    return text if stat["n"] == runs else f"{text} ({stat['n']}/{runs})"
 
 
 def base_config(preset: str, task: str | None, budget: float | None) -> TrainConfig:

@@ -1,5 +1,6 @@
 """`mori train` / `mori eval`: configuration checks, and a tiny run that is killed and resumed."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -9,7 +10,7 @@ import time
 
 import pytest
 
-from mori import run_config
+from mori import experiments, run_config
 from mori.errors import ConfigError
 from mori.tools.cli import build_parser, main, resolve_train_config
 
@@ -156,3 +157,15 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
     assert row["demo ratio"]["mean"] > 0
     assert tables["MoRI vs its sub-experts"]["mori"] == "not run"
     assert "| conrft |" in (out / "experiments.md").read_text()
+    assert (out / "curves.png").stat().st_size > 0
+    # Run again, in a worker process: the finished run is read back from its folder, not
+    # trained a second time; a different config is a different run, never a reused one.
+    folders = sorted((out / "runs").iterdir())
+    assert len(folders) == 1
+    assert main([*argv, "--jobs", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == tables
+    assert sorted((out / "runs").iterdir()) == folders
+    config = run_config.load(folders[0] / "config.toml")
+    assert experiments.find_run(config) == folders[0]
+    other = dataclasses.replace(config, run=dataclasses.replace(config.run, eval_every=70))
+    assert experiments.find_run(other) is None

@@ -274,7 +274,9 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
         from mori import run_config
 
         base = run_config.apply(base, run_config.parse_override(text), where=f"--set {text}")
-    result = experiments.run(base, list(range(args.seeds)), args.out, algos=args.algos)
+    result = experiments.run(
+        base, list(range(args.seeds)), args.out, algos=args.algos, jobs=args.jobs
+    )
     if args.json:
         print(json.dumps(result["tables"]))
     else:
@@ -500,6 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--budget", type=float, default=None, help="scale every run, (0, 1]")
     xp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
     xp.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
+    xp.add_argument("--jobs", type=int, default=1, help="runs at a time, each in its own process")
     xp.add_argument("--json", action="store_true", help="print the tables as JSON")
     xp.set_defaults(func=_cmd_experiments)
 
