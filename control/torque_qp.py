@@ -58,8 +58,10 @@ class TorqueQpConfig:
     """w_s: price of violating a joint-limit row, per (rad/s^2)^2."""
     max_iter: int = 200
     """OSQP iteration bound."""
-    time_budget_s: float = 4e-4
-    """OSQP wall-time bound per solve, s."""
+    time_budget_s: float | None = 4e-4
+    """OSQP wall-time bound per solve, s: what a 1 ms real-time tick can afford. None: no
+    wall-time bound (``max_iter`` alone bounds the work), so that a solve, and with it a
+    simulated episode, does not depend on how loaded the machine is."""
     eps: float = 1e-5
     """OSQP absolute and relative tolerance."""
     always_solve: bool = False
@@ -78,12 +80,14 @@ class TorqueQpConfig:
             "velocity_scale",
             "torque_weight",
             "slack_weight",
-            "time_budget_s",
             "eps",
         ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        budget = self.time_budget_s
+        if budget is not None and not (np.isfinite(budget) and budget > 0):
+            raise ConfigError(f"time_budget_s must be a positive number or None, got {budget!r}")
         if self.position_margin < 0 or self.max_iter < 1:
             raise ConfigError("position_margin must be >= 0 and max_iter >= 1")
 
@@ -166,6 +170,8 @@ class TorqueQp:
 
     def _setup(self) -> None:
         cfg = self.config
+        # OSQP's own default time limit (1e10 s) is no limit: leave it when there is no budget
+        budget = {} if cfg.time_budget_s is None else {"time_limit": cfg.time_budget_s}
         self.solver = osqp.OSQP()
         self.solver.setup(
             self.P,
@@ -179,8 +185,8 @@ class TorqueQp:
             max_iter=cfg.max_iter,
             eps_abs=cfg.eps,
             eps_rel=cfg.eps,
-            time_limit=cfg.time_budget_s,
             check_termination=5,
+            **budget,
         )
         # OSQP's Python wrapper re-validates and copies on every update and builds a namespace
         # on every solve (~30 us); the extension object it wraps takes the arrays as they are.

@@ -30,6 +30,7 @@ import numpy as np
 
 from mori.control import kernels
 from mori.control.controller import CartesianController, ControllerConfig
+from mori.control.torque_qp import TorqueQpConfig
 from mori.description import fr3
 from mori.drivers.mujoco_driver import MujocoDriver
 from mori.drivers.mujoco_scene import build_scene
@@ -170,7 +171,11 @@ class Fr3Env(gym.Env):
         model = build_scene([task.add_to_scene, add_cameras])
         task.bind(model)
         self.driver = MujocoDriver(model)
-        cfg = controller or ControllerConfig(workspace=task.workspace)
+        # The simulation runs in lockstep, not against a 1 ms deadline: without OSQP's wall-time
+        # bound a seeded episode is the same on a loaded machine as on an idle one.
+        cfg = controller or ControllerConfig(
+            workspace=task.workspace, qp=TorqueQpConfig(time_budget_s=None)
+        )
         self.controller = CartesianController(cfg)
         self.ticks_per_step = round(1.0 / (policy_hz * self.driver.dt))
         self.settle_ticks = settle_ticks
