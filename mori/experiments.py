@@ -102,7 +102,8 @@ def run(
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
     wanted = algos or sorted({a for t in TABLES.values() for a in t})
-    configs = [planned(base, a, s, out) for a in wanted if a not in NOT_BUILT for s in seeds]
+    # seed by seed: an experiment cut short still compares the algorithms on the same seeds
+    configs = [planned(base, a, s, out) for s in seeds for a in wanted if a not in NOT_BUILT]
     if jobs > 1:
         # spawn, not fork: a forked JAX runtime deadlocks
         context = multiprocessing.get_context("spawn")
