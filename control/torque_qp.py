@@ -151,6 +151,9 @@ class TorqueQp:
         self.u = np.zeros(2 * N)
         self.l[:N], self.u[:N] = -1e3, 1e3
         self.l[N:], self.u[N:] = -self.tau_max, self.tau_max
+        # q, l and u are rewritten every tick; a reset sets OSQP up from these first values,
+        # not from the last tick's, so that an episode does not depend on the one before.
+        self._initial_qlu = (self.q.copy(), self.l.copy(), self.u.copy())
         self._setup()
         self.stats = QpStats()
         self.tau = np.zeros(N)
@@ -172,13 +175,14 @@ class TorqueQp:
         cfg = self.config
         # OSQP's own default time limit (1e10 s) is no limit: leave it when there is no budget
         budget = {} if cfg.time_budget_s is None else {"time_limit": cfg.time_budget_s}
+        q0, lower0, upper0 = self._initial_qlu
         self.solver = osqp.OSQP()
         self.solver.setup(
             self.P,
-            self.q,
+            q0,
             self.A,
-            self.l,
-            self.u,
+            lower0,
+            upper0,
             verbose=False,
             warm_starting=True,
             polishing=False,

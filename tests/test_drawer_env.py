@@ -110,6 +110,30 @@ def test_environment_is_deterministic_for_a_seed(env):
         np.testing.assert_array_equal(x, y)
 
 
+def test_a_seeded_expert_episode_is_the_same_however_loaded_the_machine(env):
+    # Grasping, carrying and pushing keep the torque QP active; with OSQP's wall-time bound a
+    # busy machine cut solves short and two recordings of the same seeded demo drifted apart
+    # (by step 121 of 140). The lockstep simulation bounds solves by iterations only. The two
+    # episodes run one after the other in one env: a reset that set OSQP up from the last
+    # tick's data left them 1e-11 apart.
+    assert env.controller.config.qp.time_budget_s is None
+    assert env.controller.qp.solver.settings.time_limit >= 1e9  # OSQP's "no limit"
+
+    def rollout():
+        expert = env.task.expert(np.random.default_rng(0))
+        obs, _ = env.reset(seed=0)
+        out = []
+        while True:
+            obs, _, term, trunc, info = env.step(expert(env.view()))
+            out.append(np.r_[obs["tcp_pos"], obs["object"], obs["gripper_width"]])
+            if term or trunc:
+                return np.array(out), info["is_success"]
+
+    (a, won_a), (b, won_b) = rollout(), rollout()
+    assert won_a and won_b
+    np.testing.assert_array_equal(a, b)
+
+
 def test_gymnasium_env_checker_passes(env):
     check_env(env, skip_render_check=True)
 

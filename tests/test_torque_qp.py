@@ -9,6 +9,7 @@ from mori.control.impedance import ImpedanceLaw
 from mori.control.model import Fr3Model
 from mori.control.torque_qp import TorqueQp, TorqueQpConfig, velocity_limits
 from mori.description import fr3
+from mori.errors import ConfigError
 
 
 def _random_instance(rng, model):
@@ -160,3 +161,11 @@ def test_a_bounded_solve_uses_the_iterate_not_the_clip(rng):
     assert qp.stats.inexact == 1 and qp.stats.fallbacks == 0
     assert np.all(np.abs(tau - tau_prev) <= qp.config.dtau_max_per_tick)
     assert tau[0] < qp.config.dtau_max_per_tick  # the clip would have pushed +0.5 Nm
+
+
+def test_the_time_budget_is_positive_or_none():
+    assert TorqueQpConfig().time_budget_s == 4e-4  # what a 1 ms real-time tick affords
+    assert TorqueQp(TorqueQpConfig(time_budget_s=4e-4)).solver.settings.time_limit == 4e-4
+    for bad in (0.0, -1e-4, float("nan")):
+        with pytest.raises(ConfigError, match="time_budget_s"):
+            TorqueQpConfig(time_budget_s=bad)
