@@ -71,6 +71,11 @@ def find_run(config: TrainConfig) -> Path | None:
     return found[-1] if found else None
 
 
+def _finished(config: TrainConfig) -> bool:
+    folder = find_run(config)
+    return folder is not None and (folder / "report.json").exists()
+
+
 def run_one(config: TrainConfig) -> dict:
     """One run's report: read from its folder if it finished, resumed if it was killed, else
     trained from scratch. Top level so that a worker process can import it."""
@@ -95,15 +100,19 @@ def run(
     *,
     algos: list[str] | None = None,
     jobs: int = 1,
+    train: bool = True,
 ) -> dict:
     """Every (algorithm, seed) run, ``jobs`` at a time in separate processes; runs already in
     ``out/runs`` with the same config are reused (finished) or resumed (killed), so a killed
-    or extended experiment loses at most one episode per run."""
+    or extended experiment loses at most one episode per run. Without ``train`` only the
+    finished runs are tabulated; the rest are left out (a row with none says "not run")."""
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
     wanted = algos or sorted({a for t in TABLES.values() for a in t})
     # seed by seed: an experiment cut short still compares the algorithms on the same seeds
     configs = [planned(base, a, s, out) for s in seeds for a in wanted if a not in NOT_BUILT]
+    if not train:
+        configs = [c for c in configs if _finished(c)]
     if jobs > 1:
         # spawn, not fork: a forked JAX runtime deadlocks
         context = multiprocessing.get_context("spawn")

@@ -146,15 +146,13 @@ def _evaluate(
     learner: MoRILearner,
     env: InterventionWrapper,
     episodes: int,
-    algo: str,
+    force_expert: int | None,
     *,
     deterministic: bool = True,
 ) -> dict:
     env.enabled = False  # evaluation is autonomous
     try:
-        return learner.evaluate(
-            episodes, deterministic=deterministic, force_expert=FORCE_EXPERT[algo]
-        )
+        return learner.evaluate(episodes, deterministic=deterministic, force_expert=force_expert)
     finally:
         env.enabled = True
 
@@ -239,7 +237,7 @@ def train(
                 ups=f"{ups:.0f}",
             )
             if learner.counters["env_steps"] >= next_eval:
-                ev = _evaluate(learner, env, r.eval_episodes, r.algo)
+                ev = _evaluate(learner, env, r.eval_episodes, force)
                 metrics.write("eval", env_steps=learner.counters["env_steps"], **ev)
                 bar.write(
                     f"eval at {learner.counters['env_steps']} steps: success "
@@ -332,9 +330,10 @@ def final_report(
     """Final evaluations and the paper's metrics. ``learner_stats`` (an actor's report):
     counters and buffer ratios as the learner process reported them."""
     r = config.run
+    force = FORCE_EXPERT[r.algo]
     stats = learner_stats or {**learner.counters, **learner.buffers.ratios()}
-    det = _evaluate(learner, env, r.final_eval_episodes, r.algo)
-    sto = _evaluate(learner, env, r.final_eval_episodes, r.algo, deterministic=False)
+    det = _evaluate(learner, env, r.final_eval_episodes, force)
+    sto = _evaluate(learner, env, r.final_eval_episodes, force, deterministic=False)
     history = metrics.read()
     evals = [m for m in history if m["kind"] == "eval"]
     converged = next((m["env_steps"] for m in evals if m["success_rate"] >= CONVERGED), None)
@@ -388,22 +387,41 @@ def load_run(run_dir: Path) -> TrainConfig:
     return run_config.load(path)
 
 
-def evaluate_run(run_dir: Path, episodes: int | None = None, *, progress: bool = False) -> dict:
-    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint."""
+EXPERTS = {"gate": None, "bc": 0, "rl": 1}
+"""`mori eval --expert`: which of a MoRI run's experts acts (the gate's choice, or one alone)."""
+
+
+def evaluate_run(
+    run_dir: Path,
+    episodes: int | None = None,
+    *,
+    progress: bool = False,
+    expert: str | None = None,
+) -> dict:
+    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint; ``expert`` (a key of
+    EXPERTS) evaluates one of a gated run's experts on its own instead of the run's policy."""
     config = load_run(run_dir)
     check_buildable(config)
+    force = FORCE_EXPERT[config.run.algo]
+    if expert is not None:
+        if expert not in EXPERTS:
+            raise ConfigError(f"unknown expert {expert!r}; known: {', '.join(EXPERTS)}")
+        if FORCE_EXPERT[config.run.algo] is not None or config.run.algo == "conrft":
+            raise ConfigError(f"a {config.run.algo} run has one policy, no experts to choose")
+        force = EXPERTS[expert]
     n = episodes or config.run.final_eval_episodes
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config())
         ckpt = learner.restore(Path(run_dir) / "checkpoints")
         train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
-        det = _evaluate(learner, env, n, config.run.algo)
-        sto = _evaluate(learner, env, n, config.run.algo, deterministic=False)
+        det = _evaluate(learner, env, n, force)
+        sto = _evaluate(learner, env, n, force, deterministic=False)
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,
         "algo": config.run.algo,
+        "expert": expert or "run",
         "env_steps": learner.counters["env_steps"],
         "train_s": train_s,
         "deterministic": det,

@@ -196,7 +196,7 @@ def run_actor(
                     episode += 1
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))
                     if steps >= next_eval and steps < r.env_steps:
-                        ev = _evaluate(learner, env, r.eval_episodes, r.algo)
+                        ev = _evaluate(learner, env, r.eval_episodes, force)
                         metrics.write("eval", env_steps=steps, **ev)
                         next_eval += r.eval_every
                 bar.close()

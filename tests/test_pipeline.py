@@ -136,6 +136,11 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluated["env_steps"] == report["env_steps"]
     assert set(evaluated["deterministic"]) >= {"success_rate", "episode_length", "rl_ratio"}
+    # Each expert alone: every policy step is that expert's.
+    for expert, rl_ratio in (("bc", 0.0), ("rl", 1.0)):
+        assert main(["eval", str(run), "--episodes", "1", "--expert", expert, "--json"]) == 0
+        alone = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert alone["expert"] == expert and alone["deterministic"]["rl_ratio"] == rl_ratio
 
 
 @pytest.mark.slow
@@ -167,5 +172,10 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
     assert sorted((out / "runs").iterdir()) == folders
     config = run_config.load(folders[0] / "config.toml")
     assert experiments.find_run(config) == folders[0]
+    # Tabulating only: a config with no finished run is "not run", nothing is trained.
+    assert main([*argv, "--algos", "conrft", "mori", "--no-train", "--json"]) == 0
+    only = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert only["MoRI vs ConRFT"] == {**tables["MoRI vs ConRFT"], "mori": "not run"}
+    assert sorted((out / "runs").iterdir()) == folders
     other = dataclasses.replace(config, run=dataclasses.replace(config.run, eval_every=70))
     assert experiments.find_run(other) is None

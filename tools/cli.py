@@ -262,7 +262,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mori import pipeline
 
-    _print_report(pipeline.evaluate_run(args.run, args.episodes), args.json)
+    _print_report(pipeline.evaluate_run(args.run, args.episodes, expert=args.expert), args.json)
     return 0
 
 
@@ -275,7 +275,12 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
 
         base = run_config.apply(base, run_config.parse_override(text), where=f"--set {text}")
     result = experiments.run(
-        base, list(range(args.seeds)), args.out, algos=args.algos, jobs=args.jobs
+        base,
+        list(range(args.seeds)),
+        args.out,
+        algos=args.algos,
+        jobs=args.jobs,
+        train=not args.no_train,
     )
     if args.json:
         print(json.dumps(result["tables"]))
@@ -489,6 +494,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="success rate and the paper's ratios of a run")
     ev.add_argument("run", type=Path, help="a run folder")
     ev.add_argument("--episodes", type=int, default=None, help="episodes per mode")
+    ev.add_argument(
+        "--expert",
+        choices=["gate", "bc", "rl"],
+        default=None,
+        help="a MoRI run: evaluate one expert alone (bc, rl) or the gated mixture (default)",
+    )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_eval)
 
@@ -503,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
     xp.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
     xp.add_argument("--jobs", type=int, default=1, help="runs at a time, each in its own process")
+    xp.add_argument(
+        "--no-train", action="store_true", help="only tabulate the runs already finished in --out"
+    )
     xp.add_argument("--json", action="store_true", help="print the tables as JSON")
     xp.set_defaults(func=_cmd_experiments)
 
