@@ -192,14 +192,14 @@ def tables(reports: dict[str, list[dict]]) -> dict:
 def markdown(result: dict) -> str:
     lines = [f"# MoRI experiments on `{result['task']}` (seeds {result['seeds']})", ""]
     for title, rows in result["tables"].items():
-        lines += [f"## {title}", "", "| algo | " + " | ".join(n for n, _ in COLUMNS) + " |"]
-        lines.append("|---" * (len(COLUMNS) + 1) + "|")
+        header = "| algo | runs | " + " | ".join(n for n, _ in COLUMNS) + " |"
+        lines += [f"## {title}", "", header, "|---" * (len(COLUMNS) + 2) + "|"]
         for algo, row in rows.items():
             if isinstance(row, str):
-                lines.append(f"| {algo} | {row} |" + " |" * (len(COLUMNS) - 1))
+                lines.append(f"| {algo} | 0 | {row} |" + " |" * (len(COLUMNS) - 1))
                 continue
             cells = [_cell(row[name], row["runs"]) for name, _ in COLUMNS]
-            lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+            lines.append(f"| {algo} | {row['runs']} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 
