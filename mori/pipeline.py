@@ -406,8 +406,10 @@ def evaluate_run(
     if expert is not None:
         if expert not in EXPERTS:
             raise ConfigError(f"unknown expert {expert!r}; known: {', '.join(EXPERTS)}")
-        if FORCE_EXPERT[config.run.algo] is not None or config.run.algo == "conrft":
-            raise ConfigError(f"a {config.run.algo} run has one policy, no experts to choose")
+        if force is not None or config.run.algo == "conrft":
+            raise ConfigError(
+                f"--expert needs a gated run (mori, mori-noreg, mori-dqn), not {config.run.algo}"
+            )
         force = EXPERTS[expert]
     n = episodes or config.run.final_eval_episodes
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
