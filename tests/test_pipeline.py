@@ -179,3 +179,16 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
     assert sorted((out / "runs").iterdir()) == folders
     other = dataclasses.replace(config, run=dataclasses.replace(config.run, eval_every=70))
     assert experiments.find_run(other) is None
+
+
+def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):
+    from mori.pipeline import evaluate_run
+
+    config = run_config.load(run_config.preset_path("drawer"))
+    for algo, expert, message in (("conrft", "bc", "gated run"), ("mori", "dqn", "unknown")):
+        run = tmp_path / algo
+        run.mkdir()
+        cfg = dataclasses.replace(config, run=dataclasses.replace(config.run, algo=algo))
+        run_config.save(cfg, run / "config.toml")
+        with pytest.raises(ConfigError, match=message):
+            evaluate_run(run, 1, expert=expert)
