@@ -13,7 +13,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+import signal
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +94,10 @@ def run_one(config: TrainConfig) -> dict:
     return report
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    sys.exit(128 + signum)
+
+
 def run(
     base: TrainConfig,
     seeds: list[int],
@@ -114,10 +119,16 @@ def run(
     if not train:
         configs = [c for c in configs if _finished(c)]
     if jobs > 1:
-        # spawn, not fork: a forked JAX runtime deadlocks
+        # spawn, not fork: a forked JAX runtime deadlocks. A Pool, not an executor: leaving its
+        # block on an error or a signal terminates the workers instead of waiting for them
+        # (their runs resume); SIGTERM is made an exit so that it leaves the block too.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-            results = list(pool.map(run_one, configs))
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+        try:
+            with context.Pool(jobs) as pool:
+                results = pool.map(run_one, configs, chunksize=1)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     else:
         results = [run_one(c) for c in configs]
     reports: dict[str, list[dict]] = {}
