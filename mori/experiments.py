@@ -41,16 +41,18 @@ COLUMNS = [
     ("RL-expert ratio", lambda r: r["deterministic"]["rl_ratio"]),
     ("human share", lambda r: r["interventions"] / max(r["env_steps"], 1)),
     ("steps to 90%", lambda r: steps_to(r, 0.9)),
-    ("steps to 95%", lambda r: r["steps_to_converge"]),
+    ("steps to 95%", lambda r: steps_to(r, pipeline.CONVERGED)),
     ("switch jump (m)", lambda r: r.get("switch_jump_mean_m")),
 ]
 
 
-def steps_to(report: dict, success: float) -> float | None:
-    """Stage II steps at the first periodic evaluation with at least this success, or None."""
-    steps, rates = eval_curve(report["run"])
-    reached = np.flatnonzero(rates >= success)
-    return float(steps[reached[0]]) if len(reached) else None
+def steps_to(report: dict, success: float) -> int | None:
+    """Stage II steps of a run at its first evaluation with at least this success, or None."""
+    return pipeline.steps_to_success(_history(report["run"]), success)
+
+
+def _history(run_folder: str) -> list[dict]:
+    return pipeline.Metrics(Path(run_folder) / "metrics.jsonl").read()
 
 
 def planned(base: TrainConfig, algo: str, seed: int, out: Path) -> TrainConfig:
@@ -144,8 +146,7 @@ def run(
 
 def eval_curve(run_folder: str) -> tuple[np.ndarray, np.ndarray]:
     """(environment steps, deterministic success) of a run's periodic evaluations."""
-    history = pipeline.Metrics(Path(run_folder) / "metrics.jsonl").read()
-    evals = [m for m in history if m["kind"] == "eval"]
+    evals = [m for m in _history(run_folder) if m["kind"] == "eval"]
     return (
         np.array([m["env_steps"] for m in evals], dtype=float),
         np.array([m["success_rate"] for m in evals], dtype=float),

@@ -28,7 +28,7 @@ from mori.intervention import InterventionWrapper, SpacemouseReceiver
 from mori.learner import MoRILearner
 from mori.net.zenoh_session import free_port, open_session
 from mori.plots import pyplot, save_figure
-from mori.run_config import NOT_BUILT, TrainConfig
+from mori.run_config import EXPERTS, GATED_ALGOS, NOT_BUILT, TrainConfig
 from mori.sim_human import SimulatedHuman
 from mori.tasks import make_task
 from mori.zenoh_env import ZenohFr3Env, check_arm_url
@@ -155,6 +155,12 @@ def _evaluate(
         return learner.evaluate(episodes, deterministic=deterministic, force_expert=force_expert)
     finally:
         env.enabled = True
+
+
+def steps_to_success(history: list[dict], success: float) -> int | None:
+    """Stage II steps at the first periodic evaluation with at least this success, or None."""
+    evals = (m for m in history if m["kind"] == "eval")
+    return next((m["env_steps"] for m in evals if m["success_rate"] >= success), None)
 
 
 def _train_seconds(history: list[dict]) -> float:
@@ -335,8 +341,7 @@ def final_report(
     det = _evaluate(learner, env, r.final_eval_episodes, force)
     sto = _evaluate(learner, env, r.final_eval_episodes, force, deterministic=False)
     history = metrics.read()
-    evals = [m for m in history if m["kind"] == "eval"]
-    converged = next((m["env_steps"] for m in evals if m["success_rate"] >= CONVERGED), None)
+    converged = steps_to_success(history, CONVERGED)
     episodes = [m for m in history if m["kind"] == "episode"]
     report = {
         "task": r.task,
@@ -387,10 +392,6 @@ def load_run(run_dir: Path) -> TrainConfig:
     return run_config.load(path)
 
 
-EXPERTS = {"gate": None, "bc": 0, "rl": 1}
-"""`mori eval --expert`: which of a MoRI run's experts acts (the gate's choice, or one alone)."""
-
-
 def evaluate_run(
     run_dir: Path,
     episodes: int | None = None,
@@ -406,9 +407,9 @@ def evaluate_run(
     if expert is not None:
         if expert not in EXPERTS:
             raise ConfigError(f"unknown expert {expert!r}; known: {', '.join(EXPERTS)}")
-        if force is not None or config.run.algo == "conrft":
+        if config.run.algo not in GATED_ALGOS:
             raise ConfigError(
-                f"--expert needs a gated run (mori, mori-noreg, mori-dqn), not {config.run.algo}"
+                f"--expert needs a gated run ({', '.join(GATED_ALGOS)}), not {config.run.algo}"
             )
         force = EXPERTS[expert]
     n = episodes or config.run.final_eval_episodes

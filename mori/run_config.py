@@ -28,6 +28,10 @@ from mori.policies.agent import MoRIConfig
 from mori.sim_human import SimulatedHumanConfig
 
 ALGOS = ("mori", "bc", "rl", "mori-noreg", "conrft", "mori-dqn")
+GATED_ALGOS = ("mori", "mori-noreg", "mori-dqn")
+"""The algorithms whose policy is MoRI's gated pair of experts."""
+EXPERTS = {"gate": None, "bc": 0, "rl": 1}
+"""`mori eval --expert`: which of a gated run's experts acts (the gate's choice, or one alone)."""
 NOT_BUILT: dict[str, str] = {}
 
 

@@ -456,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sm.set_defaults(func=_cmd_spacemouse)
 
-    from mori.run_config import ALGOS
+    from mori.run_config import ALGOS, EXPERTS
 
     tr = sub.add_parser(
         "train",
@@ -496,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=None, help="episodes per mode")
     ev.add_argument(
         "--expert",
-        choices=["gate", "bc", "rl"],
+        choices=list(EXPERTS),
         default=None,
         help="a MoRI run: evaluate one expert alone (bc, rl) or the gated mixture (default)",
     )
