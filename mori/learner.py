@@ -184,6 +184,8 @@ class MoRILearner:
         self._act_key = jax.random.PRNGKey(cfg.seed + 1)
         self.counters = {"episodes": 0, "env_steps": 0, "updates": 0, "offline_updates": 0}
         self._pending_updates = 0.0
+        self.last_update: dict[str, float] = {}
+        """The losses and gate statistics of the latest Stage II update (for the metrics file)."""
 
     # -- data --
 
@@ -301,7 +303,8 @@ class MoRILearner:
         rl = self._stacked(self.buffers.sample_rl, n)
         self.state, metrics = self.agent.online_scan(self.state, bc, rl)
         self.counters["updates"] += n
-        return {k: float(v) for k, v in metrics.items()}
+        self.last_update = {k: float(v) for k, v in metrics.items()}
+        return self.last_update
 
     def policy_action(self, obs, *, deterministic: bool, force_expert: int | None = None):
         """(env action, expert, info) of the MoRI policy at one raw observation.

@@ -235,6 +235,7 @@ def train(
                 updates_per_s=ups,
                 wall_s=wall,
                 **ratios,
+                learner=learner.last_update,
             )
             bar.update(min(result.length, r.env_steps - bar.n))
             bar.set_postfix(

@@ -94,6 +94,7 @@ def serve_learner(
                     updates=learner.counters["updates"],
                     **_episode_metrics(msg),
                     **learner.buffers.ratios(),
+                    learner=learner.last_update,
                 )
                 bar.update(min(len(msg.reward), max(0, r.env_steps - bar.n)))
             if pending > 0:

@@ -157,6 +157,10 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         range(longer["episodes"])
     )
     assert [m["kind"] for m in lines].count("stage1") == 1
+    # Each episode row carries its latest update's losses and gate statistics.
+    last = [m for m in lines if m["kind"] == "episode"][-1]["learner"]
+    assert {"critic_loss", "bc_loss", "gate_loss", "w_rl", "sigma_bc", "sigma_rl"} <= set(last)
+    assert 0.0 <= last["w_rl"] <= 1.0
 
 
 @pytest.mark.slow
