@@ -20,7 +20,11 @@ the action dimensions:
 - sigma_bc(s): the variance of the BC ensemble's heads around their mean. Each head is fit on
   its own bootstrap resample of the data, so heads agree where the demonstrations pin the
   action down and disagree away from them: an estimate of the expert's epistemic uncertainty,
-  which is what "how sure is this expert here" asks.
+  which is what "how sure is this expert here" asks. With ``bc_variance = "predictive"`` it
+  is the deep-ensemble predictive variance instead (Lakshminarayanan et al., 2017): that spread
+  plus the expert's expected squared error at s, learned by a ``bc_var`` head (a Gaussian NLL
+  on the BC action's errors). The errors are large where the demonstrated action changes fast
+  with the state (the switches between the expert's sub-goals), which the spread alone misses.
 """
 
 from __future__ import annotations
@@ -43,11 +47,14 @@ from mori.policies.networks import (
     Gate,
     GripperExpert,
     ObsEncoder,
+    ResidualVariance,
     TanhGaussianActor,
     random_shift,
 )
 
 HEADS = ("encoder", "bc", "actor", "critic", "gripper", "gate", "log_alpha")
+PREDICTIVE_HEADS = ("bc_var",)
+"""Heads that exist only with ``bc_variance = "predictive"``."""
 BC, RL = 0, 1
 """Expert indices (the gate's output order)."""
 
@@ -96,6 +103,9 @@ class MoRIConfig:
     """Critic updates per Stage II update (update-to-data ratio of the critic)."""
     image_shift: int = 4
     """DrQ random-shift padding, pixels."""
+    bc_variance: str = "ensemble"
+    """sigma_bc(s) of the gate: ensemble, the BC heads' spread; predictive, that spread plus the
+    BC action's expected squared error (a learned ``bc_var`` head)."""
     gripper_learner: str = "dbc"
     """dbc: discrete BC of the gripper mode on D_bc (eq. 4, the paper's); dqn: a Q-function over
     the three modes trained by TD on D_rl (the ablation of the paper's Table 4)."""
@@ -137,6 +147,10 @@ class MoRIConfig:
             raise ConfigError(f"gripper_learner must be dbc or dqn, got {self.gripper_learner!r}")
         if not 0.0 <= self.dqn_epsilon <= 1.0:
             raise ConfigError("dqn_epsilon must be in [0, 1]")
+        if self.bc_variance not in ("ensemble", "predictive"):
+            raise ConfigError(
+                f"bc_variance must be ensemble or predictive, got {self.bc_variance!r}"
+            )
         if self.algorithm not in ("mori", "conrft"):
             raise ConfigError(f"algorithm must be mori or conrft, got {self.algorithm!r}")
         if not 0 < self.conrft_k_min < self.conrft_k_max or self.conrft_levels < 2:
@@ -240,12 +254,15 @@ class MoRIAgent:
         self.critic = CriticEnsemble(cfg.critic_ensemble, cfg.hidden)
         self.gripper = GripperExpert(cfg.hidden)
         self.gate = Gate(cfg.gate_hidden)
+        self.bc_var = ResidualVariance(cfg.gate_hidden)
+        self.predictive = cfg.bc_variance == "predictive"
+        self.heads = HEADS + (PREDICTIVE_HEADS if self.predictive else ())
 
         def adam(lr: float) -> optax.GradientTransformation:
             return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(lr))
 
         self.tx: dict[str, optax.GradientTransformation] = {
-            h: adam(cfg.lr_temperature if h == "log_alpha" else cfg.lr) for h in HEADS
+            h: adam(cfg.lr_temperature if h == "log_alpha" else cfg.lr) for h in self.heads
         }
         self.offline_update = jax.jit(self._offline_update)
         self.online_update = jax.jit(self._online_update)
@@ -276,6 +293,7 @@ class MoRIAgent:
             "gripper": self.gripper.init(keys[4], feat)["params"],
             "gate": self.gate.init(keys[5], feat)["params"],
             "log_alpha": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32)),
+            **({"bc_var": self.bc_var.init(keys[7], feat)["params"]} if self.predictive else {}),
             # Not trained: fixed from D_demo before Stage I (identity until then).
             "obs_norm": {
                 "mean": jnp.zeros(self.obs_dim, jnp.float32),
@@ -287,9 +305,9 @@ class MoRIAgent:
             target_critic=params["critic"],
             target_encoder=params["encoder"],
             target_gripper=params["gripper"],
-            opt={h: self.tx[h].init(params[h]) for h in HEADS},
+            opt={h: self.tx[h].init(params[h]) for h in self.heads},
             rng=keys[6],
-            steps={h: jnp.zeros((), jnp.int32) for h in HEADS},
+            steps={h: jnp.zeros((), jnp.int32) for h in self.heads},
         )
 
     # -- observation normalisation --
@@ -359,11 +377,19 @@ class MoRIAgent:
             weights=weights,
             bc_action=bc_action,
             rl_action=rl_action,
-            sigma_bc=sigma_bc_of(heads),
+            sigma_bc=self._sigma_bc(params, feat, heads),
             sigma_rl=sigma_rl_of(mean, log_std),
             q_bc=q[0],
             q_rl=q[1],
         )
+
+    def _sigma_bc(self, params, feat, heads) -> jax.Array:
+        """The gate's sigma_bc(s): the heads' spread, plus the expected squared error of their
+        mean where ``bc_variance`` is predictive."""
+        spread = sigma_bc_of(heads)
+        if not self.predictive:
+            return spread
+        return spread + jnp.exp(self.bc_var.apply({"params": params["bc_var"]}, feat))
 
     def q_values(self, params, obs, action, images=None) -> jax.Array:
         """Q of (obs, action) for every critic member, (ensemble, ...)."""
@@ -439,8 +465,20 @@ class MoRIAgent:
             return losses.bc_loss(heads, batch.bc_target, mask.astype(jnp.float32)), heads
 
         (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
+        state = self._apply(state, "bc", grads)
+        metrics = {"bc_loss": loss, "_heads": heads}
+        if self.predictive:  # the squared error of the executed (mean) action, per dimension
+            error = jnp.mean((jnp.mean(heads, axis=0) - batch.bc_target) ** 2, axis=-1)
+
+            def var_fn(var_params):
+                log_var = self.bc_var.apply({"params": var_params}, feat)
+                return losses.residual_variance_loss(log_var, error)
+
+            v_loss, v_grads = jax.value_and_grad(var_fn)(state.params["bc_var"])
+            state = self._apply(state, "bc_var", v_grads)
+            metrics["bc_var_loss"] = v_loss
         # The heads before this step are returned so the gate can reuse them.
-        return self._apply(state, "bc", grads), {"bc_loss": loss, "_heads": heads}
+        return state, metrics
 
     def _dbc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
         def loss_fn(gripper_params):
@@ -528,7 +566,7 @@ class MoRIAgent:
         if heads is None:
             heads = self.bc.apply({"params": p["bc"]}, feat)
         mean, log_std = self.actor.apply({"params": p["actor"]}, feat)
-        s_bc = jax.lax.stop_gradient(sigma_bc_of(heads))
+        s_bc = jax.lax.stop_gradient(self._sigma_bc(p, feat, heads))
         s_rl = jax.lax.stop_gradient(sigma_rl_of(mean, log_std))
 
         def loss_fn(gate_params):

@@ -24,6 +24,13 @@ def bc_loss(pred: jax.Array, action: jax.Array, mask: jax.Array | None = None) -
     return jnp.sum(sq * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def residual_variance_loss(log_var: jax.Array, squared_error: jax.Array) -> jax.Array:
+    """Gaussian negative log-likelihood of the BC expert's errors, up to constants:
+    E[e / v + log v] over (s, e), v = exp(log_var(s)); its minimiser is v(s) = E[e | s]."""
+    e = jax.lax.stop_gradient(squared_error)
+    return jnp.mean(e * jnp.exp(-log_var) + log_var)
+
+
 def td_target(
     reward: jax.Array, done: jax.Array, next_q_target: jax.Array, discount: float
 ) -> jax.Array:

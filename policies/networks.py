@@ -87,6 +87,19 @@ class BCEnsemble(nn.Module):
         return jnp.tanh(jnp.moveaxis(out, -2, 0))
 
 
+class ResidualVariance(nn.Module):
+    """log E[||pi_bc(s) - a||^2 / A | s]: the BC expert's expected squared error at s.
+
+    Its own MLP, so that fitting it leaves the BC expert's features and eq. 1 as they are.
+    """
+
+    hidden: Sequence[int] = (128, 128)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return MLP(self.hidden, 1)(obs)[..., 0]
+
+
 class GripperExpert(nn.Module):
     """The discrete gripper expert: logits over (open, hold, close)."""
 

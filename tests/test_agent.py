@@ -232,3 +232,31 @@ def test_the_dqn_gripper_learns_which_mode_pays_and_tracks_its_target():
     noisy = agent.act(trained.params, obs, jax.random.PRNGKey(1), deterministic=False)
     other = float(np.mean(np.asarray(noisy.gripper) != CLOSE))
     assert other == pytest.approx(agent.config.dqn_epsilon * 2 / 3, abs=0.03)
+
+
+def test_the_predictive_bc_variance_learns_where_the_demonstrations_disagree():
+    """Each state is demonstrated twice: with one action where obs[0] < 0, with +0.5 and -0.5
+    where obs[0] > 0. The BC mean is 0 in both; its expected squared error, re-derived, is 0
+    and 0.5^2 = 0.25 (per dimension, as sigma_bc is averaged over them)."""
+    config = MoRIConfig(hidden=(64, 64), gate_hidden=(64, 64), bc_variance="predictive")
+    agent = MoRIAgent(OBS, ACT, config)
+    state = agent.init(jax.random.PRNGKey(21))
+    assert "bc_var" in state.params and "bc_var" in state.opt
+    r = np.random.default_rng(22)
+    obs = np.repeat(r.normal(size=(B // 2, OBS)), 2, axis=0).astype(np.float32)
+    noisy = obs[:, 0] > 0
+    flip = np.tile([0.5, -0.5], B // 2)[:, None]
+    action = (np.where(noisy[:, None], flip, 0.0) * np.ones((1, ACT))).astype(np.float32)
+    batch = _batch(23).replace(obs=jnp.asarray(obs), action=jnp.asarray(action))
+    stacked = jax.tree.map(lambda x: jnp.stack([x] * 600), batch)
+    trained, metrics = agent.offline_scan(state, stacked)
+    assert "bc_var_loss" in metrics
+    out = agent.act(trained.params, jnp.asarray(obs), jax.random.PRNGKey(0))
+    sigma = np.asarray(out.sigma_bc)
+    assert np.median(sigma[noisy]) == pytest.approx(0.25, rel=0.2)
+    assert np.median(sigma[~noisy]) < 0.02
+    # Without the head, sigma_bc is the heads' spread alone and there is no bc_var head.
+    plain = MoRIAgent(OBS, ACT, MoRIConfig(hidden=(64, 64), gate_hidden=(64, 64)))
+    assert "bc_var" not in plain.init(jax.random.PRNGKey(21)).params
+    with pytest.raises(ConfigError, match="bc_variance"):
+        MoRIConfig(bc_variance="dropout")
