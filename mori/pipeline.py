@@ -210,6 +210,8 @@ def train(
             log = (
                 EpisodeLog(run_dir / "logs" / f"episode-{ep:05d}.mcap") if r.log_episodes else None
             )
+            person = env.human  # the simulated human, None on a real spacemouse
+            reasons0 = dict(person.reasons) if person is not None else {}
             try:
                 result = learner.run_episode(train=True, force_expert=force, log=log)
             finally:
@@ -236,6 +238,8 @@ def train(
                 wall_s=wall,
                 **ratios,
                 learner=learner.last_update,
+                # Why the simulated human took over in this episode, by reason.
+                takeovers={k: v - reasons0[k] for k, v in person.reasons.items()} if person else {},
             )
             bar.update(min(result.length, r.env_steps - bar.n))
             bar.set_postfix(

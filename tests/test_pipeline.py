@@ -161,6 +161,12 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     last = [m for m in lines if m["kind"] == "episode"][-1]["learner"]
     assert {"critic_loss", "bc_loss", "gate_loss", "w_rl", "sigma_bc", "sigma_rl"} <= set(last)
     assert 0.0 <= last["w_rl"] <= 1.0
+    # ... and why the simulated human took over in it (every reason counted, none negative).
+    rows = [m for m in lines if m["kind"] == "episode"]
+    assert all(
+        set(m["takeovers"]) == {"stuck", "drift", "gripper", "tilt", "workspace"} for m in rows
+    )
+    assert all(min(m["takeovers"].values()) >= 0 for m in rows)
 
 
 @pytest.mark.slow
