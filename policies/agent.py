@@ -23,8 +23,8 @@ the action dimensions:
   which is what "how sure is this expert here" asks. With ``bc_variance = "predictive"`` it
   is the deep-ensemble predictive variance instead (Lakshminarayanan et al., 2017): that spread
   plus the expert's expected squared error at s, learned by a ``bc_var`` head (a Gaussian NLL
-  on the BC action's errors). The errors are large where the demonstrated action changes fast
-  with the state (the switches between the expert's sub-goals), which the spread alone misses.
+  on the BC action's errors): where the demonstrations disagree or change faster with the
+  state than BC can follow, which heads fit on the same data agree about.
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ class MoRIConfig:
     hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of the BC, RL, critic and gripper MLPs."""
     gate_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the gate (and of the ``bc_var`` head of the predictive sigma_bc)."""
     critic_ensemble: int = 2
     bc_heads: int = 5
     bc_bootstrap: float = 0.8
