@@ -378,19 +378,24 @@ class MoRIAgent:
             weights=weights,
             bc_action=bc_action,
             rl_action=rl_action,
-            sigma_bc=self._sigma_bc(params, feat, heads),
+            sigma_bc=self._sigma_bc(heads, self._bc_log_var(params, feat)),
             sigma_rl=sigma_rl_of(mean, log_std),
             q_bc=q[0],
             q_rl=q[1],
         )
 
-    def _sigma_bc(self, params, feat, heads) -> jax.Array:
-        """The gate's sigma_bc(s): the heads' spread, plus the expected squared error of their
-        mean where ``bc_variance`` is predictive."""
-        spread = sigma_bc_of(heads)
+    def _bc_log_var(self, params, feat) -> jax.Array | None:
+        """The ``bc_var`` head's log expected squared error, None without the head."""
         if not self.predictive:
-            return spread
-        return spread + jnp.exp(self.bc_var.apply({"params": params["bc_var"]}, feat))
+            return None
+        return self.bc_var.apply({"params": params["bc_var"]}, feat)
+
+    @staticmethod
+    def _sigma_bc(heads, log_var) -> jax.Array:
+        """The gate's sigma_bc(s): the heads' spread, plus the expected squared error of their
+        mean where the ``bc_var`` head gives it (``log_var`` not None)."""
+        spread = sigma_bc_of(heads)
+        return spread if log_var is None else spread + jnp.exp(log_var)
 
     def q_values(self, params, obs, action, images=None) -> jax.Array:
         """Q of (obs, action) for every critic member, (ensemble, ...)."""
@@ -467,18 +472,22 @@ class MoRIAgent:
 
         (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
         state = self._apply(state, "bc", grads)
-        metrics = {"bc_loss": loss, "_heads": heads}
+        metrics = {"bc_loss": loss}
+        log_var = None
         if self.predictive:  # the squared error of the executed (mean) action, per dimension
             error = jnp.mean((jnp.mean(heads, axis=0) - batch.bc_target) ** 2, axis=-1)
 
             def var_fn(var_params):
                 log_var = self.bc_var.apply({"params": var_params}, feat)
-                return losses.residual_variance_loss(log_var, error)
+                return losses.residual_variance_loss(log_var, error), log_var
 
-            v_loss, v_grads = jax.value_and_grad(var_fn)(state.params["bc_var"])
+            (v_loss, log_var), v_grads = jax.value_and_grad(var_fn, has_aux=True)(
+                state.params["bc_var"]
+            )
             state = self._apply(state, "bc_var", v_grads)
             metrics["bc_var_loss"] = v_loss
-        # The heads before this step are returned so the gate can reuse them.
+        # sigma_bc before this step, from the forward passes above, for the gate to reuse.
+        metrics["_sigma_bc"] = self._sigma_bc(heads, log_var)
         return state, metrics
 
     def _dbc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
@@ -561,13 +570,14 @@ class MoRIAgent:
             "temperature_loss": t_loss,
         }
 
-    def _gate_step(self, state: MoRIState, feat, heads=None) -> tuple[MoRIState, dict]:
+    def _gate_step(self, state: MoRIState, feat, s_bc=None) -> tuple[MoRIState, dict]:
         cfg = self.config
         p = state.params
-        if heads is None:
+        if s_bc is None:
             heads = self.bc.apply({"params": p["bc"]}, feat)
+            s_bc = self._sigma_bc(heads, self._bc_log_var(p, feat))
         mean, log_std = self.actor.apply({"params": p["actor"]}, feat)
-        s_bc = jax.lax.stop_gradient(self._sigma_bc(p, feat, heads))
+        s_bc = jax.lax.stop_gradient(s_bc)
         s_rl = jax.lax.stop_gradient(sigma_rl_of(mean, log_std))
 
         def loss_fn(gate_params):
@@ -602,7 +612,7 @@ class MoRIAgent:
         state, m_c = self._critic_step(state, demo, k_c)
         feat = self._detached_features(state, demo, k_f)
         state, m_bc = self._bc_step(state, demo, feat, k_bc)
-        m_bc.pop("_heads")
+        m_bc.pop("_sigma_bc")
         if self.config.gripper_learner == "dqn":
             state, m_g = self._dqn_step(state, demo, feat, k_f)
         else:
@@ -643,7 +653,7 @@ class MoRIAgent:
             state, m_g = self._dqn_step(state, rl_batch, feat_rl, k_f)
         else:
             state, m_g = self._dbc_step(state, bc_batch, feat_bc)
-        state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_heads"))
+        state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_sigma_bc"))
         return state, {**m_c, **m_a, **m_bc, **m_g, **m_gate}
 
     @staticmethod

@@ -255,6 +255,9 @@ def test_the_predictive_bc_variance_learns_where_the_demonstrations_disagree():
     sigma = np.asarray(out.sigma_bc)
     assert np.median(sigma[noisy]) == pytest.approx(0.25, rel=0.2)
     assert np.median(sigma[~noisy]) < 0.02
+    # The gate's loss reads the same sigma_bc: a Stage II step reports its mean over D_bc.
+    _, online = agent.online_update(trained, batch, batch)
+    assert float(online["sigma_bc"]) == pytest.approx(float(np.mean(sigma)), rel=1e-4)
     # Without the head, sigma_bc is the heads' spread alone and there is no bc_var head.
     plain = MoRIAgent(OBS, ACT, MoRIConfig(hidden=(64, 64), gate_hidden=(64, 64)))
     assert "bc_var" not in plain.init(jax.random.PRNGKey(21)).params
