@@ -167,6 +167,9 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         set(m["takeovers"]) == {"stuck", "drift", "gripper", "tilt", "workspace"} for m in rows
     )
     assert all(min(m["takeovers"].values()) >= 0 for m in rows)
+    # The human drives only after taking over in that episode (both are reset per episode).
+    assert any(m["interventions"] > 0 for m in rows)
+    assert all(sum(m["takeovers"].values()) > 0 for m in rows if m["interventions"] > 0)
 
 
 @pytest.mark.slow
