@@ -86,7 +86,9 @@ def _start(name: str) -> subprocess.Popen:
 
 
 @pytest.fixture(scope="module", params=["franka-sim", "franky-sim"])
-def peer(request):
+def peer(request, machine_alone):
+    # machine_alone before the peer starts: module fixtures are set up before the autouse one
+    # that would otherwise take the machine, so the peer ran beside other tests.
     pytest.importorskip("pylibfranka", reason="pylibfranka is not installed (mori[franka])")
     proc = _start(request.param)
     yield request.param

@@ -16,6 +16,11 @@ from mori.tasks import make_task
 from mori.tools.cli import main
 from mori.zenoh_env import ZenohFr3Env, parse_arm_url
 
+# On the franka-sim tests' worker: this module's node (a 1 kHz simulation) lives between its
+# tests, when the machine lock (tests/conftest.py) does not hold it back, and would run beside
+# the realtime tests.
+pytestmark = pytest.mark.xdist_group("franka-sim")
+
 
 @pytest.fixture(scope="module")
 def drawer_node():

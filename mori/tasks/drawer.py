@@ -1,8 +1,8 @@
 """Place Block in Drawer: open the drawer, put the block in it, close the drawer.
 
-Scene (world = robot base, +x ahead): a cabinet on the floor at x in [0.50, 0.70] with a
+Scene (world = robot base, +x ahead): a cabinet on the floor at x in [0.53, 0.73] with a
 drawer that slides toward the robot (joint ``drawer_slide``, 0 closed, -0.14 fully open) and a
-bar handle 5 cm in front of its face; a 4 cm block lies on the cabinet's top, its centre
+bar handle 7 cm in front of its face; a 4 cm block lies on the cabinet's top, its centre
 uniformly in a 5 cm x 5 cm square, its yaw uniform in [-pi/4, pi/4).
 
 Success: the block's centre is inside the drawer's box (in the drawer's frame, below its rim)
@@ -24,7 +24,7 @@ from mori.control.trajectory import WorkspaceBox
 from mori.drivers.mujoco_scene import add_box_geom as _box
 from mori.tasks.base import R_DOWN, ScriptedExpert, SimView, Task, toward
 
-CABINET_FRONT_X = 0.50
+CABINET_FRONT_X = 0.53
 CABINET_DEPTH = 0.20
 CABINET_HALF_Y = 0.12
 CABINET_HEIGHT = 0.14
@@ -37,18 +37,24 @@ DRAWER_WALL = 0.008
 DRAWER_RIM = 0.10
 """Height of the drawer's walls above its bottom, m."""
 DRAWER_OPEN = 0.14
-HANDLE_OUT = 0.05
-"""Distance of the handle bar's axis in front of the drawer's face, m."""
+HANDLE_OUT = 0.07
+"""Distance of the handle bar's axis in front of the drawer's face, m: room for the closed
+fingers behind the bar with the palm, 2.5 cm deep, clear of the face (see ``HOOK_BEHIND``)."""
 HANDLE_Z = 0.05
 """Handle bar height above the drawer's origin, m."""
 BAR_HALF = 0.006
 BLOCK_HALF = 0.02
-BLOCK_CENTER = (0.60, 0.0)
+BLOCK_CENTER = (0.63, 0.0)
 BLOCK_AREA = 0.05
 """Side of the square the block's centre is drawn from, m."""
 CLOSED_TOL = 0.01
 SAFE_Z = 0.22
 """TCP height at which the hand clears the drawer and the cabinet, m."""
+HOOK_BEHIND = BAR_HALF + 0.0225
+"""Where the expert hooks, TCP x behind the bar's axis, m. The finger pads (+-1 cm about the
+TCP) clear the bar from 1.6 cm behind its axis, the palm (+-2.5 cm, from 4.3 cm above the TCP)
+clears the face up to 4.5 cm; hooking from 12 mm short of this to 12 mm past it, the
+expert opens the drawer (3 seeded episodes at each 4 mm)."""
 PREGRASP_Z = 0.1
 """TCP height above the block's centre from which the hand descends onto it, m."""
 
@@ -241,11 +247,7 @@ class DrawerExpert(ScriptedExpert):
         block_p, block_q = t.block_pose(data)
         opening = t.opening(data)
         tcp = view.tcp_pos
-        # The middle of where the closed hand fits between the bar and the drawer's face: the
-        # finger pads (+-9 mm about the TCP) clear the bar from TCP x = bar + 1.5 cm, the palm
-        # (+-2.5 cm, from 4.3 cm above the TCP) clears the face up to bar + 2.5 cm. A learned
-        # copy more than 5 mm off lands on the bar (a joint-velocity reflex) or on the face.
-        hook_x = bar[0] + BAR_HALF + 0.014
+        hook_x = bar[0] + HOOK_BEHIND
         push_x = bar[0] - BAR_HALF - 0.012  # in front of the bar
         drop_x = CABINET_FRONT_X - opening + 0.07
         grasp_z = block_p[2] - 0.01  # below where the fingers rest: never a standstill
@@ -254,17 +256,23 @@ class DrawerExpert(ScriptedExpert):
             ph = self.phase
             if ph == 0:  # over the gap behind the bar and down into it, fingers closed
                 # Coming from the robot's side the hand passes over the bar: a shortfall counts
-                # three times, so the funnel opens only once the fingers are past the bar.
+                # 1.5 times, so the fingers are above the bar (TCP 1.7 cm over its axis) until
+                # they are past it.
                 short = hook_x - tcp[0]
-                err = float(np.hypot(3.0 * short if short > 0 else short, tcp[1]))
-                z = funnel_height(bar[2] - 0.004, bar[2] + 0.08, err, 0.004, 0.03)
-                if err < 0.006 and tcp[2] < bar[2] + 0.004:
+                err = float(np.hypot(1.5 * short if short > 0 else short, tcp[1]))
+                z = funnel_height(bar[2] - 0.004, bar[2] + 0.08, err, 0.008, 0.03)
+                if err < 0.01 and tcp[2] < bar[2] + 0.004:
                     self.phase = 1
                     continue
                 return self._toward(view, (hook_x, 0.0, z), 0.0, close)
             if ph == 1:  # pull the drawer open
                 if opening > DRAWER_OPEN - 0.02:
                     self.phase = 2
+                    continue
+                # Slipped off the bar (fingertips above its top, or in front of its back):
+                # pulling on from there would push the bar shut, so hook it again.
+                if tcp[2] > bar[2] + 0.02 or tcp[0] < bar[0] + BAR_HALF + 0.004:
+                    self.phase = 0
                     continue
                 # A little above the bar's axis: a copy that overshoots the descent is lifted
                 # back rather than sliding under the bar.
