@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+import mori.tasks.drawer as drawer
 from helpers import expert_wins, random_wins, run_episode
 from mori.demos import load_demos, record, save_demos
 from mori.env import Fr3Env
@@ -48,6 +49,22 @@ def test_the_expert_never_stands_still_or_waits_on_a_timer(env):
                 break
         assert info["is_success"]
         assert min(moves) >= 0.1, f"seed {seed}: a step of {min(moves):.3f} units"
+
+
+@pytest.mark.parametrize("offset_mm", [-12, 12])
+def test_the_handle_takes_a_hook_12_mm_off_the_experts(env, monkeypatch, offset_mm):
+    # The room behind the bar is what a learned copy has to hit: the expert, told to hook
+    # 12 mm short of or past its own point, still pulls the drawer open (HOOK_BEHIND's claim).
+    monkeypatch.setattr(drawer, "HOOK_BEHIND", drawer.HOOK_BEHIND + offset_mm / 1000)
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        expert = env.task.expert(np.random.default_rng(seed))
+        for _ in range(150):
+            _, _, terminated, truncated, _ = env.step(expert(env.view()))
+            if expert.phase >= 2 or terminated or truncated:
+                break
+        assert expert.phase >= 2, f"seed {seed}: not open, phase {expert.phase}"
+        assert env.task.opening(env.driver.data) > drawer.DRAWER_OPEN - 0.02
 
 
 def test_a_random_policy_does_not_solve_it(env):
