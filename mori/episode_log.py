@@ -16,7 +16,9 @@ Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
 - ``/mori/switch``: ``from``, ``to``, ``step``, ``tcp_before``, ``tcp_after``: the policy's
   acting expert changed between two consecutive autonomous steps; positions around the step the
   new expert acted;
-- ``/mori/intervention``: ``kind`` "start" or "end", ``reason``, ``step``, ``tcp_pos``;
+- ``/mori/intervention``: ``kind`` "start" or "end", ``reason`` (at a start, the simulated
+  human's: stuck, drift, gripper, tilt or workspace, empty for a real one; at an end, released
+  or stream_lost), ``step``, ``tcp_pos``;
 - ``/mori/control``: decimated 1 kHz telemetry ``t``, ``p_ref``, ``p_meas``, ``tau``, ``qp``;
 - ``/mori/tcp``: the TCP pose as ``foxglove.PoseInFrame`` (frame ``fr3_link0``), so Foxglove
   draws the arm's path.

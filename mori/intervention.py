@@ -9,8 +9,8 @@ human's action instead of the policy's while an intervention is active and repor
 ``info["intervened"]`` (the human's action was executed), ``info["human_input"]`` (and the
 device was moved or a button pressed: a correction the learner may learn from, unlike the
 device at rest during ``hold_s``, which only holds the arm still), ``info["executed_action"]``,
-``info["policy_action"]`` and ``info["intervention_event"]`` (a start or end, for the episode
-log).
+``info["policy_action"]`` and ``info["intervention_event"]`` (for the episode log: "start",
+"start:<why>" when a simulated person took over, or "end:<why>", released or stream_lost).
 """
 
 from __future__ import annotations
@@ -228,6 +228,9 @@ class InterventionWrapper(gym.Wrapper):
                 until = self.human.publish(self.env.unwrapped, proposal)
             self.receiver.poll(until=until)
             human_action, event = self.switch.update(self.receiver, self.clock())
+            reason = getattr(self.human, "last_reason", "")
+            if event == "start" and reason:
+                event = f"start:{reason}"  # a simulated person says why; a real one does not
         executed = proposal if human_action is None else human_action.astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info["intervened"] = human_action is not None

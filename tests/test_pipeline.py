@@ -7,10 +7,12 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 
 import pytest
 
 from mori import experiments, run_config
+from mori.episode_log import read_log
 from mori.errors import ConfigError
 from mori.tools.cli import build_parser, main, resolve_train_config
 
@@ -170,6 +172,24 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # The human drives only after taking over in that episode (both are reset per episode).
     assert any(m["interventions"] > 0 for m in rows)
     assert all(sum(m["takeovers"].values()) > 0 for m in rows if m["interventions"] > 0)
+    # The MCAP logs name the reason of each takeover they record. A takeover within the switch's
+    # hold_s after a release continues the intervention without a new start, so the logs may
+    # hold fewer than were counted, never more.
+    # (The killed episode left a log but no row: only episodes with a row are compared.)
+    counted, episodes = Counter(), set()
+    for m in (json.loads(x) for x in (run / "metrics.jsonl").open()):
+        if m["kind"] == "episode":
+            counted.update(m["takeovers"])
+            episodes.add(m["episode"])
+    logged = Counter(
+        m["reason"]
+        for f in sorted((run / "logs").glob("episode-*.mcap"))
+        if int(f.stem.split("-")[1]) in episodes
+        for m in read_log(f)["/mori/intervention"]
+        if m["kind"] == "start"
+    )
+    assert logged and set(logged) <= set(counted)
+    assert all(logged[k] <= counted[k] for k in logged)
 
 
 @pytest.mark.slow

@@ -83,8 +83,9 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
         marked = [t for t in episode if t.intervened]
         # Alone the idle policy never succeeds; every takeover began with the policy stuck.
         assert human.takeovers >= 3 and human.reasons["stuck"] == human.takeovers
-        assert events.count("start") == human.takeovers
-        assert all(e in ("start", "end:released") for e in events)
+        # Each start names the person's reason, which the episode log records.
+        assert events.count("start:stuck") == human.takeovers
+        assert all(e in ("start:stuck", "end:released") for e in events)
         assert 0 < len(marked) < len(episode)
         # After each release the switch held the arm still (the device at rest) for hold_s:
         # executed, but not corrections, so no zero action is taught as a demonstration.
