@@ -228,9 +228,8 @@ class InterventionWrapper(gym.Wrapper):
                 until = self.human.publish(self.env.unwrapped, proposal)
             self.receiver.poll(until=until)
             human_action, event = self.switch.update(self.receiver, self.clock())
-            reason = getattr(self.human, "last_reason", "")
-            if event == "start" and reason:
-                event = f"start:{reason}"  # a simulated person says why; a real one does not
+            if event == "start" and getattr(self.human, "last_reason", ""):
+                event = f"start:{self.human.last_reason}"  # a simulated person says why
         executed = proposal if human_action is None else human_action.astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info["intervened"] = human_action is not None

@@ -188,7 +188,7 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         for m in read_log(f)["/mori/intervention"]
         if m["kind"] == "start"
     )
-    assert logged and set(logged) <= set(counted)
+    assert logged and set(logged) <= {"stuck", "drift", "gripper", "tilt", "workspace"}
     assert all(logged[k] <= counted[k] for k in logged)
 
 
