@@ -5,7 +5,7 @@
                   tau_lo <= tau <= tau_hi                      (torque limits and torque rate)
 
 ddq = M^-1 (tau - c) is the joint acceleration the torque produces (gravity is compensated by
-the robot); its bounds bring each joint's velocity, within a short horizon, inside a
+the robot); its bounds bring each joint's velocity, with a time constant, inside a
 position-dependent limit: the FR3's own shrinking velocity limit (fr3.md) and a braking curve
 that stops the joint a margin short of its position limit. The slacks s make every instance
 feasible: the torque box is never empty because the previous command always lies inside it.
@@ -44,14 +44,19 @@ class TorqueQpConfig:
     """Torque limit per joint, Nm."""
     dtau_max_per_tick: float = 0.5
     """Largest change of the commanded torque per tick, Nm (the robot's reflex is 1 Nm/ms)."""
-    velocity_horizon_s: float = 0.005
-    """Horizon over which a velocity excess must be removed, s."""
+    velocity_horizon_s: float = 0.05
+    """Time constant with which a joint may close the gap to its velocity bound, s. It must be
+    long against the torque-rate limit: at 0.5 Nm/tick a saturated wrist torque (12 Nm) takes 24
+    ticks to reach zero, so a bound that starts braking 5 ms short of the limit is too late
+    (measured: a hand pressing 60 N on the drawer's bar slipped off, and joint 6 overshot its
+    limit with a 5 ms horizon; with 50 ms it peaked at 90% of it)."""
     brake_acceleration: float = 5.0
     """Deceleration of the braking curve that keeps joints off their position limits, rad/s^2."""
     position_margin: float = 0.01
     """Distance short of each position limit at which the braking curve reaches zero speed, rad."""
-    velocity_scale: float = 1.0
-    """Fraction of the FR3 velocity limits to enforce."""
+    velocity_scale: float = 0.9
+    """Fraction of the FR3 velocity limits to enforce: a margin below the robot's reflex at the
+    limit itself, for what the torque-rate limit lets overshoot."""
     torque_weight: float = 1.0
     """W in the objective (same for every joint)."""
     slack_weight: float = 1e3

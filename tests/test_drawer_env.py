@@ -1,6 +1,7 @@
 """The FR3 environment and the Place Block in Drawer task on the simulated arm."""
 
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -9,7 +10,10 @@ from gymnasium.utils.env_checker import check_env
 
 import mori.tasks.drawer as drawer
 from helpers import expert_wins, random_wins, run_episode
+from mori.control.controller import ControllerConfig
+from mori.control.torque_qp import TorqueQpConfig
 from mori.demos import load_demos, record, save_demos
+from mori.description import fr3
 from mori.env import Fr3Env
 from mori.tasks.drawer import (
     BLOCK_AREA,
@@ -250,8 +254,6 @@ def test_physics_is_stable_block_dropped_on_the_cabinet_and_into_the_drawer(env)
 
 
 def test_reflexes_stop_the_episode_where_the_real_arm_would_stop(env):
-    from mori.description import fr3
-
     # A joint faster than its velocity limit (as after a jam springs loose).
     env.reset(seed=0)
     env.driver.data.qvel[3] = 1.2 * fr3.DQ_MAX[3]
@@ -269,3 +271,33 @@ def test_reflexes_stop_the_episode_where_the_real_arm_would_stop(env):
     env.reset(seed=0)
     _, _, terminated, _, info = env.step(np.zeros(7, np.float32))
     assert not terminated and "reflex" not in info
+
+
+SLIP_ACTIONS = Path(__file__).parent / "data" / "drawer_hand_slips_off_the_bar_actions.npy"
+"""32 actions of a learned MoRI policy (scene v2, seed 1 at 50k steps, evaluation seed 10010):
+the hand presses on the handle's bar with its spring clipped at 60 N and slips off backward."""
+
+
+def _replay_slip(controller: ControllerConfig | None) -> tuple[float, dict]:
+    env = Fr3Env(DrawerTask(), controller=controller)
+    env.reset(seed=10_010)
+    peak = 0.0
+    for action in np.load(SLIP_ACTIONS):
+        _, _, terminated, truncated, info = env.step(action)
+        peak = max(peak, float(np.max(np.abs(env.driver.read().dq) / fr3.DQ_MAX)))
+        if terminated or truncated:
+            break
+    env.close()
+    return peak, info
+
+
+def test_a_hand_slipping_off_the_bar_under_full_spring_force_stays_below_the_velocity_limit():
+    # Falling with the 60 N spring, the wrist's torque is saturated; at 0.5 Nm per tick the
+    # QP needs tens of ticks to brake it, so its velocity rows must act well before the limit.
+    peak, info = _replay_slip(None)
+    assert "reflex" not in info and peak < 0.95
+    # The same actions with the velocity rows of a 5 ms horizon at the full limit (the
+    # controller before this was measured) trip the FR3's velocity reflex.
+    late = TorqueQpConfig(time_budget_s=None, velocity_horizon_s=0.005, velocity_scale=1.0)
+    _, info = _replay_slip(ControllerConfig(workspace=DrawerTask().workspace, qp=late))
+    assert info.get("reflex") == "joint_velocity_violation"

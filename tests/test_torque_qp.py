@@ -1,5 +1,7 @@
 """The torque QP: hard limits over many random states, and the same optimum as another solver."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import qpsolvers
@@ -42,7 +44,7 @@ def test_joint_limit_rows_are_the_velocity_limits_through_m_inverse(rng):
         dq = rng.uniform(-1, 1, 7) * fr3.DQ_MAX
         model.update(np.clip(q, fr3.Q_MIN, fr3.Q_MAX), dq)
         qp.solve(np.zeros(7), np.zeros(7), model.Minv, model.coriolis, q, dq)
-        lo, hi = velocity_limits(q, margin=0.01, brake=5.0)
+        lo, hi = velocity_limits(q, margin=0.01, brake=5.0, scale=qp.config.velocity_scale)
         assert np.all(lo <= 0) and np.all(hi >= 0)
         mc = model.Minv @ model.coriolis
         np.testing.assert_allclose(qp.u[:7], (hi - dq) / h + mc, rtol=1e-12, atol=1e-9)
@@ -129,7 +131,11 @@ def test_non_finite_input_falls_back_and_is_counted():
 
 def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
     model = Fr3Model()
-    fast, full = TorqueQp(), TorqueQp(TorqueQpConfig(always_solve=True))
+    # Velocity rows of a 5 ms horizon at the full limit leave these random states' acceleration
+    # bounds wide enough that clip(tau_imp) often meets them; the shortcut does not depend on it.
+    wide = TorqueQpConfig(velocity_horizon_s=0.005, velocity_scale=1.0)
+    fast = TorqueQp(wide)
+    full = TorqueQp(dataclasses.replace(wide, always_solve=True))
     compared = 0
     for _ in range(2000):
         q, dq, tau_imp, tau_prev = _random_instance(rng, model)
