@@ -281,14 +281,20 @@ the hand presses on the handle's bar with its spring clipped at 60 N and slips o
 def _replay_slip(controller: ControllerConfig | None) -> tuple[float, dict]:
     env = Fr3Env(DrawerTask(), controller=controller)
     env.reset(seed=10_010)
-    peak = 0.0
+    peak = [0.0]
+    tick = env.controller.tick
+
+    def watched_tick(t, q, dq):  # every 1 ms tick's measured velocity, not only each step's
+        peak[0] = max(peak[0], float(np.max(np.abs(dq) / fr3.DQ_MAX)))
+        return tick(t, q, dq)
+
+    env.controller.tick = watched_tick
     for action in np.load(SLIP_ACTIONS):
         _, _, terminated, truncated, info = env.step(action)
-        peak = max(peak, float(np.max(np.abs(env.driver.read().dq) / fr3.DQ_MAX)))
         if terminated or truncated:
             break
     env.close()
-    return peak, info
+    return peak[0], info
 
 
 def test_a_hand_slipping_off_the_bar_under_full_spring_force_stays_below_the_velocity_limit():
