@@ -49,14 +49,15 @@ class TorqueQpConfig:
     long against the torque-rate limit: at 0.5 Nm/tick a saturated wrist torque (12 Nm) takes 24
     ticks to reach zero, so a bound that starts braking 5 ms short of the limit is too late
     (measured: a hand pressing 60 N on the drawer's bar slipped off, and joint 6 overshot its
-    limit with a 5 ms horizon; with 50 ms it peaked at 90% of it)."""
+    limit with a 5 ms horizon; with 50 ms it peaked at 0.90 of it, 0.89 with the 0.9 cap)."""
     brake_acceleration: float = 5.0
     """Deceleration of the braking curve that keeps joints off their position limits, rad/s^2."""
     position_margin: float = 0.01
     """Distance short of each position limit at which the braking curve reaches zero speed, rad."""
     velocity_scale: float = 0.9
-    """Fraction of the FR3 velocity limits to enforce: a margin below the robot's reflex at the
-    limit itself, for what the torque-rate limit lets overshoot."""
+    """Cap of the bound as a fraction of the FR3's maximum joint velocities (DQ_MAX; the shrinking
+    limit and the braking curve apply unscaled below it): a margin under the robot's reflex at
+    DQ_MAX itself, for what the torque-rate limit lets overshoot."""
     torque_weight: float = 1.0
     """W in the objective (same for every joint)."""
     slack_weight: float = 1e3
