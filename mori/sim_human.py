@@ -1,7 +1,10 @@
 """A simulated person at the spacemouse, for simulation: watches, takes over, lets go.
 
 It is built on the task's scripted expert, which it asks every step "what would I do" to
-compare the robot against. It takes over when a person would:
+compare the robot against. While it watches, the expert first reads the stage the scene shows
+(:meth:`~mori.tasks.base.ScriptedExpert.sync`: the drawer is open, the block is in the hand),
+so a policy that did a sub-goal by another path than the expert's is judged against the next
+one, not sent back. It takes over when a person would:
 
 - **stuck**: the TCP moved less than ``stuck_distance`` over the last ``stuck_steps`` steps
   while the expert would do something else (move, or open or close the gripper);
@@ -151,6 +154,9 @@ class SimulatedHuman:
         """The action the person commands now, or None while only watching."""
         cfg = self.config
         view = env.view()
+        if not self.active:
+            # A person knows the stage the robot has reached, whatever path it took there.
+            self._expert.sync(view)
         # While only watching, ask a copy: the expert's timers (wait while closing) must not
         # run while the policy does something else with the gripper.
         expert = self._expert if self.active else copy.copy(self._expert)

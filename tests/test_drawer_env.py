@@ -99,6 +99,31 @@ def test_success_detector_on_hand_made_states(env):
     assert not task.success(_place(env, (0.4, 0.0, BLOCK_HALF), 0.0))
 
 
+def test_the_expert_reads_the_stage_off_the_scene(env):
+    # What the simulated human relies on: someone else did a sub-goal by another path.
+    on_table = (0.62, 0.05, 0.14 + BLOCK_HALF)
+    open_ = drawer.DRAWER_OPEN
+    expert = env.task.expert(np.random.default_rng(0))
+    expert.sync(_place(env, on_table, 0.0))
+    assert expert.phase == 0  # the drawer is shut: hook the bar first
+    expert.sync(_place(env, on_table, 0.05))
+    assert expert.phase == 0  # half open, the hand far from the bar: hook it again
+    view = _place(env, on_table, open_)
+    expert.sync(view)
+    assert expert.phase == 2  # open: on to the block, by "up and away" from the handle
+    expert.phase = 3
+    expert.sync(view)
+    assert expert.phase == 3  # within a stage the expert's own events order the phases
+    in_drawer = (CABINET_FRONT_X - open_ + 0.09, 0.0, DRAWER_Z + 0.008 + BLOCK_HALF)
+    view = _place(env, in_drawer, open_)
+    assert env.task.block_in_drawer(view.data)
+    expert.sync(view)
+    assert expert.phase == 7  # placed: let go, rise, close the drawer
+    expert.phase = 10
+    expert.sync(view)
+    assert expert.phase == 10
+
+
 def test_reset_randomisation_covers_the_stated_ranges(env):
     xs, ys, yaws = [], [], []
     for seed in range(60):

@@ -3,6 +3,7 @@ and leaves a policy that does the task alone."""
 
 import contextlib
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from mori.learner import SpaceAdapter
 from mori.net.zenoh_session import free_port, open_session
 from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.tasks import make_task
+from mori.tasks.drawer import DRAWER_OPEN, DrawerExpert
 
 
 @contextlib.contextmanager
@@ -50,6 +52,31 @@ def test_a_policy_that_does_the_task_itself_is_never_interrupted(task):
         # The person follows the policy's progress through the sub-goals and never steps in.
         assert human.takeovers == 0 and not any(intervened)
         assert human._expert.phase == policy.phase
+
+
+@pytest.mark.parametrize("sync", [True, False])
+def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(sync, monkeypatch):
+    # Someone else opened the drawer: the person watching knows it and does not send the
+    # policy, which goes on to the block, back to the handle. Without reading the stage off
+    # the scene the expert it judges by still wants to hook the bar, and it takes over.
+    if not sync:
+        monkeypatch.setattr(DrawerExpert, "sync", lambda self, view: None)
+    with watched_env("drawer") as (env, human, _):
+        sim = env.unwrapped
+        env.reset(seed=3)
+        sim.driver.data.qpos[sim.task._slide_qadr] = -DRAWER_OPEN
+        mujoco.mj_forward(sim.driver.model, sim.driver.data)
+        policy = sim.task.expert(np.random.default_rng(7))
+        policy.phase = 2  # it knows the drawer is open
+        while True:
+            _, _, terminated, truncated, info = env.step(policy(sim.view()))
+            if terminated or truncated:
+                break
+        if sync:
+            assert info["is_success"] and human.takeovers == 0
+            assert human._expert.phase == policy.phase
+        else:
+            assert human.takeovers > 0
 
 
 @pytest.mark.parametrize("task", ["drawer", "sockets"])

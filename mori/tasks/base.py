@@ -102,3 +102,12 @@ class ScriptedExpert(abc.ABC):
     @abc.abstractmethod
     def __call__(self, view: SimView) -> np.ndarray:
         """The 7-D action (delta pose in [-1, 1]^6, gripper command) for the current state."""
+
+    def sync(self, view: SimView) -> None:  # noqa: B027 - optional hook
+        """Move on to the sub-goal the scene shows, however the robot got there.
+
+        An expert whose phases end on events it must see (a hook reached at one point) stays
+        behind when someone else does a sub-goal by another path; a person watching reads the
+        stage off the scene (the drawer is open, the block is in the hand). The simulated human
+        calls this while it watches. Experts whose phases follow from the scene alone need
+        nothing."""

@@ -241,6 +241,33 @@ class DrawerExpert(ScriptedExpert):
     def _toward(self, view: SimView, target, yaw: float, grip: float) -> np.ndarray:
         return toward(view, target, grip=grip, yaw=yaw, rng=self.rng, noise=self.noise)
 
+    def sync(self, view: SimView) -> None:
+        """The stage the scene shows: hook and pull (0-1) while the drawer is short of open,
+        grasp (2-4) once it is open, carry (5-6) with the block in the closed fingers, place and
+        close (6-11) once the block is in the drawer. The phase moves to a stage's first phase
+        only when it is outside that stage; within one, the expert's own events order it."""
+        t, data = self.task, view.data
+        block_p, _ = t.block_pose(data)
+        tcp = view.tcp_pos
+        opening = t.opening(data)
+        held = np.linalg.norm(block_p - tcp) < 0.03 and view.gripper_width < 2 * BLOCK_HALF + 0.006
+        if t.block_in_drawer(data):
+            stage, first = range(6, 12), 7
+        elif held:
+            stage, first = (5, 6), 5
+        elif opening > DRAWER_OPEN - 0.02:
+            stage, first = (2, 3, 4), 2
+        else:
+            stage, first = (0, 1), 0
+            bar = t.bar_pos(data)
+            # Pulling with the fingers behind the bar is phase 1 (its own "still hooked" test),
+            # wherever the hand went down behind it.
+            hooked = tcp[2] < bar[2] + 0.02 and tcp[0] > bar[0] + BAR_HALF + 0.004
+            if self.phase == 0 and opening > 0.005 and hooked:
+                self.phase = 1
+        if self.phase not in stage:
+            self.phase = first
+
     def __call__(self, view: SimView) -> np.ndarray:
         t, data = self.task, view.data
         bar = t.bar_pos(data)
