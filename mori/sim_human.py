@@ -45,7 +45,11 @@ class SimulatedHumanConfig:
     stuck_steps: int = 10
     stuck_distance: float = 0.005
     """m the TCP must move over ``stuck_steps`` steps not to count as stuck."""
-    drift_steps: int = 3
+    drift_steps: int = 5
+    """Half a second. Measured with the human only watching: a MoRI policy that succeeds alone
+    in 10 of 10 drawer episodes heads against the expert for 3 steps 1.4 times an episode on
+    its way (a person lets that go), for 5 steps once in 10 episodes; in the failing episodes
+    of an RL-expert run at 20k the longest such stretch was 7 to 11 steps."""
     drift_cos: float = 0.0
     min_move: float = 0.25
     """Action units (norm of the translation part) below which a move is not judged."""
