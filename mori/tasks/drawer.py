@@ -57,6 +57,12 @@ clears the face up to 4.5 cm; hooking from 12 mm short of this to 12 mm past it,
 expert opens the drawer (3 seeded episodes at each 4 mm)."""
 PREGRASP_Z = 0.1
 """TCP height above the block's centre from which the hand descends onto it, m."""
+OPEN_ENOUGH = DRAWER_OPEN - 0.02
+"""Opening at which the expert lets go of the handle and turns to the block, m."""
+GRIPPED_WIDTH = 2 * BLOCK_HALF + 0.006
+"""Finger opening below which the closing fingers hold the block, m."""
+CARRY_RADIUS = 0.03
+"""Distance from the TCP within which a held block is still in the hand, m."""
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -216,6 +222,11 @@ class DrawerTask(Task):
         return DrawerExpert(self, rng, noise)
 
 
+def behind_bar(tcp: np.ndarray, bar: np.ndarray) -> bool:
+    """The fingertips are down behind the handle's bar, where pulling opens the drawer."""
+    return bool(tcp[2] <= bar[2] + 0.02 and tcp[0] >= bar[0] + BAR_HALF + 0.004)
+
+
 def funnel_height(low: float, high: float, error: float, start: float, width: float) -> float:
     """Target height that falls from ``high`` to ``low`` as a horizontal ``error`` closes from
     ``start + width`` to ``start``: the descent is a continuous function of the state."""
@@ -250,20 +261,18 @@ class DrawerExpert(ScriptedExpert):
         block_p, _ = t.block_pose(data)
         tcp = view.tcp_pos
         opening = t.opening(data)
-        held = np.linalg.norm(block_p - tcp) < 0.03 and view.gripper_width < 2 * BLOCK_HALF + 0.006
+        held = np.linalg.norm(block_p - tcp) <= CARRY_RADIUS and view.gripper_width < GRIPPED_WIDTH
         if t.block_in_drawer(data):
             stage, first = range(6, 12), 7
         elif held:
             stage, first = (5, 6), 5
-        elif opening > DRAWER_OPEN - 0.02:
+        elif opening > OPEN_ENOUGH:
             stage, first = (2, 3, 4), 2
         else:
             stage, first = (0, 1), 0
-            bar = t.bar_pos(data)
             # Pulling with the fingers behind the bar is phase 1 (its own "still hooked" test),
             # wherever the hand went down behind it.
-            hooked = tcp[2] < bar[2] + 0.02 and tcp[0] > bar[0] + BAR_HALF + 0.004
-            if self.phase == 0 and opening > 0.005 and hooked:
+            if self.phase == 0 and opening > 0.005 and behind_bar(tcp, t.bar_pos(data)):
                 self.phase = 1
         if self.phase not in stage:
             self.phase = first
@@ -293,12 +302,12 @@ class DrawerExpert(ScriptedExpert):
                     continue
                 return self._toward(view, (hook_x, 0.0, z), 0.0, close)
             if ph == 1:  # pull the drawer open
-                if opening > DRAWER_OPEN - 0.02:
+                if opening > OPEN_ENOUGH:
                     self.phase = 2
                     continue
                 # Slipped off the bar (fingertips above its top, or in front of its back):
                 # pulling on from there would push the bar shut, so hook it again.
-                if tcp[2] > bar[2] + 0.02 or tcp[0] < bar[0] + BAR_HALF + 0.004:
+                if not behind_bar(tcp, bar):
                     self.phase = 0
                     continue
                 # A little above the bar's axis: a copy that overshoots the descent is lifted
@@ -327,11 +336,11 @@ class DrawerExpert(ScriptedExpert):
                     continue
                 return self._toward(view, (block_p[0], block_p[1], z), self.yaw, open_)
             if ph == 4:  # close on it, still pressing down to the grasp height
-                if view.gripper_width < 2 * BLOCK_HALF + 0.006:
+                if view.gripper_width < GRIPPED_WIDTH:
                     self.phase = 5
                     continue
                 return self._toward(view, (block_p[0], block_p[1], grasp_z), self.yaw, close)
-            if ph in (5, 6) and np.linalg.norm(block_p - tcp) > 0.03:
+            if ph in (5, 6) and np.linalg.norm(block_p - tcp) > CARRY_RADIUS:
                 self.phase = 3  # the block slipped while carried: grasp it again
                 continue
             if ph == 5:  # lift
