@@ -1,6 +1,7 @@
 """The FR3 environment and the Place Block in Drawer task on the simulated arm."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -122,6 +123,36 @@ def test_the_expert_reads_the_stage_off_the_scene(env):
     expert.phase = 10
     expert.sync(view)
     assert expert.phase == 10
+
+
+def test_the_expert_reads_a_held_block_and_a_hooked_bar_off_the_scene(env):
+    # sync reads the scene, the TCP and the finger width: set the last two by hand.
+    on_table = np.array([0.62, 0.05, 0.14 + BLOCK_HALF])
+    expert = env.task.expert(np.random.default_rng(0))
+    view = _place(env, on_table, drawer.DRAWER_OPEN)
+    above = on_table + (0.0, 0.0, 0.01)
+    closed_on_it = replace(view, tcp_pos=above, gripper_width=2 * BLOCK_HALF)
+    expert.sync(closed_on_it)
+    assert expert.phase == 5  # in the closed fingers: carry it to the drawer
+    expert.sync(replace(view, tcp_pos=above, gripper_width=0.08))
+    assert expert.phase == 2  # fingers open around it: grasp it again
+    far = replace(closed_on_it, tcp_pos=on_table + (0.0, 0.0, drawer.CARRY_RADIUS + 0.01))
+    expert.sync(far)
+    assert expert.phase == 2  # fingers closed but not on the block: it is not held
+
+    half_open = 0.05
+    view = _place(env, on_table, half_open)
+    bar = env.task.bar_pos(view.data)
+    behind = bar + (drawer.BAR_HALF + 0.01, 0.0, 0.0)
+    in_front = bar - (drawer.BAR_HALF + 0.01, 0.0, 0.0)
+    expert.sync(replace(view, tcp_pos=in_front))
+    assert expert.phase == 0  # half open, the hand in front of the bar: hook it
+    expert.sync(replace(view, tcp_pos=behind))
+    assert expert.phase == 1  # behind the bar with the drawer moving: go on pulling
+    expert.phase = 0
+    shut = _place(env, on_table, 0.0)
+    expert.sync(replace(shut, tcp_pos=env.task.bar_pos(shut.data) + (drawer.BAR_HALF + 0.01, 0, 0)))
+    assert expert.phase == 0  # behind the bar of a shut drawer: its own hook test decides
 
 
 def test_reset_randomisation_covers_the_stated_ranges(env):
