@@ -459,3 +459,49 @@ def evaluate_run(
         "stochastic": sto,
         **learner.buffers.ratios(),
     }
+
+
+def watch_run(run_dir: Path, episodes: int = 10, *, overrides: dict | None = None) -> dict:
+    """`mori eval RUN --watch`: the run's deterministic policy acts alone while the simulated
+    human only judges it; per episode, the takeovers it would have made and why. ``overrides``
+    (``--set``) change the run's config first, e.g. a human threshold to measure."""
+    config = load_run(run_dir)
+    check_buildable(config)
+    if overrides:
+        config = run_config.apply(config, overrides, where="--set")
+    config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
+    rows = []
+    with simulated_setup(config, human=True) as env:
+        person = env.human
+        person.watch_only = True
+        learner = MoRILearner(env, config.learner_config())
+        ckpt = learner.restore(Path(run_dir) / "checkpoints")
+        for i in range(episodes):
+            before = dict(person.reasons)
+            # The evaluation's episode seeds, so the successes match `mori eval`.
+            r = learner.run_episode(
+                train=False,
+                deterministic=True,
+                seed=10_000 + i,
+                force_expert=FORCE_EXPERT[config.run.algo],
+            )
+            would = {k: v - before[k] for k, v in person.reasons.items() if v > before[k]}
+            rows.append({"success": bool(r.success), "length": r.length, "would_take_over": would})
+
+    def per_episode(subset: list[dict]) -> dict:
+        reasons = {k: sum(r["would_take_over"].get(k, 0) for r in subset) for k in person.reasons}
+        n = max(1, len(subset))
+        return {"episodes": len(subset), "total": sum(reasons.values()) / n} | {
+            k: v / n for k, v in reasons.items() if v
+        }
+
+    return {
+        "run": str(run_dir),
+        "checkpoint": ckpt.name,
+        "success_rate": float(np.mean([r["success"] for r in rows])),
+        "would_take_over_per_episode": per_episode(rows),
+        "in_successes": per_episode([r for r in rows if r["success"]]),
+        "in_failures": per_episode([r for r in rows if not r["success"]]),
+        "human": dataclasses.asdict(config.human),
+        "episodes": rows,
+    }

@@ -10,8 +10,9 @@ one, not sent back. It takes over when a person would:
   while the expert would do something else (move, or open or close the gripper);
 - **drifting**: for ``drift_steps`` consecutive steps the policy's commanded translation
   points away from the expert's (cosine below ``drift_cos``, both moves non-trivial);
-- **the wrong gripper command**: the policy opens the gripper where the expert holds it closed
-  (it would drop the object), or closes it where the expert opens it;
+- **the wrong gripper command**: for ``gripper_steps`` consecutive steps the policy opens the
+  gripper where the expert holds it closed (it would drop the object), or closes it where the
+  expert opens it;
 - **tilting**: the hand points more than ``max_tilt`` away from straight down (every task
   here works from above);
 - **leaving the workspace**: the TCP is within ``workspace_margin`` of the task's workspace
@@ -23,6 +24,10 @@ expert has advanced ``release_phases`` phases (the sub-goal the policy failed at
 after ``max_takeover_steps``. After letting go it watches ``cooldown_steps`` steps before it
 may take over again. When not intervening it publishes an idle (zero) twist, as a device at
 rest does, so the stream stays live.
+
+With ``watch_only`` it never takes over: it counts each time it would have (``takeovers``,
+``reasons``), then judges afresh after as many steps as the shortest takeover and its cooldown
+would have lasted. That measures the judge against a policy (``mori eval RUN --watch``).
 """
 
 from __future__ import annotations
@@ -51,6 +56,8 @@ class SimulatedHumanConfig:
     its way (a person lets that go), for 5 steps once in 10 episodes; in the failing episodes
     of an RL-expert run at 20k the longest such stretch was 7 to 11 steps."""
     drift_cos: float = 0.0
+    gripper_steps: int = 1
+    """Consecutive steps of the wrong gripper command before the person steps in."""
     min_move: float = 0.25
     """Action units (norm of the translation part) below which a move is not judged."""
     workspace_margin: float = 0.01
@@ -63,8 +70,10 @@ class SimulatedHumanConfig:
     expert_noise: float = 0.0
 
     def __post_init__(self) -> None:
-        if min(self.stuck_steps, self.drift_steps, self.release_phases) < 1:
-            raise ConfigError("stuck_steps, drift_steps and release_phases must be >= 1")
+        if min(self.stuck_steps, self.drift_steps, self.gripper_steps, self.release_phases) < 1:
+            raise ConfigError(
+                "stuck_steps, drift_steps, gripper_steps and release_phases must be >= 1"
+            )
         if self.max_takeover_steps < self.min_takeover_steps:
             raise ConfigError("max_takeover_steps must be >= min_takeover_steps")
 
@@ -100,6 +109,8 @@ class SimulatedHuman:
             "workspace": 0,
         }
         self._expert = None
+        self.watch_only = False
+        """Judge only: count the takeovers it would make, never make them."""
 
     def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
         """Wait until a subscriber matches (routes propagate asynchronously)."""
@@ -113,6 +124,7 @@ class SimulatedHuman:
         self._workspace = (np.asarray(ws.low, float), np.asarray(ws.high, float))
         self._tcp_history: list[np.ndarray] = []
         self._drift = 0
+        self._wrong_gripper = 0
         self.active = False
         self._taken_at_phase = 0
         self._takeover_steps = 0
@@ -140,10 +152,12 @@ class SimulatedHuman:
             self._drift = self._drift + 1 if cos < cfg.drift_cos else 0
         else:
             self._drift = 0
+        # Opening where the expert holds (a dropped object), or closing where it would open.
+        wrong_gripper = expert_action[6] * proposal[6] <= -0.25
+        self._wrong_gripper = self._wrong_gripper + 1 if wrong_gripper else 0
         if self._drift >= cfg.drift_steps:
             return "drift"
-        # Opening where the expert holds (a dropped object), or closing where it would open.
-        if expert_action[6] * proposal[6] <= -0.25:
+        if self._wrong_gripper >= cfg.gripper_steps:
             return "gripper"
         # The approach axis (TCP z) against world -z: every task here works from above.
         if -view.tcp_rot[2, 2] < np.cos(cfg.max_tilt):
@@ -183,8 +197,7 @@ class SimulatedHuman:
                 self._takeover_steps >= cfg.max_takeover_steps
             ):
                 self.active, self._cooldown = False, cfg.cooldown_steps
-                self._tcp_history.clear()
-                self._drift = 0
+                self._forget_what_it_saw()
                 return None
             return expert_action
         if self._cooldown > 0:
@@ -193,12 +206,20 @@ class SimulatedHuman:
         reason = self._should_take_over(view, expert_action, np.asarray(proposal, float))
         if not reason:
             return None
-        self._expert = expert
-        self.active, self.last_reason = True, reason
         self.reasons[reason] += 1
         self.takeovers += 1
+        if self.watch_only:
+            self._cooldown = cfg.min_takeover_steps + cfg.cooldown_steps
+            self._forget_what_it_saw()
+            return None
+        self._expert = expert
+        self.active, self.last_reason = True, reason
         self._taken_at_phase, self._takeover_steps = phase, 0
         return expert_action
+
+    def _forget_what_it_saw(self) -> None:
+        self._tcp_history.clear()
+        self._drift = self._wrong_gripper = 0
 
     def message(self, action: np.ndarray | None) -> SpacemouseMsg:
         """The spacemouse message that commands ``action`` (None: the device at rest)."""

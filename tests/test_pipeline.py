@@ -143,6 +143,17 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         assert main(["eval", str(run), "--episodes", "1", "--expert", expert, "--json"]) == 0
         alone = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert alone["expert"] == expert and alone["deterministic"]["rl_ratio"] == rl_ratio
+    # Watched: the policy acts alone while the human only judges it, a threshold changed.
+    watch = ["eval", str(run), "--watch", "--episodes", "1", "--set", "human.gripper_steps=2"]
+    assert main([*watch, "--json"]) == 0
+    watched = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert watched["human"]["gripper_steps"] == 2 and len(watched["episodes"]) == 1
+    would = watched["would_take_over_per_episode"]
+    assert would["episodes"] == 1 and would["total"] == sum(
+        watched["episodes"][0]["would_take_over"].values()
+    )
+    assert main(watch[:2] + watch[5:]) == 2  # --set without --watch
+    assert "goes with --watch" in capsys.readouterr().err
     # Extended: a copy goes on from the last checkpoint to the new total; the run is untouched.
     finished = (run / "report.json").read_text()
     assert main(["train", "--extend", str(run), "--env-steps", "100", "--json"]) == 2

@@ -18,13 +18,13 @@ from mori.tasks.drawer import DRAWER_OPEN, DrawerExpert
 
 
 @contextlib.contextmanager
-def watched_env(task: str):
+def watched_env(task: str, human_config: SimulatedHumanConfig | None = None):
     """(env, human, receiver): the FR3 task with the simulated human on loopback Zenoh."""
     port = free_port()
     human_session, env_session = open_session(listen=port), open_session(connect=port)
     config = InterventionConfig()
     receiver = SpacemouseReceiver(env_session, config)
-    human = SimulatedHuman(human_session, SimulatedHumanConfig(), config, seed=0)
+    human = SimulatedHuman(human_session, human_config, config, seed=0)
     assert human.wait_for_subscriber()
     env = InterventionWrapper(Fr3Env(make_task(task)), receiver, human=human)
     try:
@@ -128,3 +128,70 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
             buffers.demo.action[: len(marked)], [t.action for t in marked]
         )
         assert receiver.counters["accepted"] == len(episode) and receiver.counters["late"] == 0
+
+
+def _idle_episode(env, human, seed: int) -> tuple[list[dict], list[int]]:
+    """An episode of a policy that never moves: each step's info and the person's count."""
+    env.reset(seed=seed)
+    infos, counts = [], []
+    for _ in range(80):
+        *_, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+        infos.append(info)
+        counts.append(human.takeovers)
+        if terminated or truncated:
+            break
+    return infos, counts
+
+
+def test_a_watching_person_counts_the_takeovers_it_would_make_and_makes_none():
+    # The same idle policy and scene, once with the person acting and once only judging: the
+    # first takeover comes at the same step; watching, the arm is never driven and the count
+    # goes on through the episode, no faster than takeovers could follow each other.
+    with watched_env("drawer") as (env, human, _):
+        acted, _ = _idle_episode(env, human, seed=1)
+        first = next(i for i, info in enumerate(acted) if info["intervened"])
+    with watched_env("drawer") as (env, human, _):
+        human.watch_only = True
+        watched, counts = _idle_episode(env, human, seed=1)
+        assert not any(info["intervened"] for info in watched)
+        assert human.reasons["stuck"] == human.takeovers >= 3
+    cfg = human.config
+    # The arm stood for stuck_steps (the history holds one more position than that).
+    assert first == cfg.stuck_steps
+    steps = [i for i in range(len(counts)) if counts[i] > (counts[i - 1] if i else 0)]
+    assert steps[0] == first
+    assert min(np.diff(steps)) > cfg.min_takeover_steps + cfg.cooldown_steps
+
+
+class _LateGripper:
+    """The expert, but it opens or closes the gripper one step after the expert would."""
+
+    def __init__(self, expert) -> None:
+        self.expert, self.previous = expert, None
+
+    def __call__(self, view) -> np.ndarray:
+        action = self.expert(view).copy()
+        wanted = action[6]
+        if self.previous is not None:
+            action[6] = self.previous
+        self.previous = wanted
+        return action
+
+
+@pytest.mark.parametrize("gripper_steps", [1, 2])
+def test_a_gripper_one_step_late_is_a_takeover_only_for_a_person_with_no_patience(gripper_steps):
+    config = SimulatedHumanConfig(gripper_steps=gripper_steps)
+    with watched_env("drawer", config) as (env, human, _):
+        human.watch_only = True
+        env.reset(seed=2)
+        policy = _LateGripper(env.unwrapped.task.expert(np.random.default_rng(7)))
+        while True:
+            *_, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
+            if terminated or truncated:
+                break
+        assert info["is_success"]
+        # Closing on the block and opening over the drawer: each a step late.
+        if gripper_steps == 1:
+            assert human.reasons["gripper"] >= 2
+        else:
+            assert human.reasons["gripper"] == 0

@@ -270,7 +270,24 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mori import pipeline
+    from mori.errors import ConfigError
 
+    if args.watch and args.expert is not None:
+        raise ConfigError("--watch judges the run's own policy; it takes no --expert")
+    if args.watch:
+        from mori import run_config
+
+        overrides: dict = {}
+        for text in args.set or []:
+            for section, values in run_config.parse_override(text).items():
+                overrides.setdefault(section, {}).update(values)
+        report = pipeline.watch_run(args.run, args.episodes or 10, overrides=overrides)
+        if not args.json:
+            report.pop("episodes")
+        _print_report(report, args.json)
+        return 0
+    if args.set:
+        raise ConfigError("--set goes with --watch (it changes the judge, not the policy)")
     _print_report(pipeline.evaluate_run(args.run, args.episodes, expert=args.expert), args.json)
     return 0
 
@@ -524,6 +541,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(EXPERTS),
         default=None,
         help="a MoRI run: evaluate one expert alone (bc, rl) or the gated mixture (default)",
+    )
+    ev.add_argument(
+        "--watch",
+        action="store_true",
+        help="the policy acts alone while the simulated human only judges it: the takeovers "
+        "it would have made per episode, and why (default 10 episodes)",
+    )
+    ev.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="with --watch: change the run's config first, e.g. human.gripper_steps=2",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_eval)
