@@ -1,6 +1,7 @@
 """Insert Two Sockets: the expert, the detector, the 1 mm clearance, randomisation."""
 
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -103,3 +104,42 @@ def test_reset_randomisation_covers_the_stated_ranges(env):
             assert p[2] == pytest.approx(TOP_Z + BODY_HALF[2], abs=1e-3)  # resting, upright
     offsets = np.array(offsets)
     assert offsets.max() <= POSITION_ERROR + 5e-4 and offsets.max() > 0.8 * POSITION_ERROR
+
+
+def test_the_expert_reads_the_stage_off_the_scene(env):
+    # What the simulated human relies on: someone else did a sub-goal by another path. sync
+    # reads the scene, the TCP and the finger width: the last two are set by hand.
+    task, m, d = env.task, env.driver.model, env.driver.data
+    env.reset(seed=0)
+    first, second = list(PLUGS)
+    a = task._qadr[first]
+    d.qpos[a : a + 3] = (*SOCKETS[first], TOP_Z + BODY_HALF[2])
+    mujoco.mj_forward(m, d)
+    view = env.view()
+    assert task.seated(d, first)
+    expert = task.expert(np.random.default_rng(0))
+    expert.phase = 8
+    expert.sync(view)
+    assert (expert.plug, expert.phase) == (0, 8)  # letting go of the plug it just seated
+    expert.phase = 4
+    expert.sync(view)
+    assert (expert.plug, expert.phase) == (1, 0)  # the first one is in: on to the second
+    plug = task.plug_pos(d, second)
+    open_hand = 0.08
+    high = (plug[0] + 0.005, plug[1], expert.LIFT_Z + 0.02)
+    high_over = replace(view, tcp_pos=np.array(high), gripper_width=open_hand)
+    expert.sync(high_over)
+    assert expert.phase == 0  # above the expert's waypoint: go there first
+    in_column = replace(view, tcp_pos=plug + (0.005, 0.0, 0.05), gripper_width=open_hand)
+    expert.sync(in_column)
+    assert expert.phase == 1  # come down over the plug another way: descend onto it
+    grasp = plug + (0.0, 0.0, 0.004)
+    held = replace(view, tcp_pos=grasp, gripper_width=2 * BODY_HALF[1])
+    expert.sync(held)
+    assert expert.phase == 3  # in the closed fingers: lift it, with the grasp measured
+    np.testing.assert_allclose(expert.offset, grasp - plug)
+    expert.phase = 6
+    expert.sync(held)
+    assert expert.phase == 6  # within a stage the expert's own events order the phases
+    expert.sync(replace(view, tcp_pos=grasp + (0.05, 0.0, 0.05), gripper_width=open_hand))
+    assert expert.phase == 0  # let go of it away from the plug: over it and grasp again

@@ -42,6 +42,10 @@ SOCKETS = {"plug2": (0.45, -0.16), "plug3": (0.55, -0.16)}
 TOP_Z = 0.06
 """Height of the holders' and sockets' top faces, m."""
 POCKET_HALF = 0.024
+HELD_WIDTH = 2 * BODY_HALF[1] + 0.006
+"""Finger opening below which the closing fingers hold a plug's body, m."""
+HOLD_RADIUS = 0.03
+"""Distance from the TCP within which a held plug is still in the hand, m."""
 POSITION_ERROR = 0.01
 SEATED_TOL = 0.002
 ALIGN_TOL = 0.0015
@@ -163,6 +167,31 @@ class SocketsExpert(ScriptedExpert):
     def _toward(self, view: SimView, target, grip: float, per_unit: float | None = None):
         step = per_unit if per_unit is not None else ACTION_TRANSLATION
         return toward(view, target, grip=grip, max_step=step, rng=self.rng, noise=self.noise)
+
+    def sync(self, view: SimView) -> None:
+        """The stage the scene shows: the first plug not yet seated (after letting go of the
+        one just seated); grasp it (0-2) while it is not in the closed fingers, carry and
+        insert it (2-7) once it is. Phase 0 ("above the plug") ends wherever the hand came
+        down into the column over the plug, not only at the expert's waypoint."""
+        t, data, tcp = self.task, view.data, view.tcp_pos
+        unseated = [i for i, name in enumerate(self.order) if not t.seated(data, name)]
+        k = unseated[0] if unseated else len(self.order)
+        letting_go = self.plug == k - 1 and self.phase in (8, 9)
+        if self.plug != k and not letting_go:
+            self.plug, self.phase = k, 0
+        if self.plug != k or k >= len(self.order):
+            return
+        plug = t.plug_pos(data, self.order[k])
+        held = np.linalg.norm(tcp - plug) <= HOLD_RADIUS and view.gripper_width < HELD_WIDTH
+        if held:
+            if self.phase not in range(2, 8):
+                self.phase, self.offset = 3, tcp - plug
+            return
+        if self.phase not in (0, 1, 2):
+            self.phase = 0
+        over_plug = math.hypot(tcp[0] - plug[0], tcp[1] - plug[1]) < 0.01
+        if self.phase == 0 and over_plug and tcp[2] < self.LIFT_Z:
+            self.phase = 1
 
     def __call__(self, view: SimView) -> np.ndarray:
         close, open_ = -1.0, 1.0
