@@ -15,6 +15,7 @@ from mori.net.zenoh_session import free_port, open_session
 from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.tasks import make_task
 from mori.tasks.drawer import DRAWER_OPEN, DrawerExpert
+from mori.tasks.sockets import BODY_HALF, PLUGS, SOCKETS, TOP_Z, SocketsExpert
 
 
 @contextlib.contextmanager
@@ -75,6 +76,32 @@ def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(sync, mo
         if sync:
             assert info["is_success"] and human.takeovers == 0
             assert human._expert.phase == policy.phase
+        else:
+            assert human.takeovers > 0
+
+
+@pytest.mark.parametrize("sync", [True, False])
+def test_on_sockets_the_person_sees_a_plug_already_seated(sync, monkeypatch):
+    # Someone else seated the first plug: the policy goes for the second. Judged by an expert
+    # that does not read the scene, it should have gone for the first, and the person steps in.
+    if not sync:
+        monkeypatch.setattr(SocketsExpert, "sync", lambda self, view: None)
+    with watched_env("sockets") as (env, human, _):
+        sim = env.unwrapped
+        env.reset(seed=3)
+        first = next(iter(PLUGS))
+        a = sim.task._qadr[first]
+        sim.driver.data.qpos[a : a + 3] = (*SOCKETS[first], TOP_Z + BODY_HALF[2])
+        mujoco.mj_forward(sim.driver.model, sim.driver.data)
+        policy = sim.task.expert(np.random.default_rng(7))
+        policy.plug = 1  # it knows the first plug is in
+        while True:
+            _, _, terminated, truncated, info = env.step(policy(sim.view()))
+            if terminated or truncated:
+                break
+        if sync:
+            assert info["is_success"] and human.takeovers == 0
+            assert (human._expert.plug, human._expert.phase) == (policy.plug, policy.phase)
         else:
             assert human.takeovers > 0
 
