@@ -38,20 +38,25 @@ def watched_env(task: str, human_config: SimulatedHumanConfig | None = None):
         human_session.close()
 
 
+def run_policy(env, policy) -> list[dict]:
+    """Step ``policy`` (a function of the simulation's view) to the episode's end: the infos."""
+    infos = []
+    while True:
+        *_, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
+        infos.append(info)
+        if terminated or truncated:
+            return infos
+
+
 @pytest.mark.parametrize("task", ["drawer", "sockets"])
 def test_a_policy_that_does_the_task_itself_is_never_interrupted(task):
     with watched_env(task) as (env, human, _):
         env.reset(seed=2)
         policy = env.unwrapped.task.expert(np.random.default_rng(7))
-        intervened = []
-        while True:
-            _, _, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
-            intervened.append(info["intervened"])
-            if terminated or truncated:
-                break
-        assert info["is_success"]
+        infos = run_policy(env, policy)
+        assert infos[-1]["is_success"]
         # The person follows the policy's progress through the sub-goals and never steps in.
-        assert human.takeovers == 0 and not any(intervened)
+        assert human.takeovers == 0 and not any(info["intervened"] for info in infos)
         assert human._expert.phase == policy.phase
 
 
@@ -69,10 +74,7 @@ def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(sync, mo
         mujoco.mj_forward(sim.driver.model, sim.driver.data)
         policy = sim.task.expert(np.random.default_rng(7))
         policy.phase = 2  # it knows the drawer is open
-        while True:
-            _, _, terminated, truncated, info = env.step(policy(sim.view()))
-            if terminated or truncated:
-                break
+        info = run_policy(env, policy)[-1]
         if sync:
             assert info["is_success"] and human.takeovers == 0
             assert human._expert.phase == policy.phase
@@ -95,10 +97,7 @@ def test_on_sockets_the_person_sees_a_plug_already_seated(sync, monkeypatch):
         mujoco.mj_forward(sim.driver.model, sim.driver.data)
         policy = sim.task.expert(np.random.default_rng(7))
         policy.plug = 1  # it knows the first plug is in
-        while True:
-            _, _, terminated, truncated, info = env.step(policy(sim.view()))
-            if terminated or truncated:
-                break
+        info = run_policy(env, policy)[-1]
         if sync:
             assert info["is_success"] and human.takeovers == 0
             assert (human._expert.plug, human._expert.phase) == (policy.plug, policy.phase)
@@ -212,11 +211,7 @@ def test_a_gripper_one_step_late_is_a_takeover_only_for_a_person_with_no_patienc
         human.watch_only = True
         env.reset(seed=2)
         policy = _LateGripper(env.unwrapped.task.expert(np.random.default_rng(7)))
-        while True:
-            *_, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
-            if terminated or truncated:
-                break
-        assert info["is_success"]
+        assert run_policy(env, policy)[-1]["is_success"]
         # Closing on the block and opening over the drawer: each a step late.
         if gripper_steps == 1:
             assert human.reasons["gripper"] >= 2
