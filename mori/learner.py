@@ -30,6 +30,10 @@ Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
 """(raw observation, proposed env action) -> the human's env action, or None to let it be."""
 
 
+EVAL_SEED = 10_000
+"""Seed of the first evaluation episode; the others follow it (EVAL_SEED + 1, ...)."""
+
+
 @dataclass(frozen=True)
 class LearnerConfig:
     agent: MoRIConfig = field(default_factory=MoRIConfig)
@@ -476,7 +480,7 @@ class MoRILearner:
         episodes: int,
         *,
         deterministic: bool = True,
-        seed: int = 10_000,
+        seed: int = EVAL_SEED,
         force_expert: int | None = None,
     ) -> dict:
         """Success rate, mean length and RL-expert selection ratio, no learning."""

@@ -25,7 +25,7 @@ from mori.env import Fr3Env
 from mori.episode_log import EpisodeLog
 from mori.errors import ConfigError
 from mori.intervention import InterventionWrapper, SpacemouseReceiver
-from mori.learner import MoRILearner
+from mori.learner import EVAL_SEED, MoRILearner
 from mori.net.zenoh_session import free_port, open_session
 from mori.plots import pyplot, save_figure
 from mori.run_config import EXPERTS, GATED_ALGOS, NOT_BUILT, TrainConfig
@@ -461,14 +461,12 @@ def evaluate_run(
     }
 
 
-def watch_run(run_dir: Path, episodes: int = 10, *, overrides: dict | None = None) -> dict:
+def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None = None) -> dict:
     """`mori eval RUN --watch`: the run's deterministic policy acts alone while the simulated
     human only judges it; per episode, the takeovers it would have made and why. ``overrides``
-    (``--set``) change the run's config first, e.g. a human threshold to measure."""
-    config = load_run(run_dir)
+    (``--set`` texts) change the run's config first, e.g. a human threshold to measure."""
+    config = run_config.apply_overrides(load_run(run_dir), overrides)
     check_buildable(config)
-    if overrides:
-        config = run_config.apply(config, overrides, where="--set")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
     rows = []
     with simulated_setup(config, human=True) as env:
@@ -482,7 +480,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: dict | None = Non
             r = learner.run_episode(
                 train=False,
                 deterministic=True,
-                seed=10_000 + i,
+                seed=EVAL_SEED + i,
                 force_expert=FORCE_EXPERT[config.run.algo],
             )
             would = {k: v - before[k] for k, v in person.reasons.items() if v > before[k]}

@@ -238,6 +238,13 @@ def parse_override(text: str) -> dict[str, Any]:
     return {section: {key: parsed}}
 
 
+def apply_overrides(config: TrainConfig, texts: list[str] | None) -> TrainConfig:
+    """``config`` with each ``--set section.key=value`` of ``texts`` applied in order."""
+    for text in texts or []:
+        config = apply(config, parse_override(text), where=f"--set {text}")
+    return config
+
+
 def to_dict(config: TrainConfig) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for section in SECTIONS:

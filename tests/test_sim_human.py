@@ -60,47 +60,46 @@ def test_a_policy_that_does_the_task_itself_is_never_interrupted(task):
         assert human._expert.phase == policy.phase
 
 
+def _drawer_opened_by_someone_else(sim):
+    sim.driver.data.qpos[sim.task._slide_qadr] = -DRAWER_OPEN
+    policy = sim.task.expert(np.random.default_rng(7))
+    policy.phase = 2  # it knows the drawer is open: on to the block
+    return policy
+
+
+def _first_plug_seated_by_someone_else(sim):
+    a = sim.task._qadr[next(iter(PLUGS))]
+    sim.driver.data.qpos[a : a + 3] = (*SOCKETS[next(iter(PLUGS))], TOP_Z + BODY_HALF[2])
+    policy = sim.task.expert(np.random.default_rng(7))
+    policy.plug = 1  # it knows the first plug is in: on to the second
+    return policy
+
+
+SOMEONE_ELSE_DID_A_SUB_GOAL = {
+    "drawer": (_drawer_opened_by_someone_else, DrawerExpert),
+    "sockets": (_first_plug_seated_by_someone_else, SocketsExpert),
+}
+
+
 @pytest.mark.parametrize("sync", [True, False])
-def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(sync, monkeypatch):
-    # Someone else opened the drawer: the person watching knows it and does not send the
-    # policy, which goes on to the block, back to the handle. Without reading the stage off
-    # the scene the expert it judges by still wants to hook the bar, and it takes over.
+@pytest.mark.parametrize("task", list(SOMEONE_ELSE_DID_A_SUB_GOAL))
+def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(task, sync, monkeypatch):
+    # Someone else did the first sub-goal (opened the drawer, seated the first plug): the
+    # person watching knows it and lets the policy go on to the next. Without reading the stage
+    # off the scene, the expert it judges by still wants the first sub-goal, and it takes over.
+    set_scene, expert_class = SOMEONE_ELSE_DID_A_SUB_GOAL[task]
     if not sync:
-        monkeypatch.setattr(DrawerExpert, "sync", lambda self, view: None)
-    with watched_env("drawer") as (env, human, _):
+        monkeypatch.setattr(expert_class, "sync", lambda self, view: None)
+    with watched_env(task) as (env, human, _):
         sim = env.unwrapped
         env.reset(seed=3)
-        sim.driver.data.qpos[sim.task._slide_qadr] = -DRAWER_OPEN
+        policy = set_scene(sim)
         mujoco.mj_forward(sim.driver.model, sim.driver.data)
-        policy = sim.task.expert(np.random.default_rng(7))
-        policy.phase = 2  # it knows the drawer is open
         info = run_policy(env, policy)[-1]
         if sync:
             assert info["is_success"] and human.takeovers == 0
             assert human._expert.phase == policy.phase
-        else:
-            assert human.takeovers > 0
-
-
-@pytest.mark.parametrize("sync", [True, False])
-def test_on_sockets_the_person_sees_a_plug_already_seated(sync, monkeypatch):
-    # Someone else seated the first plug: the policy goes for the second. Judged by an expert
-    # that does not read the scene, it should have gone for the first, and the person steps in.
-    if not sync:
-        monkeypatch.setattr(SocketsExpert, "sync", lambda self, view: None)
-    with watched_env("sockets") as (env, human, _):
-        sim = env.unwrapped
-        env.reset(seed=3)
-        first = next(iter(PLUGS))
-        a = sim.task._qadr[first]
-        sim.driver.data.qpos[a : a + 3] = (*SOCKETS[first], TOP_Z + BODY_HALF[2])
-        mujoco.mj_forward(sim.driver.model, sim.driver.data)
-        policy = sim.task.expert(np.random.default_rng(7))
-        policy.plug = 1  # it knows the first plug is in
-        info = run_policy(env, policy)[-1]
-        if sync:
-            assert info["is_success"] and human.takeovers == 0
-            assert (human._expert.plug, human._expert.phase) == (policy.plug, policy.phase)
+            assert getattr(human._expert, "plug", None) == getattr(policy, "plug", None)
         else:
             assert human.takeovers > 0
 

@@ -208,9 +208,8 @@ def resolve_train_config(args: argparse.Namespace):
 
     from mori import run_config
 
-    config = run_config.load(run_config.preset_path(args.preset))
-    for text in args.set or []:
-        config = run_config.apply(config, run_config.parse_override(text), where=f"--set {text}")
+    preset = run_config.load(run_config.preset_path(args.preset))
+    config = run_config.apply_overrides(preset, args.set)
     flags = {
         "task": args.task,
         "algo": args.algo,
@@ -275,13 +274,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.watch and args.expert is not None:
         raise ConfigError("--watch judges the run's own policy; it takes no --expert")
     if args.watch:
-        from mori import run_config
-
-        overrides: dict = {}
-        for text in args.set or []:
-            for section, values in run_config.parse_override(text).items():
-                overrides.setdefault(section, {}).update(values)
-        report = pipeline.watch_run(args.run, args.episodes or 10, overrides=overrides)
+        report = pipeline.watch_run(args.run, args.episodes or 10, overrides=args.set)
         if not args.json:
             report.pop("episodes")
         _print_report(report, args.json)
@@ -298,11 +291,11 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
 
     if args.archive is not None and args.archive.resolve() == args.out.resolve():
         raise ConfigError("--archive needs a folder other than --out")
-    base = experiments.base_config(args.preset, args.task, args.budget)
-    for text in args.set or []:
-        from mori import run_config
+    from mori import run_config
 
-        base = run_config.apply(base, run_config.parse_override(text), where=f"--set {text}")
+    base = run_config.apply_overrides(
+        experiments.base_config(args.preset, args.task, args.budget), args.set
+    )
     result = experiments.run(
         base,
         list(range(args.seeds)),
