@@ -16,7 +16,9 @@ one, not sent back. It takes over when a person would:
 - **tilting**: the hand points more than ``max_tilt`` away from straight down (every task
   here works from above);
 - **leaving the workspace**: the TCP is within ``workspace_margin`` of the task's workspace
-  box and the policy pushes outward.
+  box and the policy pushes outward, unless the expert heads the same way and the policy
+  pushes no harder (by ``min_move``): the towel tasks pick from a floor just above the lower
+  wall.
 
 While it intervenes it publishes the expert's action as spacemouse messages through Zenoh,
 exactly as :mod:`mori.tools.spacemouse_node` does for a real device, and it lets go once the
@@ -162,10 +164,15 @@ class SimulatedHuman:
         # The approach axis (TCP z) against world -z: every task here works from above.
         if -view.tcp_rot[2, 2] < np.cos(cfg.max_tilt):
             return "tilt"
+        # At a wall of the workspace, pushing into it, unless the expert heads into it as well
+        # and the policy pushes no harder (by min_move): the towel tasks pick from a floor just
+        # above the lower wall, where the expert itself goes.
         lo, hi = self._workspace
-        p = view.tcp_pos
-        near_lo = (p - lo < cfg.workspace_margin) & (policy_move < 0)
-        near_hi = (hi - p < cfg.workspace_margin) & (policy_move > 0)
+        p, harder = view.tcp_pos, policy_move - expert_move
+        along_lo = (expert_move < 0) & (harder >= -cfg.min_move)
+        along_hi = (expert_move > 0) & (harder <= cfg.min_move)
+        near_lo = (p - lo < cfg.workspace_margin) & (policy_move < 0) & ~along_lo
+        near_hi = (hi - p < cfg.workspace_margin) & (policy_move > 0) & ~along_hi
         return "workspace" if np.any(near_lo | near_hi) else ""
 
     def decide(self, env, proposal: np.ndarray) -> np.ndarray | None:

@@ -2,6 +2,7 @@
 and leaves a policy that does the task alone."""
 
 import contextlib
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -16,6 +17,8 @@ from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.tasks import make_task
 from mori.tasks.drawer import DRAWER_OPEN, DrawerExpert
 from mori.tasks.sockets import BODY_HALF, PLUGS, SOCKETS, TOP_Z, SocketsExpert
+from mori.tasks.towel_box import LID_ASIDE_XY, LID_HALF
+from mori.tasks.towel_moves import SUBPHASES, MoveExpert
 
 
 @contextlib.contextmanager
@@ -38,17 +41,18 @@ def watched_env(task: str, human_config: SimulatedHumanConfig | None = None):
         human_session.close()
 
 
-def run_policy(env, policy) -> list[dict]:
-    """Step ``policy`` (a function of the simulation's view) to the episode's end: the infos."""
+def run_policy(env, policy, until=lambda info: False) -> list[dict]:
+    """Step ``policy`` (a function of the simulation's view) to the episode's end, or to the
+    first step whose info satisfies ``until``: the infos."""
     infos = []
     while True:
         *_, terminated, truncated, info = env.step(policy(env.unwrapped.view()))
         infos.append(info)
-        if terminated or truncated:
+        if terminated or truncated or until(info):
             return infos
 
 
-@pytest.mark.parametrize("task", ["drawer", "sockets"])
+@pytest.mark.parametrize("task", ["drawer", "sockets", "towel_box", "towel_fold"])
 def test_a_policy_that_does_the_task_itself_is_never_interrupted(task):
     with watched_env(task) as (env, human, _):
         env.reset(seed=2)
@@ -75,18 +79,28 @@ def _first_plug_seated_by_someone_else(sim):
     return policy
 
 
+def _lid_taken_off_by_someone_else(sim):
+    a = sim.task._lid_qadr
+    sim.driver.data.qpos[a : a + 7] = (*LID_ASIDE_XY, LID_HALF[2], 1.0, 0.0, 0.0, 0.0)
+    policy = sim.task.expert(np.random.default_rng(7))
+    policy.phase = SUBPHASES  # it knows the lid is off: on to the towel
+    return policy
+
+
 SOMEONE_ELSE_DID_A_SUB_GOAL = {
     "drawer": (_drawer_opened_by_someone_else, DrawerExpert),
     "sockets": (_first_plug_seated_by_someone_else, SocketsExpert),
+    "towel_box": (_lid_taken_off_by_someone_else, MoveExpert),
 }
 
 
 @pytest.mark.parametrize("sync", [True, False])
 @pytest.mark.parametrize("task", list(SOMEONE_ELSE_DID_A_SUB_GOAL))
 def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(task, sync, monkeypatch):
-    # Someone else did the first sub-goal (opened the drawer, seated the first plug): the
-    # person watching knows it and lets the policy go on to the next. Without reading the stage
-    # off the scene, the expert it judges by still wants the first sub-goal, and it takes over.
+    # Someone else did the first sub-goal (opened the drawer, seated the first plug, took the
+    # lid off the box): the person watching knows it and lets the policy go on to the next.
+    # Without reading the stage off the scene, the expert it judges by still wants the first
+    # sub-goal, and it takes over.
     set_scene, expert_class = SOMEONE_ELSE_DID_A_SUB_GOAL[task]
     if not sync:
         monkeypatch.setattr(expert_class, "sync", lambda self, view: None)
@@ -95,7 +109,7 @@ def test_the_person_judges_the_policy_against_the_stage_the_scene_shows(task, sy
         env.reset(seed=3)
         policy = set_scene(sim)
         mujoco.mj_forward(sim.driver.model, sim.driver.data)
-        info = run_policy(env, policy)[-1]
+        info = run_policy(env, policy, until=lambda info: not sync and info["intervened"])[-1]
         if sync:
             assert info["is_success"] and human.takeovers == 0
             assert human._expert.phase == policy.phase
@@ -216,3 +230,25 @@ def test_a_gripper_one_step_late_is_a_takeover_only_for_a_person_with_no_patienc
             assert human.reasons["gripper"] >= 2
         else:
             assert human.reasons["gripper"] == 0
+
+
+def test_at_the_floor_the_person_lets_the_policy_go_where_the_expert_goes():
+    # The towel tasks pick from a floor 1 mm above the workspace's lower wall.
+    with watched_env("towel_fold") as (env, human, _):
+        env.reset(seed=0)
+        sim = env.unwrapped
+        view = sim.view()
+        floor = replace(view, tcp_pos=np.array([0.5, 0.0, sim.task.workspace.low[2] + 0.001]))
+        down, up = np.zeros(7), np.zeros(7)
+        down[2], up[2] = -0.4, 0.4
+        harder = down.copy()
+        harder[2] = -0.4 - 2 * human.config.min_move
+
+        def judged(expert_action, proposal):
+            human._drift = human._wrong_gripper = 0
+            return human._should_take_over(floor, expert_action, proposal)
+
+        assert judged(down, down) == ""  # down onto the towel, as the expert does
+        assert judged(down, harder) == "workspace"  # into the wall harder than the expert
+        assert judged(up, down) == "workspace"  # into the wall where the expert leaves it
+        assert judged(up, up) == ""

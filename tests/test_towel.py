@@ -2,6 +2,7 @@
 towel states (their measures re-derived from the geometry of a fold), and the box task's expert."""
 
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -11,8 +12,17 @@ from helpers import expert_wins
 from mori.env import Fr3Env
 from mori.tasks import make_task
 from mori.tasks.base import toward
-from mori.tasks.towel_box import BOX_XY, INNER_HALF, LID_ASIDE_XY, LID_REST_Z
-from mori.tasks.towel_fold import TOWEL
+from mori.tasks.towel_box import (
+    BOX_XY,
+    DROP_Z,
+    HANDLE_HALF,
+    INNER_HALF,
+    LID_ASIDE_XY,
+    LID_HALF,
+    LID_REST_Z,
+)
+from mori.tasks.towel_fold import PLACE_ABOVE, TOWEL
+from mori.tasks.towel_moves import SUBPHASES
 
 
 @pytest.fixture(scope="module")
@@ -139,6 +149,84 @@ def test_the_box_detector_on_hand_made_states(box_env):
     _set_towel(env, over)
     assert task.inside_fraction(env.driver.data) == pytest.approx(0.4)
     assert not task.success(env.view())
+
+
+OPEN_HAND = 0.08
+
+
+def _hand(view, tcp, width=OPEN_HAND):
+    """The view with the TCP and the finger width set by hand (sync reads both)."""
+    return replace(view, tcp_pos=np.asarray(tcp, float), gripper_width=width)
+
+
+def test_the_box_expert_reads_the_stage_off_the_scene(box_env):
+    # What the simulated human relies on: someone else did a sub-goal by another path.
+    env, task, data = box_env, box_env.task, box_env.driver.data
+    env.reset(seed=0)
+    flat = task.towel.positions(data)
+    expert = task.expert(np.random.default_rng(0))
+    away = (0.5, 0.0, 0.3)
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 0  # nothing done: the lid comes off first
+    handle = task.handle_pos(data)
+    expert.sync(_hand(env.view(), handle, 2 * HANDLE_HALF[1]))
+    assert expert.phase == 3  # closed on the handle: carry the lid to the floor
+    np.testing.assert_allclose(expert.waypoints[-1][:2], LID_ASIDE_XY)
+    _set_lid(env, LID_ASIDE_XY, LID_HALF[2])
+    expert.phase = 4
+    expert.sync(_hand(env.view(), task.handle_pos(data)))
+    assert expert.phase == 4  # letting go of the lid it has just set down
+    expert.phase = 0
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == SUBPHASES  # the lid is off: on to the towel
+    pick = task.towel.pick_point(data, (task.center,))
+    expert.sync(_hand(env.view(), pick + (0.005, 0.0, 0.03)))
+    assert expert.phase == SUBPHASES + 1  # over the centre another way: down onto it
+    data.eq_active[task.towel._eq[task.center]] = 1
+    expert.sync(_hand(env.view(), pick, 0.0))
+    assert expert.phase == SUBPHASES + 3  # pinched: carry it over the box
+    np.testing.assert_allclose(expert.waypoints[-1], (*BOX_XY, DROP_Z))
+    inside = flat - flat.mean(axis=0) + (*BOX_XY, 0.02)
+    _set_towel(env, inside)  # and let go of
+    expert.phase = SUBPHASES
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 2 * SUBPHASES  # the towel is in: the lid back on
+    _set_lid(env, BOX_XY, LID_REST_Z)
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 3 * SUBPHASES  # all done: up and out of the way
+    # Forward only: the expert is never sent back to a move it has made.
+    _set_towel(env, flat)
+    expert.phase = 2 * SUBPHASES
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 2 * SUBPHASES
+
+
+def test_the_fold_expert_reads_the_stage_off_the_scene(fold_env):
+    env, task, data = fold_env, fold_env.task, fold_env.driver.data
+    env.reset(seed=0)
+    towel, m = task.towel, TOWEL.count - 1
+    flat = towel.positions(data)
+    expert = task.expert(np.random.default_rng(0))
+    away = (0.5, 0.0, 0.3)
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 0
+    corner, onto = towel.vertex(m, 0), towel.vertex(0, 0)
+    data.eq_active[towel._eq[corner]] = 1
+    expert.sync(_hand(env.view(), towel.pick_point(data, (corner,)), 0.0))
+    assert expert.phase == 3  # the first corner in the hand: swing it over
+    np.testing.assert_allclose(expert.waypoints[-1], flat[onto] + (0.0, 0.0, PLACE_ABOVE))
+    one_corner = flat.copy()
+    one_corner[corner] = flat[onto] + (0.0, 0.0, 0.006)
+    _set_towel(env, one_corner)  # and let go of
+    expert.phase = 0
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == SUBPHASES  # on to the second corner
+    _set_towel(env, _folded(flat, TOWEL.size, 1))
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 3 * SUBPHASES  # the first fold done: on to the second
+    _set_towel(env, _folded(flat, TOWEL.size, 2))
+    expert.sync(_hand(env.view(), away))
+    assert expert.phase == 5 * SUBPHASES  # both folds done
 
 
 def test_the_box_expert_solves_seeded_episodes(box_env):

@@ -109,5 +109,4 @@ class ScriptedExpert(abc.ABC):
         An expert whose phases end on events it must see (a hook reached at one point) stays
         behind when someone else does a sub-goal by another path; a person watching reads the
         stage off the scene (the drawer is open, the block is in the hand). The simulated human
-        calls this while it watches. The default changes nothing (the towel experts: the
-        human follows their own sequence)."""
+        calls this while it watches. The default changes nothing."""

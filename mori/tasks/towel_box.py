@@ -50,6 +50,10 @@ INSIDE_FRACTION = 0.9
 LID_XY_TOL = 0.015
 LID_Z_TOL = 0.006
 LID_TILT_TOL = math.radians(5.0)
+HANDLE_REACH = 0.02
+"""m between the TCP and the handle's centre within which closed fingers hold it."""
+HANDLE_GRIP_WIDTH = 2 * HANDLE_HALF[1] + 0.006
+"""Finger width below which fingers around the handle are closed on it, m."""
 DROP_Z = 0.16
 """TCP height over the box where the towel is let go (it hangs 6 cm below the pinch), m."""
 
@@ -141,6 +145,16 @@ class TowelBoxTask(Task):
             "lid_tilt": float(math.acos(np.clip(R[8], -1.0, 1.0))),
         }
 
+    def lid_off(self, data) -> bool:
+        """The lid covers none of the box's opening."""
+        p, _ = self.lid_pose(data)
+        return bool(np.max(np.abs(p[:2] - np.asarray(BOX_XY))) > INNER_HALF + LID_HALF[0])
+
+    def towel_in(self, data) -> bool:
+        """Enough of the towel inside, let go of."""
+        inside = self.inside_fraction(data) >= INSIDE_FRACTION
+        return inside and len(self.towel.pinched(data)) == 0
+
     def lid_closed(self, data) -> bool:
         m = self.box_measures(data)
         return m["lid_xy"] < LID_XY_TOL and m["lid_z"] < LID_Z_TOL and m["lid_tilt"] < LID_TILT_TOL
@@ -175,24 +189,39 @@ class TowelBoxTask(Task):
         def handle_at(xy) -> np.ndarray:
             return np.array([xy[0], xy[1], LID_HALF[2] + handle_above_lid + 0.004])
 
+        def lid_in_hand(view: SimView) -> bool:
+            near = np.linalg.norm(view.tcp_pos - self.handle_pos(view.data)) < HANDLE_REACH
+            return bool(near and 0.006 < view.gripper_width < HANDLE_GRIP_WIDTH)
+
+        def lid_off(view: SimView) -> bool:
+            return self.lid_off(view.data) and not lid_in_hand(view)
+
+        def towel_in(view: SimView) -> bool:
+            return self.towel_in(view.data)
+
         moves = (
             Move(  # the lid off the box, onto the floor in front of it
                 pick=lambda view: self.handle_pos(view.data),
                 place=lambda view: handle_at(LID_ASIDE_XY),
                 holding=lid_holding,
                 travel_z=BOX_HEIGHT + 0.12,
+                done=lambda view: lid_off(view) or towel_in(view),
+                in_hand=lid_in_hand,
             ),
             Move(  # the towel, pinched at its centre, into the box
                 pick=lambda view: t.pick_point(view.data, (self.center,)),
                 place=lambda view: np.array([*BOX_XY, DROP_Z]),
                 holding=lambda view: t.holds_any(view.data, (self.center,)),
                 travel_z=DROP_Z + 0.04,
+                done=towel_in,
             ),
             Move(  # the lid back on
                 pick=lambda view: self.handle_pos(view.data),
                 place=lambda view: np.array([*BOX_XY, LID_REST_Z + handle_above_lid + 0.004]),
                 holding=lid_holding,
                 travel_z=BOX_HEIGHT + 0.12,
+                done=lambda view: self.success(view) and not lid_in_hand(view),
+                in_hand=lid_in_hand,
             ),
         )
         return MoveExpert(moves, rng, noise)

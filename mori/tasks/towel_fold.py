@@ -48,6 +48,9 @@ FOOTPRINT_RANGE = (0.15, 0.40)
 REST_HEIGHT = 0.08
 PLACE_ABOVE = 0.015
 """TCP height above the target vertex where a carried corner is let go, m."""
+PLACED_TOL = 0.025
+"""m in the table's plane within which a carried vertex lies on its target (half the 5 cm
+between vertices): the move is done, whoever made it."""
 
 
 class TowelFoldTask(Task):
@@ -114,12 +117,18 @@ class TowelFoldTask(Task):
         v = t.vertex
 
         def carry(pick: tuple[int, ...], onto: int) -> Move:
+            def lies_on_it(view: SimView) -> bool:
+                x = t.positions(view.data)[:, :2]
+                near = np.linalg.norm(x[list(pick)] - x[onto], axis=1) < PLACED_TOL
+                return bool(near.all()) and len(t.pinched(view.data)) == 0
+
             return Move(
                 pick=lambda view: t.pick_point(view.data, pick),
                 place=lambda view: t.positions(view.data)[onto] + (0.0, 0.0, PLACE_ABOVE),
                 holding=lambda view: t.holds_any(view.data, pick),
                 travel_z=0.12,
                 path=fold_arc,
+                done=lies_on_it,
             )
 
         moves = (

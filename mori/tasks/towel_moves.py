@@ -6,6 +6,9 @@ from the simulation every step until the fingers close (a towel moves); the wayp
 place point are fixed when the carry starts (a place point read off a towel would otherwise
 move with whatever the hand drags along). A move whose object slipped away starts
 again from above the pick point.
+
+A move may say how its result looks (``done``): :meth:`MoveExpert.sync` then reads the stage off
+the scene, as the person judging a policy does (the lid is off, the corner is folded over).
 """
 
 from __future__ import annotations
@@ -64,6 +67,12 @@ class Move:
     close_steps: int = 8
     """Policy steps the fingers take to close (0.08 m at 0.1 m/s is 0.8 s)."""
     open_steps: int = 5
+    done: Callable[[SimView], bool] | None = None
+    """Whether the scene shows this move's result, let go of (whoever made it); None: only the
+    expert's own steps end the move."""
+    in_hand: Callable[[SimView], bool] | None = None
+    """Whether the closed fingers have what this move picks, anywhere; None: ``holding``
+    (which the expert checks only while it carries)."""
 
 
 class MoveExpert(ScriptedExpert):
@@ -71,6 +80,8 @@ class MoveExpert(ScriptedExpert):
     until it has none; ``phase`` counts sub-steps over the whole task."""
 
     POS_TOL = 0.006
+    COLUMN_RADIUS = 0.01
+    """m from the vertical through the pick point within which the hand counts as over it."""
 
     def __init__(
         self,
@@ -98,6 +109,36 @@ class MoveExpert(ScriptedExpert):
         self.phase += 1
         self.wait = 0
         self.waypoint = 0
+
+    def _start_carry(self, view: SimView, mv: Move) -> None:
+        self.phase = self.phase // SUBPHASES * SUBPHASES + 3
+        self.wait = self.waypoint = 0
+        place = np.asarray(mv.place(view), float)
+        self.waypoints = (*mv.path(view.tcp_pos.copy(), place, mv.travel_z), place)
+
+    def sync(self, view: SimView) -> None:
+        """Forward only: past the moves whose result the scene shows (unless the expert is
+        letting go of the one it just made), then, within a move, on to the carry when the
+        closed fingers already have what it picks, and down onto the pick point when the hand
+        came into the column over it another way. A result read off a limp towel is
+        approximate, so the expert is never sent back to a move it has made itself."""
+        k, sub = divmod(self.phase, SUBPHASES)
+        ahead = k
+        while ahead < len(self.moves) and (done := self.moves[ahead].done) and done(view):
+            ahead += 1
+        if ahead > k and sub < 4:
+            self.phase, self.wait, self.waypoint = ahead * SUBPHASES, 0, 0
+            k, sub = ahead, 0
+        if k >= len(self.moves) or sub > 1:
+            return
+        mv = self.moves[k]
+        if (mv.in_hand or mv.holding)(view):
+            self._start_carry(view, mv)
+            return
+        pick, p = mv.pick(view), view.tcp_pos
+        over = np.hypot(*(p[:2] - pick[:2])) < self.COLUMN_RADIUS
+        if sub == 0 and over and p[2] < pick[2] + mv.approach + 0.01:
+            self._next()
 
     def __call__(self, view: SimView) -> np.ndarray:
         while True:
@@ -132,9 +173,7 @@ class MoveExpert(ScriptedExpert):
             if sub == 2:  # close, in place
                 self.wait += 1
                 if self.wait > mv.close_steps:
-                    self._next()
-                    place = np.asarray(mv.place(view), float)
-                    self.waypoints = (*mv.path(p.copy(), place, mv.travel_z), place)
+                    self._start_carry(view, mv)
                     continue
                 return self._toward(view, p, CLOSE)
             if sub == 3:  # carry: through the waypoints, the last one the place point
