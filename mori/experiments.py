@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import fisher_exact
 
 from mori import pipeline, run_config
 from mori.errors import ConfigError
@@ -150,7 +151,13 @@ def run(
     reports: dict[str, list[dict]] = {}
     for config, report in zip(configs, results, strict=True):
         reports.setdefault(config.run.algo, []).append(report)
-    result = {"task": base.run.task, "seeds": seeds, "tables": tables(reports), "runs": reports}
+    result = {
+        "task": base.run.task,
+        "seeds": seeds,
+        "tables": tables(reports),
+        "pooled": pooled(reports),
+        "runs": reports,
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiments.json").write_text(json.dumps(result, indent=2))
     (out / "experiments.md").write_text(markdown(result))
@@ -239,6 +246,49 @@ def tables(reports: dict[str, list[dict]]) -> dict:
     return out
 
 
+def final_successes(report: dict) -> tuple[int, int]:
+    """(successes, episodes) of a run's final deterministic evaluation."""
+    n = report["deterministic"].get("episodes")
+    if n is None:  # a report written before the count was kept: its run's config has it
+        n = pipeline.load_run(Path(report["run"])).run.final_eval_episodes
+    return round(report["deterministic"]["success_rate"] * n), n
+
+
+def pooled(reports: dict[str, list[dict]]) -> dict:
+    """Per table, each algorithm's final deterministic successes summed over its seeds and,
+    against the table's first algorithm (MoRI), the two-sided Fisher exact p-value. Pooling
+    takes every episode as one draw of the same policy: it ignores the spread between seeds
+    (the tables' std), so it overstates the evidence when seeds differ much."""
+    counts = {a: np.sum([final_successes(r) for r in rs], axis=0) for a, rs in reports.items()}
+    out = {}
+    for title, (base, *others) in TABLES.items():
+        rows = {}
+        for algo in (base, *others):
+            if algo not in counts:
+                continue
+            k, n = (int(x) for x in counts[algo])
+            rows[algo] = {"successes": k, "episodes": n}
+            if algo != base and base in counts:
+                kb, nb = (int(x) for x in counts[base])
+                rows[algo]["p_vs_first"] = float(fisher_exact([[k, n - k], [kb, nb - kb]])[1])
+        out[title] = rows
+    return out
+
+
+def _pooled_line(rows: dict) -> str:
+    parts = []
+    for algo, row in rows.items():
+        text = f"{algo} {row['successes']}/{row['episodes']}"
+        if "p_vs_first" in row:
+            text += f" (p = {row['p_vs_first']:.2g})"
+        parts.append(text)
+    line = "Final deterministic successes pooled over seeds: " + ", ".join(parts)
+    if any("p_vs_first" in row for row in rows.values()):
+        line += " (two-sided Fisher exact test against the first; pooling ignores the spread "
+        line += "between seeds)"
+    return line + "."
+
+
 def markdown(result: dict) -> str:
     lines = [f"# MoRI experiments on `{result['task']}` (seeds {result['seeds']})", ""]
     for title, rows in result["tables"].items():
@@ -251,6 +301,8 @@ def markdown(result: dict) -> str:
             cells = [_cell(row[name], row["runs"]) for name, _ in COLUMNS]
             lines.append(f"| {algo} | {row['runs']} | " + " | ".join(cells) + " |")
         lines.append("")
+        if result.get("pooled", {}).get(title):
+            lines += [_pooled_line(result["pooled"][title]), ""]
     lines += [
         "## Runs",
         "",

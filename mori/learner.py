@@ -494,6 +494,7 @@ class MoRILearner:
         policy = sum(r.policy_steps for r in res)
         return {
             "success_rate": float(np.mean([r.success for r in res])),
+            "episodes": episodes,
             "episode_length": float(np.mean([r.length for r in res])),
             "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
             "eval_s": time.perf_counter() - t0,

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -297,3 +298,33 @@ def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):
         run_config.save(cfg, run / "config.toml")
         with pytest.raises(ConfigError, match=message):
             evaluate_run(run, 1, expert=expert)
+
+
+def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():
+    def report(rate: float) -> dict:
+        return {"deterministic": {"success_rate": rate, "episodes": 20}}
+
+    reports = {
+        "mori": [report(0.9), report(0.85), report(1.0)],
+        "bc": [report(0.7), report(0.75), report(0.8)],
+    }
+    pooled = experiments.pooled(reports)
+    table = pooled["MoRI vs its sub-experts"]
+    assert table["mori"] == {"successes": 55, "episodes": 60}
+    assert table["bc"]["successes"] == 45 and table["bc"]["episodes"] == 60
+    assert pooled["MoRI vs ConRFT"] == {"mori": table["mori"]}  # ConRFT not run
+
+    # Re-derived: with both margins fixed (60 episodes each, 100 successes in all), the
+    # probability of x BC successes is hypergeometric; the two-sided p sums every table at
+    # most as likely as the one seen.
+    def p_of(x: int) -> float:
+        return math.comb(60, x) * math.comb(60, 100 - x) / math.comb(120, 100)
+
+    seen = p_of(45)
+    expected = sum(p_of(x) for x in range(40, 61) if p_of(x) <= seen * (1 + 1e-9))
+    assert table["bc"]["p_vs_first"] == pytest.approx(expected, rel=1e-9)
+    assert 0.01 < expected < 0.05
+    text = experiments.markdown({"task": "drawer", "seeds": [0, 1, 2], "tables": {}, "runs": {}})
+    assert "pooled" not in text  # no pooled counts, no line
+    line = experiments._pooled_line(table)
+    assert line.startswith("Final deterministic successes pooled over seeds: mori 55/60, bc 45/60")
