@@ -324,7 +324,11 @@ def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():
     expected = sum(p_of(x) for x in range(40, 61) if p_of(x) <= seen * (1 + 1e-9))
     assert table["bc"]["p_vs_first"] == pytest.approx(expected, rel=1e-9)
     assert 0.01 < expected < 0.05
-    text = experiments.markdown({"task": "drawer", "seeds": [0, 1, 2], "tables": {}, "runs": {}})
-    assert "pooled" not in text  # no pooled counts, no line
-    line = experiments._pooled_line(table)
+    # The line goes under its table, and only where there are pooled counts.
+    title = "MoRI vs its sub-experts"
+    result = {"task": "drawer", "seeds": [0], "tables": {title: {"mori": "not run"}}, "runs": {}}
+    assert "pooled over seeds" not in experiments.markdown(result)
+    text = experiments.markdown({**result, "pooled": {title: table}})
+    line = next(x for x in text.splitlines() if "pooled over seeds" in x)
     assert line.startswith("Final deterministic successes pooled over seeds: mori 55/60, bc 45/60")
+    assert text.index(f"## {title}") < text.index(line)

@@ -191,13 +191,10 @@ class TowelBoxTask(Task):
 
         def lid_in_hand(view: SimView) -> bool:
             near = np.linalg.norm(view.tcp_pos - self.handle_pos(view.data)) < HANDLE_REACH
-            return bool(near and 0.006 < view.gripper_width < HANDLE_GRIP_WIDTH)
+            return bool(near and lid_holding(view) and view.gripper_width < HANDLE_GRIP_WIDTH)
 
         def lid_off(view: SimView) -> bool:
             return self.lid_off(view.data) and not lid_in_hand(view)
-
-        def towel_in(view: SimView) -> bool:
-            return self.towel_in(view.data)
 
         moves = (
             Move(  # the lid off the box, onto the floor in front of it
@@ -205,7 +202,7 @@ class TowelBoxTask(Task):
                 place=lambda view: handle_at(LID_ASIDE_XY),
                 holding=lid_holding,
                 travel_z=BOX_HEIGHT + 0.12,
-                done=lambda view: lid_off(view) or towel_in(view),
+                done=lambda view: lid_off(view) or self.towel_in(view.data),
                 in_hand=lid_in_hand,
             ),
             Move(  # the towel, pinched at its centre, into the box
@@ -213,7 +210,7 @@ class TowelBoxTask(Task):
                 place=lambda view: np.array([*BOX_XY, DROP_Z]),
                 holding=lambda view: t.holds_any(view.data, (self.center,)),
                 travel_z=DROP_Z + 0.04,
-                done=towel_in,
+                done=lambda view: self.towel_in(view.data),
             ),
             Move(  # the lid back on
                 pick=lambda view: self.handle_pos(view.data),
