@@ -135,6 +135,10 @@ class ControlledBackend:
     def home_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self._home
 
+    lost_cycles = 0
+    """Robot cycles the loop missed (a robot that keeps its own clock; the simulated arm's
+    clock is the loop, so it misses none)."""
+
     serves_scene = False
     """True for a backend that simulates a task's scene (``scene_state``, ``reset(seed)``)."""
 
@@ -530,6 +534,7 @@ class ArmNode:
             )
 
     def _publish_status(self, now: float) -> None:
+        self.counters["lost_cycles"] = self.backend.lost_cycles
         self._status_seq += 1
         msg = StatusMsg(
             self.mode,

@@ -88,6 +88,7 @@ class FrankaBackend(ControlledBackend):
         self.time = 0.0
         self.fault: str | None = None
         self.faults = 0
+        self.lost_cycles = 0
         self._control = None
         self._last = None
         self.gripper = gripper
@@ -114,7 +115,11 @@ class FrankaBackend(ControlledBackend):
         plf = self._plf
         try:
             state, period = self._control.readOnce()
-            self.time += period.to_sec()
+            dt = period.to_sec()
+            self.time += dt
+            # A period of n ms: the robot sent n - 1 states this loop never answered (each
+            # such cycle the robot held the last torque; 20 in a row are a reflex).
+            self.lost_cycles += max(0, round(dt / self.dt) - 1)
             q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
             self.tau = self.controller.tick(self.time, q, dq)
             self._control.writeOnce(plf.Torques(self.tau.tolist()))

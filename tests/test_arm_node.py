@@ -23,18 +23,18 @@ from mori.net.codec import (
 )
 from mori.net.zenoh_session import free_port, open_session
 
-# The v2 wire format of the arm protocol, pinned.
+# The v3 wire format of the arm protocol, pinned.
 GOLDEN = {
     TargetMsg(7, 3, 1.5e9, (0.4, 0.0, 0.3), (1.0, 0.0, 0.0, 0.0)): (
-        "41540200070000000300000000000000000000c00b5ad6419a9999999999d93f0000000000000000"
+        "41540300070000000300000000000000000000c00b5ad6419a9999999999d93f0000000000000000"
         "333333333333d33f000000000000f03f000000000000000000000000000000000000000000000000"
     ),
-    CommandMsg(2, 7): "4143020207000000",
-    CommandReply(True, 1, "ok"): "415202010" + "16f6b",
+    CommandMsg(2, 7): "4143030207000000",
+    CommandReply(True, 1, "ok"): "415203010" + "16f6b",
     SceneStateMsg(9, 0.5, True, (0.25, -1.0)): (
-        "414f020109000000000000000000e03f0200000000000000d03f000000000000f0bf"
+        "414f030109000000000000000000e03f0200000000000000d03f000000000000f0bf"
     ),
-    SceneResetMsg(7, 42): "415a0200070000002a00000000000000",
+    SceneResetMsg(7, 42): "415a0300070000002a00000000000000",
 }
 
 
@@ -45,8 +45,9 @@ def test_the_arm_codec_matches_its_golden_bytes_and_round_trips():
     state = ArmStateMsg(2, 7, 9, 1.25, (0.1,) * 7, (0.0,) * 7, (1.0,) * 7, (0.3, 0, 0.5),
                         (1.0, 0, 0, 0), 0.04, (0.5,) * 7)  # fmt: skip
     assert ArmStateMsg.decode(state.encode()) == state and len(state.encode()) == 312
-    status = StatusMsg(1, 7, 3, 2.0, tuple(range(12)))
+    status = StatusMsg(1, 7, 3, 2.0, tuple(range(13)))
     assert StatusMsg.decode(status.encode()) == status and status.counter("replayed") == 4
+    assert status.counter("lost_cycles") == 12 and len(status.encode()) == 128
     grip = GripperTargetMsg(7, 1, 0.02, 0.05)
     assert GripperTargetMsg.decode(grip.encode()) == grip
     target = next(iter(GOLDEN)).encode()

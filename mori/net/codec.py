@@ -95,8 +95,9 @@ def decode_spacemouse(data: bytes) -> SpacemouseMsg:
 
 # -- the arm node protocol (see mori/arm_node.py for the key expressions) --
 
-ARM_VERSION = 2
-"""2: the state carries the estimated external torque; scene state and scene reset added."""
+ARM_VERSION = 3
+"""2: the state carries the estimated external torque; scene state and scene reset added.
+3: the status counts the robot's cycles the loop missed (``lost_cycles``)."""
 STATE_MAGIC, TARGET_MAGIC, GRIPPER_MAGIC, STATUS_MAGIC, COMMAND_MAGIC = (
     0x5341,  # "AS"
     0x5441,  # "AT"
@@ -120,6 +121,7 @@ STATUS_COUNTERS = (
     "workspace",
     "rate",
     "dropped",
+    "lost_cycles",
 )
 
 _STATE = struct.Struct("<HBBIQd7d7d7d3d4dd7d")
