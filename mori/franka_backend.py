@@ -104,6 +104,9 @@ class FrankaBackend(ControlledBackend):
         self._last = FrankaReading(self.time, q, dq)
         self._control = self.robot.start_torque_control()
         self.tau = np.zeros(7)
+        # The robot's success rate covers cycles before this control began: the first
+        # window is not counted.
+        self._window_cycles = -self.SUCCESS_WINDOW
 
     def reset(self) -> None:
         """Hold the measured pose (a real arm is not teleported home)."""
@@ -117,9 +120,7 @@ class FrankaBackend(ControlledBackend):
             state, period = self._control.readOnce()
             dt = period.to_sec()
             self.time += dt
-            # A period of n ms: the robot sent n - 1 states this loop never answered (each
-            # such cycle the robot held the last torque; 20 in a row are a reflex).
-            self.lost_cycles += max(0, round(dt / self.dt) - 1)
+            self._count_lost_cycles(round(dt / self.dt), state.control_command_success_rate)
             q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
             self.tau = self.controller.tick(self.time, q, dq)
             self._control.writeOnce(plf.Torques(self.tau.tolist()))
@@ -133,6 +134,22 @@ class FrankaBackend(ControlledBackend):
         tau_ext = np.asarray(state.tau_ext_hat_filtered, float)
         self._last = FrankaReading(self.time, q, dq, self.gripper_width, tau_ext)
         return self._last
+
+    SUCCESS_WINDOW = 100
+    """Cycles over which the robot reports ``control_command_success_rate``."""
+
+    def _count_lost_cycles(self, cycles: int, success_rate: float) -> None:
+        """Add the cycles whose command the robot did not get in time, once per window of
+        its success rate: states this loop skipped and answers that came a cycle late alike
+        (each such cycle the robot held the last torque; 20 in a row are a reflex)."""
+        self._window_cycles += cycles
+        if self._window_cycles >= self.SUCCESS_WINDOW:
+            # A window longer than the rate's (a skipped state at its end) is taken at the
+            # same rate. A rate of 0 under control is a peer that does not report it (every
+            # command lost would have been a reflex at the 20th).
+            if success_rate > 0.0:
+                self.lost_cycles += round((1.0 - success_rate) * self._window_cycles)
+            self._window_cycles = 0
 
     def recover(self) -> None:
         """The robot's automatic error recovery, then torque control again where it stands."""

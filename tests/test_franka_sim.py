@@ -273,6 +273,26 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         np.testing.assert_allclose(moved, [0.025, 0, 0], atol=0.004)
 
 
+def test_a_short_freeze_is_counted_as_missed_cycles_without_a_reflex(peer, node):
+    if peer != "franka-sim":
+        pytest.skip(f"{peer} enforces no communication limits: nothing to stay under")
+    proc, port = node
+    with _enabled_arm(port) as arm:
+        lost0 = _lost_cycles(arm)
+        # Freeze the node's process for 8 ms: fewer cycles than the 20 of the reflex.
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.008)
+        os.kill(proc.pid, signal.SIGCONT)
+        lost = _lost_cycles(arm) - lost0
+        if arm.mode == "fault":  # this process was descheduled between the two signals
+            reason = _fault_reason(arm)
+            assert "communication_constraints_violation" in reason, reason
+            pytest.skip(f"the freeze outlasted 20 cycles ({lost} counted before the reflex)")
+        # 8 ms frozen: the robot's success rate saw 6-7 of its cycles go unanswered (its own
+        # clock runs a little behind wall time under load), measured 6, 6, 6, 7 here.
+        assert 4 <= lost < 20, lost
+
+
 def test_the_node_drives_the_franka_hand(peer, node):
     if peer != "franka-sim":
         pytest.skip(f"the hand is served by franka-sim's gripper server, not {peer}'s")
