@@ -146,14 +146,26 @@ def _wait(pred, timeout=5.0):
         time.sleep(0.01)
 
 
-STARVED_CYCLES = 20
-"""Robot cycles the node may miss in one measurement (a communication reflex's worth in all).
+STARVED_SHARE = 0.01
+"""The share of the robot's cycles the node may miss in a measurement.
 
 Each missed cycle the robot holds the last torque, and the impedance loop, its damping a
-period late, rings: on this 2-core VM, throttled to 0.5 of a CPU (a cgroup quota), the node
-missed ~450 cycles in a 10 s circle and the tracking error reached 2-6 cm (0.7 of a CPU: ~60
-missed, 2.4 mm, as on the machine alone). A result measured with more cycles missed than this
-is the machine's, not the node's, and is measured once more or skipped, never passed."""
+cycle late, rings. On this 2-core VM with the test's processes throttled by a cgroup quota
+(counts from the robot's success rate; on the machine alone 0-2 per 10 s circle):
+
+- 0.7 of a CPU: 276 of ~10,500 cycles missed in the circle, largest error 2.5 mm; 22 of ~600
+  in the move after the stall, 3 mm off;
+- 0.5 of a CPU: 907 and 938 missed in two circles, 3.0 and 2.5 cm; 17 of ~600 in the move
+  after the stall, 6.4 mm past its target (CI's failures, on a machine twice as slow as this
+  one: 2.8 cm and 6.4 mm).
+
+The error follows how the misses bunch more than how many there are, so above this share a
+result out of bounds is the machine's, not the node's: measured once more (the circle) or
+skipped with the count, never passed. At or below it the bounds must hold."""
+
+
+def _starved(lost: int, seconds: float) -> bool:
+    return lost > STARVED_SHARE * seconds / 0.001
 
 
 def _lost_cycles(arm) -> int:
@@ -173,10 +185,16 @@ class Circle:
     """Tracking errors after the first 1 s, m."""
     lost: int
     """Robot cycles the node missed meanwhile."""
+    seconds: float
+    """How long that was."""
 
     @property
     def max_error(self) -> float:
         return float(np.max(self.errors)) if self.errors else np.inf
+
+    def __str__(self) -> str:
+        error = f"largest error {self.max_error:.4f} m" if self.errors else "no error measured"
+        return f"{self.lost} robot cycles missed in {self.seconds:.1f} s ({self.mode}, {error})"
 
 
 def _track_circle(arm) -> Circle:
@@ -194,7 +212,7 @@ def _track_circle(arm) -> Circle:
         return arm.mode == "tracking"
 
     _wait(tracking)
-    lost0 = _lost_cycles(arm)
+    lost0, t0 = _lost_cycles(arm), time.monotonic()
     errors = []
     for k in range(550):
         t = 0.02 * k
@@ -207,7 +225,8 @@ def _track_circle(arm) -> Circle:
             errors.append(np.linalg.norm(arm.tcp_pos - target))
         if arm.mode != "tracking":
             break
-    return Circle(arm.mode, t, errors, _lost_cycles(arm) - lost0)
+    lost = _lost_cycles(arm) - lost0
+    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0)
 
 
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
@@ -223,25 +242,16 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
                     f"the node left tracking at {c.t:.1f} s: {reason}"
                 )
                 assert arm.command("enable").ok
-            elif c.max_error < 0.01 or c.lost <= STARVED_CYCLES:
+            elif c.max_error < 0.01 or not _starved(c.lost, c.seconds):
                 break  # a result of the node's own
             if attempt == 1:
-                warnings.warn(
-                    f"the node missed {c.lost} robot cycles in the circle ({c.mode}, largest "
-                    f"error {c.max_error:.4f} m); tracking once more",
-                    stacklevel=1,
-                )
-        if c.lost > STARVED_CYCLES and (c.mode == "fault" or c.max_error >= 0.01):
-            pytest.skip(
-                f"this machine took the loop's CPU twice: {c.lost} robot cycles missed in the "
-                f"second circle ({c.mode}, largest error {c.max_error:.4f} m)"
-            )
+                warnings.warn(f"first circle: {c}; tracking once more", stacklevel=1)
+        if _starved(c.lost, c.seconds) and (c.mode == "fault" or c.max_error >= 0.01):
+            pytest.skip(f"this machine took the loop's CPU twice; second circle: {c}")
         assert c.mode == "tracking", f"the node left tracking at {c.t:.1f} s: {_fault_reason(arm)}"
         assert arm.status.counter("accepted") > 400
         # Tracking lags a moving target by tens of ms; it stays within 1 cm.
-        assert c.max_error < 0.01, (
-            f"largest tracking error {c.max_error:.4f} m with {c.lost} robot cycles missed"
-        )
+        assert c.max_error < 0.01, f"tracking error over 1 cm: {c}"
 
 
 def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
@@ -260,7 +270,7 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         assert arm.command("enable").ok
         _fresh(arm)  # the arm may have settled while the node was in the fault
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        lost1 = _lost_cycles(arm)
+        lost1, t1 = _lost_cycles(arm), time.monotonic()
         for k in range(25):  # moving again: 2.5 cm along x
             arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
             time.sleep(0.02)
@@ -268,8 +278,12 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
         _fresh(arm)
         assert arm.mode == "tracking", _fault_reason(arm)
         moved, lost = arm.tcp_pos - p0, _lost_cycles(arm) - lost1
-        if not np.allclose(moved, [0.025, 0, 0], atol=0.004) and lost > STARVED_CYCLES:
-            pytest.skip(f"this machine took the loop's CPU: {lost} robot cycles missed ({moved} m)")
+        seconds = time.monotonic() - t1
+        if not np.allclose(moved, [0.025, 0, 0], atol=0.004) and _starved(lost, seconds):
+            pytest.skip(
+                f"this machine took the loop's CPU: {lost} robot cycles missed in {seconds:.1f} s "
+                f"(moved {moved} m)"
+            )
         np.testing.assert_allclose(moved, [0.025, 0, 0], atol=0.004)
 
 
