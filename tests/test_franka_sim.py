@@ -344,7 +344,10 @@ def test_the_franka_hand_moves_and_grasps_without_blocking_the_caller(peer):
     try:
         t0 = time.monotonic()
         hand.move(0.03, speed=0.1)
-        assert time.monotonic() - t0 < 0.01  # the blocking libfranka call runs in a child
+        # The blocking libfranka call runs in a child: the call returns long before the move
+        # (from 0 or 8 cm to 3 cm at 0.1 m/s, 0.3-0.5 s) ends; 10 ms was once exceeded with
+        # the 2 cores loaded.
+        assert time.monotonic() - t0 < 0.1
         state = _settle(hand, 0.03)
         assert state.width == pytest.approx(0.03, abs=1e-3) and state.error is None
         hand.grasp(0.0, speed=0.05, force=20.0)
