@@ -120,7 +120,7 @@ class FrankaBackend(ControlledBackend):
             state, period = self._control.readOnce()
             dt = period.to_sec()
             self.time += dt
-            self._count_lost_cycles(round(dt / self.dt), state.control_command_success_rate)
+            self._count_lost_cycles(round(dt / self.dt), state)
             q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
             self.tau = self.controller.tick(self.time, q, dq)
             self._control.writeOnce(plf.Torques(self.tau.tolist()))
@@ -138,15 +138,17 @@ class FrankaBackend(ControlledBackend):
     SUCCESS_WINDOW = 100
     """Cycles over which the robot reports ``control_command_success_rate``."""
 
-    def _count_lost_cycles(self, cycles: int, success_rate: float) -> None:
+    def _count_lost_cycles(self, cycles: int, state) -> None:
         """Add the cycles whose command the robot did not get in time, once per window of
-        its success rate: states this loop skipped and answers that came a cycle late alike
-        (each such cycle the robot held the last torque; 20 in a row are a reflex)."""
+        its success rate (read only then): states this loop skipped and answers that came a
+        cycle late alike (each such cycle the robot held the last torque; 20 in a row are a
+        reflex)."""
         self._window_cycles += cycles
         if self._window_cycles >= self.SUCCESS_WINDOW:
             # A window longer than the rate's (a skipped state at its end) is taken at the
             # same rate. A rate of 0 under control is a peer that does not report it (every
             # command lost would have been a reflex at the 20th).
+            success_rate = state.control_command_success_rate
             if success_rate > 0.0:
                 self.lost_cycles += round((1.0 - success_rate) * self._window_cycles)
             self._window_cycles = 0

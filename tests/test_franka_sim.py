@@ -151,11 +151,12 @@ STARVED_SHARE = 0.01
 
 Each missed cycle the robot holds the last torque, and the impedance loop, its damping a
 cycle late, rings. On this 2-core VM with the test's processes throttled by a cgroup quota
-(counts from the robot's success rate; on the machine alone 0-2 per 10 s circle):
+(counts from the robot's success rate; on the machine alone none in a circle, 2.4 mm, and
+none in the move after the stall):
 
-- 0.7 of a CPU: 276 of ~10,500 cycles missed in the circle, largest error 2.5 mm; 22 of ~600
+- 0.7 of a CPU: 276 of ~11,000 cycles missed in the circle, largest error 2.5 mm; 22 of ~700
   in the move after the stall, 3 mm off;
-- 0.5 of a CPU: 907 and 938 missed in two circles, 3.0 and 2.5 cm; 17 of ~600 in the move
+- 0.5 of a CPU: 907 and 938 missed in two circles, 3.0 and 2.5 cm; 17 of ~700 in the move
   after the stall, 6.4 mm past its target (CI's failures, on a machine twice as slow as this
   one: 2.8 cm and 6.4 mm).
 
@@ -303,7 +304,8 @@ def test_a_short_freeze_is_counted_as_missed_cycles_without_a_reflex(peer, node)
             assert "communication_constraints_violation" in reason, reason
             pytest.skip(f"the freeze outlasted 20 cycles ({lost} counted before the reflex)")
         # 8 ms frozen: the robot's success rate saw 6-7 of its cycles go unanswered (its own
-        # clock runs a little behind wall time under load), measured 6, 6, 6, 7 here.
+        # clock runs a little behind wall time), measured 6, 6, 6, 7 with three training runs
+        # on the cores and 7, 7 without.
         assert 4 <= lost < 20, lost
 
 
