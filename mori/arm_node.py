@@ -30,6 +30,7 @@ once (and stop on time).
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import mujoco
@@ -216,6 +217,9 @@ class SimBackend(ControlledBackend):
 
 
 class ArmNode:
+    PERIOD_WINDOW = 600_000
+    """Loop periods kept for ``run``'s percentiles: the last 10 minutes."""
+
     def __init__(self, backend, session: zenoh.Session, config: NodeConfig | None = None):
         self.backend = backend
         self.config = cfg = config or NodeConfig()
@@ -243,7 +247,9 @@ class ArmNode:
         self._state_seq = 0
         self._status_seq = 0
         self.ticks = 0
-        self.periods: list[float] = []
+        # The loop's latest periods (a node runs for hours: 1 kHz into a list would grow
+        # by ~100 MB an hour).
+        self.periods: deque[float] = deque(maxlen=self.PERIOD_WINDOW)
 
     # -- one tick --
 
@@ -264,7 +270,8 @@ class ArmNode:
             self._publish_status(now)
 
     def run(self, duration_s: float | None = None) -> dict:
-        """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt."""
+        """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt;
+        the period percentiles are over its last ``PERIOD_WINDOW`` ticks."""
         spin = self.config.pacing == "spin"
         # A robot that paces the loop itself (its readOnce blocks until the next state).
         robot_paced = self.backend.paced
@@ -293,7 +300,7 @@ class ArmNode:
         except KeyboardInterrupt:
             pass
         elapsed = time.monotonic() - t0
-        p = np.asarray(self.periods[1:]) * 1e3
+        p = np.asarray(self.periods)[1:] * 1e3
         return {
             "ticks": self.ticks,
             "rate_hz": self.ticks / elapsed if elapsed > 0 else 0.0,

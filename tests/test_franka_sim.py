@@ -165,8 +165,24 @@ result out of bounds is the machine's, not the node's: measured once more (the c
 skipped with the count, never passed. At or below it the bounds must hold."""
 
 
+NODE_CPU_PER_CYCLE = 0.6e-3
+"""The CPU time the node's process may use per robot cycle it answers, s. Measured 0.18-0.20
+ms in a circle on this VM (both peers, three training runs on the cores; 0.18 ms under a
+0.5-CPU quota as well). CPU time, unlike the cycles missed, is the node's own whatever the
+machine does, so a node grown too slow for the 1 kHz loop fails here rather than hiding
+behind the skip for a starved machine (a 0.7 ms busy wait added to each tick: 0.64 and 0.69
+ms, 1.5% and 1.9% of the cycles missed). 0.6 ms leaves a CPU twice as slow as this one its
+margin."""
+
+
 def _starved(lost: int, seconds: float) -> bool:
     return lost > STARVED_SHARE * seconds / 0.001
+
+
+def _cpu_seconds(pid: int) -> float:
+    """The CPU time a process has used, all its threads, user and system, s (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _lost_cycles(arm) -> int:
@@ -188,6 +204,13 @@ class Circle:
     """Robot cycles the node missed meanwhile."""
     seconds: float
     """How long that was."""
+    node_cpu: float
+    """CPU time the node's process used meanwhile, s."""
+
+    @property
+    def cpu_per_cycle(self) -> float:
+        """The node's CPU time per robot cycle it answered, s."""
+        return self.node_cpu / max(1.0, self.seconds / 0.001 - self.lost)
 
     @property
     def max_error(self) -> float:
@@ -195,10 +218,13 @@ class Circle:
 
     def __str__(self) -> str:
         error = f"largest error {self.max_error:.4f} m" if self.errors else "no error measured"
-        return f"{self.lost} robot cycles missed in {self.seconds:.1f} s ({self.mode}, {error})"
+        return (
+            f"{self.lost} robot cycles missed in {self.seconds:.1f} s, node CPU "
+            f"{self.cpu_per_cycle * 1e3:.2f} ms per cycle ({self.mode}, {error})"
+        )
 
 
-def _track_circle(arm) -> Circle:
+def _track_circle(arm, node_pid: int) -> Circle:
     """One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
 
     The circle advances per target sent, not by the clock: a client scheduled late sends the
@@ -213,7 +239,7 @@ def _track_circle(arm) -> Circle:
         return arm.mode == "tracking"
 
     _wait(tracking)
-    lost0, t0 = _lost_cycles(arm), time.monotonic()
+    lost0, t0, cpu0 = _lost_cycles(arm), time.monotonic(), _cpu_seconds(node_pid)
     errors = []
     for k in range(550):
         t = 0.02 * k
@@ -227,14 +253,15 @@ def _track_circle(arm) -> Circle:
         if arm.mode != "tracking":
             break
     lost = _lost_cycles(arm) - lost0
-    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0)
+    cpu = _cpu_seconds(node_pid) - cpu0
+    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu)
 
 
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
-    _, port = node
+    proc, port = node
     with _enabled_arm(port) as arm:
         for attempt in (1, 2):
-            c = _track_circle(arm)
+            c = _track_circle(arm, proc.pid)
             if c.mode == "fault":
                 # 20 command cycles lost in a row: on this 2-core VM the three Python processes
                 # of the loop (server, node, client) are sometimes descheduled that long.
@@ -247,6 +274,7 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
                 break  # a result of the node's own
             if attempt == 1:
                 warnings.warn(f"first circle: {c}; tracking once more", stacklevel=1)
+        assert c.cpu_per_cycle < NODE_CPU_PER_CYCLE, f"the node is too slow: {c}"
         if _starved(c.lost, c.seconds) and (c.mode == "fault" or c.max_error >= 0.01):
             pytest.skip(f"this machine took the loop's CPU twice; second circle: {c}")
         assert c.mode == "tracking", f"the node left tracking at {c.t:.1f} s: {_fault_reason(arm)}"
