@@ -296,9 +296,10 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
     base = run_config.apply_overrides(
         experiments.base_config(args.preset, args.task, args.budget), args.set
     )
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     result = experiments.run(
         base,
-        list(range(args.seeds)),
+        seeds,
         args.out,
         algos=args.algos,
         jobs=args.jobs,
@@ -307,9 +308,7 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
     if args.archive is not None:
         experiments.archive(result, args.archive)
         args.out = args.archive  # the tables of the archived copies, which must be the same
-        result = experiments.run(
-            base, list(range(args.seeds)), args.out, algos=args.algos, train=False
-        )
+        result = experiments.run(base, seeds, args.out, algos=args.algos, train=False)
     if args.json:
         print(json.dumps(result["tables"]))
     else:
@@ -555,7 +554,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     xp.add_argument("--task", default=None, help="task (default: the preset's)")
     xp.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
-    xp.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per algorithm")
+    xp.add_argument("--seeds", type=int, default=3, help="N seeds per algorithm")
+    xp.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="the seeds are S..S+N-1: more seeds for an experiment, in another --out",
+    )
     xp.add_argument("--algos", nargs="+", default=None, choices=ALGOS, help="a subset")
     xp.add_argument("--budget", type=float, default=None, help="scale every run, (0, 1]")
     xp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
