@@ -245,10 +245,12 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
     only = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert only["MoRI vs ConRFT"] == {**tables["MoRI vs ConRFT"], "mori": "not run"}
     assert sorted((out / "runs").iterdir()) == folders
-    # Seed 1 alone: not run either (the seeds are --first-seed on).
+    # --first-seed 1: seed 1 alone, which has no run.
     assert main([*argv, "--first-seed", "1", "--no-train", "--json"]) == 0
     only = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert only["MoRI vs ConRFT"]["conrft"] == "not run"
+    assert main([*argv, "--first-seed", "-1", "--no-train"]) == 2
+    assert "--first-seed" in capsys.readouterr().err
     other = dataclasses.replace(config, run=dataclasses.replace(config.run, eval_every=70))
     assert experiments.find_run(other) is None
     # ConRFT's own keys make a different ConRFT run.

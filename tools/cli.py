@@ -291,6 +291,8 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
 
     if args.archive is not None and args.archive.resolve() == args.out.resolve():
         raise ConfigError("--archive needs a folder other than --out")
+    if args.seeds < 1 or args.first_seed < 0:
+        raise ConfigError("--seeds must be at least 1 and --first-seed at least 0")
     from mori import run_config
 
     base = run_config.apply_overrides(
@@ -559,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--first-seed",
         type=int,
         default=0,
-        help="the seeds are S..S+N-1: more seeds for an experiment, in another --out",
+        help="the seeds are S..S+N-1 (to add seeds to an experiment)",
     )
     xp.add_argument("--algos", nargs="+", default=None, choices=ALGOS, help="a subset")
     xp.add_argument("--budget", type=float, default=None, help="scale every run, (0, 1]")
