@@ -28,6 +28,7 @@ import pytest
 from mori.arm_client import ZenohArm
 from mori.description import fr3_mjcf
 from mori.drivers.gripper import FrankaHandGripper
+from mori.franka_backend import FrankaBackend
 from mori.net.zenoh_session import free_port, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,8 +176,13 @@ ms, 1.5% and 1.9% of the cycles missed). 0.6 ms leaves a CPU twice as slow as th
 margin."""
 
 
+def _cycles(seconds: float) -> float:
+    """The robot's cycles in ``seconds`` (it runs at 1 kHz whether the node keeps up or not)."""
+    return seconds / FrankaBackend.dt
+
+
 def _starved(lost: int, seconds: float) -> bool:
-    return lost > STARVED_SHARE * seconds / 0.001
+    return lost > STARVED_SHARE * _cycles(seconds)
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -210,7 +216,7 @@ class Circle:
     @property
     def cpu_per_cycle(self) -> float:
         """The node's CPU time per robot cycle it answered, s."""
-        return self.node_cpu / max(1.0, self.seconds / 0.001 - self.lost)
+        return self.node_cpu / max(1.0, _cycles(self.seconds) - self.lost)
 
     @property
     def max_error(self) -> float:
