@@ -84,6 +84,9 @@ class ReplayBuffer:
         self.mc_return = np.zeros(capacity, np.float32)
         self.intervened = np.zeros(capacity, bool)
         self.expert = np.zeros(capacity, np.int8)
+        self.uid = np.zeros(capacity, np.uint32)
+        """Each row's transition id: its serial number in :class:`MoRIBuffers` (the same in
+        every buffer it joined), which fixes its BC bootstrap membership."""
         self.images = self.next_images = None
         if image_shape is not None:
             self.images = np.zeros((capacity, *image_shape), np.uint8)
@@ -95,8 +98,10 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, t: Transition) -> None:
+    def add(self, t: Transition, uid: int | None = None) -> None:
+        """Store ``t``; ``uid`` is its transition id (default: this buffer's serial number)."""
         i = self.cursor
+        self.uid[i] = (self.added if uid is None else uid) & 0xFFFFFFFF
         self.obs[i] = t.obs
         self.action[i] = t.action
         self.label[i] = t.action if t.label is None else t.label
@@ -129,6 +134,7 @@ class ReplayBuffer:
             "next_obs": self.next_obs[idx],
             "done": self.done[idx],
             "mc_return": self.mc_return[idx],
+            "uid": self.uid[idx],
         }
         if self.images is not None:
             out["images"] = self.images[idx]
@@ -148,6 +154,7 @@ class ReplayBuffer:
             "mc_return": self.mc_return[:n],
             "intervened": self.intervened[:n],
             "expert": self.expert[:n],
+            "uid": self.uid[:n],
             "meta": np.array([self.size, self.cursor, self.added, self.capacity]),
         }
         if self.images is not None:
@@ -162,6 +169,8 @@ class ReplayBuffer:
             getattr(self, key)[:size] = d[key]
         self.mc_return[:size] = d.get("mc_return", 0.0)
         self.label[:size] = d.get("label", d["action"])  # checkpoints from before labels
+        # Checkpoints from before transition ids: the row index (fixed from here on).
+        self.uid[:size] = d["uid"] if "uid" in d else np.arange(size, dtype=np.uint32)
         if self.images is not None:
             self.images[:size] = d["images"]
             self.next_images[:size] = d["next_images"]
@@ -191,12 +200,20 @@ class MoRIBuffers:
         self.offline_demo_transitions = 0
         self.intervention_transitions = 0
         self.autonomous_success_transitions = 0
+        self.transitions = 0
+        """Transitions routed so far: the next one's id (``ReplayBuffer.uid``)."""
+
+    def _next_uid(self) -> int:
+        uid = self.transitions
+        self.transitions += 1
+        return uid
 
     def add_demonstration(self, episode: list[Transition]) -> None:
         """An offline demonstration: into D_demo and D_success."""
         for t in episode:
-            self.demo.add(t)
-            self.success.add(t)
+            uid = self._next_uid()
+            self.demo.add(t, uid)
+            self.success.add(t, uid)
         self.offline_demo_transitions += len(episode)
 
     def add_online_episode(self, episode: list[Transition], success: bool) -> None:
@@ -205,13 +222,14 @@ class MoRIBuffers:
         steps that are not corrections (the device at rest while the switch holds) go to
         D_replay only: they are what happened, not what to imitate."""
         for t in episode:
-            self.replay.add(t)
+            uid = self._next_uid()
+            self.replay.add(t, uid)
             if t.intervened:
-                self.demo.add(t)
-                self.success.add(t)
+                self.demo.add(t, uid)
+                self.success.add(t, uid)
                 self.intervention_transitions += 1
             elif success and t.expert != HUMAN:
-                self.success.add(t)
+                self.success.add(t, uid)
                 self.autonomous_success_transitions += 1
 
     def _half_half(self, a: ReplayBuffer, b: ReplayBuffer, rng, n: int) -> dict[str, np.ndarray]:
@@ -258,6 +276,7 @@ class MoRIBuffers:
                 self.offline_demo_transitions,
                 self.intervention_transitions,
                 self.autonomous_success_transitions,
+                self.transitions,
             ]
         )
         return out
@@ -268,8 +287,12 @@ class MoRIBuffers:
             getattr(self, name).load_state_dict(
                 {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
             )
+        counters = [int(v) for v in d["counters"]]
+        if len(counters) == 3:  # from before transition ids: ids continue past every row
+            counters.append(sum(len(getattr(self, n)) for n in ("demo", "success", "replay")))
         (
             self.offline_demo_transitions,
             self.intervention_transitions,
             self.autonomous_success_transitions,
-        ) = (int(v) for v in d["counters"])
+            self.transitions,
+        ) = counters

@@ -185,6 +185,8 @@ class MoRILearner:
             self.spaces.obs_dim, self.spaces.action_dim, image_shape=image_shape
         )
         self.rng = np.random.default_rng(cfg.seed)
+        # Transition ids salted by the seed: each seed draws its own BC bootstrap resamples.
+        self._uid_salt = np.uint32((cfg.seed * 0x9E3779B9) & 0xFFFFFFFF)
         self._act_key = jax.random.PRNGKey(cfg.seed + 1)
         self.counters = {"episodes": 0, "env_steps": 0, "updates": 0, "offline_updates": 0}
         self._pending_updates = 0.0
@@ -263,6 +265,7 @@ class MoRILearner:
             images=d.get("images"),
             next_images=d.get("next_images"),
             mc_return=d["mc_return"],
+            uid=d["uid"] ^ self._uid_salt,
         )
 
     def _stacked(self, sampler, n: int) -> Batch:

@@ -41,6 +41,7 @@ import optax
 
 from mori.errors import ConfigError
 from mori.policies import losses
+from mori.policies.bootstrap import bootstrap_mask
 from mori.policies.networks import (
     BCEnsemble,
     CriticEnsemble,
@@ -70,7 +71,8 @@ class MoRIConfig:
     critic_ensemble: int = 2
     bc_heads: int = 5
     bc_bootstrap: float = 0.8
-    """Probability that a sample is in a BC head's bootstrap mask."""
+    """Probability that a transition is in a BC head's bootstrap resample (drawn once per
+    transition and head from the transition's id: :mod:`mori.policies.bootstrap`)."""
     cameras: int = 0
     """Number of cameras; 0 means state observations only."""
     image_size: int = 128
@@ -184,6 +186,9 @@ class Batch:
     label: jax.Array | None = None
     """(B, action_dim) the arm action BC imitates, where it differs from the executed
     ``action`` the critic learns from (DART demonstrations); None: ``action``."""
+    uid: jax.Array | None = None
+    """(B,) uint32 transition ids, which fix each transition's BC bootstrap membership
+    (required by the BC step)."""
 
     @property
     def bc_target(self) -> jax.Array:
@@ -462,13 +467,15 @@ class MoRIAgent:
         images = self._augment(rng, batch.images)
         return jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs, images))
 
-    def _bc_step(self, state: MoRIState, batch: Batch, feat, rng) -> tuple[MoRIState, dict]:
+    def _bc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
         cfg = self.config
-        mask = jax.random.bernoulli(rng, cfg.bc_bootstrap, (cfg.bc_heads, batch.obs.shape[0]))
+        if batch.uid is None:
+            raise ConfigError("the BC step needs the batch's transition ids (Batch.uid)")
+        mask = bootstrap_mask(batch.uid, cfg.bc_heads, cfg.bc_bootstrap)
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)
-            return losses.bc_loss(heads, batch.bc_target, mask.astype(jnp.float32)), heads
+            return losses.bc_loss(heads, batch.bc_target, mask), heads
 
         (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
         state = self._apply(state, "bc", grads)
@@ -606,15 +613,16 @@ class MoRIAgent:
 
     def _offline_update(self, state: MoRIState, demo: Batch) -> tuple[MoRIState, dict]:
         """Stage I: BC, DBC, critic and AWAC actor on a D_demo batch; the gate untouched."""
-        rng, k_c, k_f, k_bc, k_aw = jax.random.split(state.rng, 5)
+        # Every key is used once; the first is carried to the next update and used by none.
+        rng, k_c, k_f, k_g, k_aw = jax.random.split(state.rng, 5)
         state = state.replace(rng=rng)
         demo = self._normalized_batch(state, demo)
         state, m_c = self._critic_step(state, demo, k_c)
         feat = self._detached_features(state, demo, k_f)
-        state, m_bc = self._bc_step(state, demo, feat, k_bc)
+        state, m_bc = self._bc_step(state, demo, feat)
         m_bc.pop("_sigma_bc")
         if self.config.gripper_learner == "dqn":
-            state, m_g = self._dqn_step(state, demo, feat, k_f)
+            state, m_g = self._dqn_step(state, demo, feat, k_g)
         else:
             state, m_g = self._dbc_step(state, demo, feat)
         state, m_a = self._awac_step(state, demo, feat, k_aw)
@@ -628,29 +636,29 @@ class MoRIAgent:
         With utd > 1 the D_rl batch is split into utd minibatches, one per critic step.
         """
         cfg = self.config
-        rng, k_f, k_bc, k_sac, k_fb = jax.random.split(state.rng, 5)
+        # Every key is used once; the first is carried to the next update and used by none.
+        rng, k_c, k_f, k_g, k_sac, k_fb = jax.random.split(state.rng, 6)
         state = state.replace(rng=rng)
         bc_batch = self._normalized_batch(state, bc_batch)
         rl_batch = self._normalized_batch(state, rl_batch)
         if cfg.utd == 1:
-            state, m_c = self._critic_step(state, rl_batch, jax.random.fold_in(rng, 1))
+            state, m_c = self._critic_step(state, rl_batch, k_c)
         else:
             minis = jax.tree.map(
                 lambda x: x.reshape(cfg.utd, x.shape[0] // cfg.utd, *x.shape[1:]), rl_batch
             )
-
-            def body(s, inp):
-                mini, i = inp
-                return self._critic_step(s, mini, jax.random.fold_in(rng, i))
-
-            state, m_cs = jax.lax.scan(body, state, (minis, jnp.arange(cfg.utd)))
+            state, m_cs = jax.lax.scan(
+                lambda s, inp: self._critic_step(s, *inp),
+                state,
+                (minis, jax.random.split(k_c, cfg.utd)),
+            )
             m_c = jax.tree.map(lambda x: x[-1], m_cs)
         feat_rl = self._detached_features(state, rl_batch, k_f)
         state, m_a = self._sac_step(state, rl_batch, feat_rl, k_sac)
         feat_bc = self._detached_features(state, bc_batch, k_fb)
-        state, m_bc = self._bc_step(state, bc_batch, feat_bc, k_bc)
+        state, m_bc = self._bc_step(state, bc_batch, feat_bc)
         if cfg.gripper_learner == "dqn":  # TD on D_rl, where the rewards are
-            state, m_g = self._dqn_step(state, rl_batch, feat_rl, k_f)
+            state, m_g = self._dqn_step(state, rl_batch, feat_rl, k_g)
         else:
             state, m_g = self._dbc_step(state, bc_batch, feat_bc)
         state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_sigma_bc"))

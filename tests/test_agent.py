@@ -37,6 +37,7 @@ def _batch(seed: int) -> Batch:
         reward=jnp.asarray(r.uniform(size=B), f),
         next_obs=jnp.asarray(r.normal(size=(B, OBS)), f),
         done=jnp.asarray(r.uniform(size=B) < 0.1, f),
+        uid=jnp.arange(seed * B, (seed + 1) * B, dtype=jnp.uint32),
     )
 
 
@@ -189,7 +190,7 @@ def test_camera_encoder_learns_from_the_critic_only():
     # The actor, BC, DBC and gate read detached features: their steps leave the encoder alone.
     feat = agent._detached_features(new, batch, jax.random.PRNGKey(2))
     assert feat.shape == (B, OBS + 2 * 64)
-    newer, _ = jax.jit(agent._bc_step)(new, batch, feat, jax.random.PRNGKey(3))
+    newer, _ = jax.jit(agent._bc_step)(new, batch, feat)
     assert _same(new.params["encoder"], newer.params["encoder"])
     out = agent.act(newer.params, batch.obs[:1], jax.random.PRNGKey(0), images[:1])
     assert out.action.shape == (1, ACT)

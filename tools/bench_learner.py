@@ -33,6 +33,7 @@ def _batches(n: int, seed: int):
         reward=jnp.asarray(r.uniform(size=(n, BATCH)) < 0.1, f),
         next_obs=jnp.asarray(r.normal(size=(n, BATCH, OBS_DIM)), f),
         done=jnp.asarray(r.uniform(size=(n, BATCH)) < 0.05, f),
+        uid=jnp.asarray(r.integers(0, 2**32, (n, BATCH)), jnp.uint32),
     )
 
 
