@@ -161,10 +161,29 @@ class ReplayBuffer:
             d["images"], d["next_images"] = self.images[:n], self.next_images[:n]
         return d
 
+    def check_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Raise ConfigError unless ``d`` is a state of this buffer (before anything changes)."""
+        required = ["meta", "obs", "action", "reward", "next_obs", "done", "intervened", "expert"]
+        if self.images is not None:
+            required += ["images", "next_images"]
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise ConfigError(f"the buffer state lacks {missing}")
+        if np.shape(d["meta"]) != (4,):
+            raise ConfigError("the buffer state's meta is not (size, cursor, added, capacity)")
+        size, cursor, _added, capacity = (int(v) for v in d["meta"])
+        if capacity != self.capacity or not 0 <= size <= capacity or not 0 <= cursor < capacity:
+            raise ConfigError("checkpointed buffer does not match this buffer's capacity")
+        for key in [*required[1:], "label", "mc_return", "uid"]:
+            if key in d and np.shape(d[key]) != (size, *getattr(self, key).shape[1:]):
+                raise ConfigError(
+                    f"checkpointed buffer's {key!r} is {np.shape(d[key])}, this buffer holds "
+                    f"{(size, *getattr(self, key).shape[1:])}"
+                )
+
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
-        size, cursor, added, capacity = (int(v) for v in d["meta"])
-        if capacity != self.capacity or d["obs"].shape != (size, *self.obs.shape[1:]):
-            raise ConfigError("checkpointed buffer does not match this buffer's shape")
+        self.check_state_dict(d)
+        size, cursor, added, _capacity = (int(v) for v in d["meta"])
         for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
             getattr(self, key)[:size] = d[key]
         self.mc_return[:size] = d.get("mc_return", 0.0)
@@ -282,11 +301,16 @@ class MoRIBuffers:
         return out
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+        """Load ``d`` (a :meth:`state_dict`); a ConfigError leaves the buffers as they were."""
+        parts = {}
         for name in ("demo", "success", "replay"):
             prefix = f"{name}/"
-            getattr(self, name).load_state_dict(
-                {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
-            )
+            parts[name] = {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
+            getattr(self, name).check_state_dict(parts[name])
+        if "counters" not in d or np.shape(d["counters"]) not in ((3,), (4,)):
+            raise ConfigError("the buffers' state lacks its counters")
+        for name, part in parts.items():
+            getattr(self, name).load_state_dict(part)
         counters = [int(v) for v in d["counters"]]
         if len(counters) == 3:  # from before transition ids: ids continue past every row
             counters.append(sum(len(getattr(self, n)) for n in ("demo", "success", "replay")))

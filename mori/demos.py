@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,13 +95,25 @@ def save_demos(path: Path, episodes: list[list[RawStep]], *, env: gym.Env, name:
 
 
 def load_demos(path: Path) -> tuple[dict, list[list[RawStep]]]:
-    """(meta, episodes) of a demonstration file."""
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise ConfigError(f"{path} is not a {FORMAT} v{VERSION} file")
-        keys = meta["obs_keys"]
-        data = {k: z[k] for k in z.files if k != "meta"}
+    """(meta, episodes) of a demonstration file; a file that is not one, or whose arrays
+    disagree in length or hold non-finite values, is a ConfigError that names it."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "meta" not in z.files:
+                raise ConfigError(f"{path} is not a {FORMAT} file (no meta)")
+            meta = json.loads(str(z["meta"]))
+            data = {k: z[k] for k in z.files if k != "meta"}
+    except ConfigError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise ConfigError(
+            f"{path}: not a readable {FORMAT} file ({type(exc).__name__}): cut short or damaged"
+        ) from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise ConfigError(f"{path} is not a {FORMAT} v{VERSION} file")
+    keys = meta.get("obs_keys")
+    _check_arrays(path, data, keys)
 
     def obs_at(prefix: str, i: int):
         if keys is None:
@@ -125,6 +139,69 @@ def load_demos(path: Path) -> tuple[dict, list[list[RawStep]]]:
             ]
         )
     return meta, episodes
+
+
+def _check_arrays(path: Path, data: dict[str, np.ndarray], keys: list[str] | None) -> None:
+    obs_names = (
+        ["obs", "next_obs"]
+        if keys is None
+        else [f"{p}/{k}" for p in ("obs", "next_obs") for k in keys]
+    )
+    names = [*obs_names, "action", "reward", "terminated", "truncated", "intervened", "episode"]
+    missing = [k for k in names if k not in data]
+    if missing:
+        raise ConfigError(f"{path}: the arrays {missing} are missing")
+    n = len(data["action"])
+    if n == 0 or data["action"].ndim != 2:
+        raise ConfigError(f"{path}: 'action' must be (N, action_dim) with N >= 1")
+    for k in [*names, *(["executed"] if "executed" in data else [])]:
+        if len(data[k]) != n:
+            raise ConfigError(f"{path}: {k!r} has {len(data[k])} rows, 'action' has {n}")
+    if "executed" in data and data["executed"].shape != data["action"].shape:
+        raise ConfigError(
+            f"{path}: 'executed' is {data['executed'].shape}, 'action' is {data['action'].shape}"
+        )
+    for k in [*obs_names, "action", "reward", *(["executed"] if "executed" in data else [])]:
+        if not np.issubdtype(data[k].dtype, np.number) or not np.all(np.isfinite(data[k])):
+            raise ConfigError(f"{path}: {k!r} holds non-finite or non-numeric values")
+
+
+def check_demos_fit(path: Path, episodes: list[list[RawStep]], env: gym.Env) -> None:
+    """ConfigError unless the demonstrations' observations and actions fit ``env``'s spaces
+    (shapes, and actions within the action Box: the learner would clip anything else)."""
+    space, act_space = env.observation_space, env.action_space
+    first = episodes[0][0]
+    if isinstance(space, gym.spaces.Dict):
+        if not isinstance(first.obs, dict) or set(first.obs) != set(space.spaces):
+            got = sorted(first.obs) if isinstance(first.obs, dict) else "one array"
+            raise ConfigError(
+                f"{path}: observations have keys {got}, the environment {sorted(space.spaces)}"
+            )
+        for k, sub in space.spaces.items():
+            if np.shape(first.obs[k]) != sub.shape:
+                raise ConfigError(
+                    f"{path}: observation {k!r} is {np.shape(first.obs[k])}, the environment's "
+                    f"is {sub.shape}"
+                )
+    elif np.shape(first.obs) != space.shape:
+        raise ConfigError(
+            f"{path}: observations are {np.shape(first.obs)}, the environment's are {space.shape}"
+        )
+    actions = np.stack([s.action for ep in episodes for s in ep])
+    if actions.shape[1:] != act_space.shape:
+        raise ConfigError(
+            f"{path}: actions are {actions.shape[1:]}, the environment's are {act_space.shape}"
+        )
+    executed = [s.executed for ep in episodes for s in ep if s.executed is not None]
+    both = np.concatenate([actions, *([np.stack(executed)] if executed else [])])
+    margin = 1e-3 * (act_space.high - act_space.low)
+    outside = (both < act_space.low - margin) | (both > act_space.high + margin)
+    if np.any(outside):
+        worst = float(np.max(np.abs(both[np.any(outside, axis=1)])))
+        raise ConfigError(
+            f"{path}: {int(np.any(outside, axis=1).sum())} actions lie outside the environment's "
+            f"action space (largest |a| {worst:.3g}; bounds {act_space.low} .. {act_space.high})"
+        )
 
 
 class ExecutionNoise:

@@ -1,8 +1,8 @@
 """MCAP episode logs: every policy step, expert switch and intervention, crash-safe.
 
 One file per episode, written with the official ``mcap`` library by a writer thread (callers
-only enqueue), flushed to disk every ``flush_s`` (a chunk per flush), so a killed run loses at
-most the last ``flush_s`` of an episode; :func:`read_log` reads a truncated file up to the cut.
+only enqueue), flushed to disk on a ``flush_s`` deadline (a chunk per flush), so a killed run
+loses at most the last 0.5 s of an episode; :func:`read_log` reads a truncated file up to the cut.
 
 Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
 
@@ -145,10 +145,30 @@ def _plain(value: Any) -> Any:
     return value
 
 
-class EpisodeLog:
-    """Writes one episode's MCAP file from a background thread."""
+def episode_log_path(logs: Path, episode: int) -> Path:
+    """``logs/episode-<episode>.mcap``, free: a file already there (the log of a killed run's
+    episode, which a resumed run plays again) is kept as ``logs/killed/episode-<episode>.mcap``
+    (``-<k>`` added for a second kill)."""
+    path = Path(logs) / f"episode-{episode:05d}.mcap"
+    if path.exists():
+        killed = path.parent / "killed"
+        killed.mkdir(parents=True, exist_ok=True)
+        target, k = killed / path.name, 1
+        while target.exists():
+            target, k = killed / f"{path.stem}-{k}{path.suffix}", k + 1
+        path.rename(target)
+    return path
 
-    def __init__(self, path: Path, *, flush_s: float = 0.5, chunk_size: int = 256 * 1024):
+
+class EpisodeLog:
+    """Writes one episode's MCAP file from a background thread.
+
+    The file is flushed on a ``flush_s`` deadline, whether or not messages arrive: a kill loses
+    at most the messages of the last ``flush_s`` plus the time a flush takes. The default 0.4 s
+    keeps that within the documented 0.5 s with room for the flush and thread scheduling.
+    """
+
+    def __init__(self, path: Path, *, flush_s: float = 0.4, chunk_size: int = 256 * 1024):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
@@ -194,10 +214,11 @@ class EpisodeLog:
         )
 
     def _run(self) -> None:
-        last_flush = time.monotonic()
+        # Flush on a deadline, not on a poll: a message waits at most flush_s to reach the disk.
+        next_flush = time.monotonic() + self._flush_s
         while True:
             try:
-                item = self._queue.get(timeout=self._flush_s / 2)
+                item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
             except queue.Empty:
                 item = ()
             if item is None:
@@ -209,9 +230,9 @@ class EpisodeLog:
                 )
                 self._seq += 1
                 self.written += 1
-            if time.monotonic() - last_flush >= self._flush_s:
+            if time.monotonic() >= next_flush:
                 self._writer.flush()
-                last_flush = time.monotonic()
+                next_flush = time.monotonic() + self._flush_s
         self._writer.finish()
         self._file.close()
 

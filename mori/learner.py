@@ -20,7 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from mori.buffers import HUMAN, MoRIBuffers, Transition, with_mc_returns
-from mori.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from mori.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.errors import ConfigError
 from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
@@ -234,7 +239,7 @@ class MoRILearner:
         With execution noise recorded, the critic learns from the executed action (what led to
         the next state) and BC imitates the demonstrator's clean one.
         """
-        from mori.demos import load_demos
+        from mori.demos import check_demos_fit, load_demos
 
         def transition(s):
             if s.executed is None:
@@ -244,6 +249,7 @@ class MoRILearner:
             )
 
         _, episodes = load_demos(path)
+        check_demos_fit(path, episodes, self.env)
         self.add_demonstrations([[transition(s) for s in episode] for episode in episodes])
         return len(episodes)
 
@@ -526,10 +532,26 @@ class MoRILearner:
         """Restore the newest checkpoint in ``directory``; returns its path."""
         path = latest_checkpoint(directory)
         state, buffers, meta = load_checkpoint(path, self.state)
+        try:
+            counters = {k: int(meta["counters"][k]) for k in self.counters}
+            pending = float(meta["pending_updates"])
+            act_key = jnp.asarray(np.array(meta["act_key"], dtype=np.uint32))
+            rng = np.random.default_rng()
+            rng.bit_generator.state = meta["np_rng"]
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise CheckpointError(
+                f"{path / 'meta.json'}: a field is missing or malformed ({type(exc).__name__}: "
+                f"{exc})"
+            ) from exc
+        try:
+            self.buffers.load_state_dict(buffers)  # checked whole before anything changes
+        except ConfigError as exc:
+            raise CheckpointError(
+                f"{path / 'buffers.npz'}: does not hold this learner's buffers ({exc})"
+            ) from exc
         self.state = state
-        self.buffers.load_state_dict(buffers)
-        self.counters = dict(meta["counters"])
-        self._pending_updates = float(meta["pending_updates"])
-        self.rng.bit_generator.state = meta["np_rng"]
-        self._act_key = jnp.asarray(np.array(meta["act_key"], dtype=np.uint32))
+        self.counters = counters
+        self._pending_updates = pending
+        self.rng.bit_generator.state = rng.bit_generator.state
+        self._act_key = act_key
         return path

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from mori import run_config
-from mori.checkpoint import CheckpointError
+from mori.checkpoint import NoCheckpointError
 from mori.env import Fr3Env
-from mori.episode_log import EpisodeLog
+from mori.episode_log import EpisodeLog, episode_log_path
 from mori.errors import ConfigError
 from mori.intervention import InterventionWrapper, SpacemouseReceiver
 from mori.learner import EVAL_SEED, MoRILearner
@@ -163,6 +163,16 @@ def steps_to_success(history: list[dict], success: float) -> int | None:
     return next((m["env_steps"] for m in evals if m["success_rate"] >= success), None)
 
 
+def _last_eval_boundary(history: list[dict], eval_every: int) -> int:
+    """The Stage II step count whose periodic evaluation was recorded last (0: none yet).
+    Records from before ``boundary`` was written are placed by their step count."""
+    evals = [m for m in history if m["kind"] == "eval"]
+    if not evals:
+        return 0
+    last = evals[-1]
+    return int(last.get("boundary", last["env_steps"] // eval_every * eval_every))
+
+
 def _train_seconds(history: list[dict]) -> float:
     """Wall time spent in Stage I and Stage II episodes, over every (resumed) session."""
     return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
@@ -197,7 +207,24 @@ def train(
             learner, config, run_dir, metrics, resume=resume
         )
         bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
-        next_eval = (learner.counters["env_steps"] // r.eval_every + 1) * r.eval_every
+        # The next evaluation is the one after the last that was recorded: one a kill
+        # interrupted is made on resume (its boundary is already passed).
+        next_eval = _last_eval_boundary(history, r.eval_every) + r.eval_every
+
+        def evaluate_if_due() -> None:
+            nonlocal next_eval
+            if learner.counters["env_steps"] < next_eval:
+                return
+            ev = _evaluate(learner, env, r.eval_episodes, force)
+            metrics.write("eval", env_steps=learner.counters["env_steps"], boundary=next_eval, **ev)
+            bar.write(
+                f"eval at {learner.counters['env_steps']} steps: success "
+                f"{ev['success_rate']:.2f}, length {ev['episode_length']:.0f}"
+            )
+            next_eval += r.eval_every
+
+        if learner.counters["episodes"] > 0:
+            evaluate_if_due()
         episodes_now = 0
         recent: list[bool] = [bool(m["success"]) for m in history if m["kind"] == "episode"]
         while learner.counters["env_steps"] < r.env_steps:
@@ -207,9 +234,7 @@ def train(
             ep = learner.counters["episodes"]
             t0 = time.perf_counter()
             updates0 = learner.counters["updates"]
-            log = (
-                EpisodeLog(run_dir / "logs" / f"episode-{ep:05d}.mcap") if r.log_episodes else None
-            )
+            log = EpisodeLog(episode_log_path(run_dir / "logs", ep)) if r.log_episodes else None
             person = env.human  # the simulated human, None on a real spacemouse
             reasons0 = dict(person.reasons) if person is not None else {}
             try:
@@ -247,14 +272,7 @@ def train(
                 human_steps=result.interventions,
                 ups=f"{ups:.0f}",
             )
-            if learner.counters["env_steps"] >= next_eval:
-                ev = _evaluate(learner, env, r.eval_episodes, force)
-                metrics.write("eval", env_steps=learner.counters["env_steps"], **ev)
-                bar.write(
-                    f"eval at {learner.counters['env_steps']} steps: success "
-                    f"{ev['success_rate']:.2f}, length {ev['episode_length']:.0f}"
-                )
-                next_eval += r.eval_every
+            evaluate_if_due()
         bar.close()
         report = final_report(learner, env, config, metrics, train_s)
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
@@ -285,8 +303,8 @@ def restore_or_pretrain(
         try:
             learner.restore(ckpt_dir)
             return 0.0
-        except CheckpointError:
-            pass  # killed before Stage I finished: start it again
+        except NoCheckpointError:
+            pass  # killed before Stage I's checkpoint: start it again
     demos = run_dir / "demos.npz"
     if not demos.exists():
         _record_demos(config, demos)
@@ -313,6 +331,9 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
         src = Path(config.run.demos_file)
         if not src.exists():
             raise ConfigError(f"run.demos_file {src} does not exist")
+        from mori.demos import load_demos
+
+        load_demos(src)  # a bad file is named as the user gave it, not as the run's copy
         shutil.copyfile(src, out)
         return
     from mori.tools.env_commands import record_demos

@@ -219,9 +219,13 @@ def preset_path(name_or_path: str) -> Path:
 
 def load(path: Path, base: TrainConfig | None = None) -> TrainConfig:
     try:
-        data = tomllib.loads(Path(path).read_text())
+        data = tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): not a TOML file") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
     return apply(base or TrainConfig(), data, where=str(path))
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from mori.actor_learner import ActorClient, LearnerService
 from mori.env import Fr3Env
-from mori.episode_log import EpisodeLog
+from mori.episode_log import EpisodeLog, episode_log_path
 from mori.errors import ConfigError
 from mori.learner import MoRILearner
 from mori.net.codec import EpisodeMsg
@@ -159,7 +159,7 @@ def run_actor(
                 while steps < r.env_steps and not client.params.final:
                     t0 = time.perf_counter()
                     log = (
-                        EpisodeLog(run_dir / "logs" / f"episode-{episode:05d}.mcap")
+                        EpisodeLog(episode_log_path(run_dir / "logs", episode))
                         if r.log_episodes
                         else None
                     )

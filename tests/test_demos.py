@@ -93,3 +93,48 @@ def test_the_critic_learns_from_the_executed_action_and_bc_from_the_clean_label(
     clean, _ = record(env, None, 1, seed=1, only_successes=False, make_policy=make)
     _, again = load_demos(save_demos(tmp_path / "clean.npz", clean, env=env, name="pointmass"))
     assert all(s.executed is None for s in again[0])
+
+
+def _corrupt(path, out, change):
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    change(arrays)
+    np.savez(out, **arrays)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda a: a.update(obs=a["obs"][:, :4]), r"observations are \(4,\)"),
+        (lambda a: a.update(action=a["action"][:, :2]), r"actions are \(2,\)"),
+        (lambda a: a.update(reward=a["reward"][:-1]), "'reward' has"),
+        (lambda a: a["obs"].__setitem__((0, 0), np.nan), "'obs' holds non-finite"),
+        (lambda a: a["action"].__setitem__((1, 0), 1e6), "outside the environment's action"),
+        (lambda a: a.pop("episode"), r"\['episode'\] are missing"),
+        (lambda a: a.update(meta=np.array("{not json")), "not a readable mori-demos file"),
+    ],
+)
+def test_a_bad_demonstration_file_is_an_error_that_names_it(tmp_path, change, message):
+    from mori.demos import save_demos
+    from mori.learner import LearnerConfig, MoRILearner
+    from mori.policies.agent import MoRIConfig
+
+    env = PointMassGrasp()
+    rng = np.random.default_rng(0)
+    episodes, _ = record(
+        env, lambda _e, obs: scripted_action(obs, rng, 0.0), 2, seed=1, only_successes=False
+    )
+    good = save_demos(tmp_path / "good.npz", episodes, env=env, name="pointmass")
+    bad = _corrupt(good, tmp_path / "bad.npz", change)
+    learner = MoRILearner(
+        env, LearnerConfig(agent=MoRIConfig(hidden=(16,), gate_hidden=(8,)), gripper_index=-1)
+    )
+    with pytest.raises(ConfigError, match=message) as err:
+        learner.add_demonstration_file(bad)
+    assert str(bad) in str(err.value) and len(learner.buffers.demo) == 0
+    (tmp_path / "noise.npz").write_bytes(np.random.default_rng(1).bytes(4096))
+    with pytest.raises(ConfigError, match=r"noise\.npz: not a readable"):
+        learner.add_demonstration_file(tmp_path / "noise.npz")
+    learner.add_demonstration_file(good)  # the good one still loads
+    assert len(learner.buffers.demo) == sum(len(e) for e in episodes)

@@ -114,18 +114,19 @@ WRITER = textwrap.dedent(
     import sys, time
     import numpy as np
     from mori.episode_log import EpisodeLog
-    log = EpisodeLog(sys.argv[1], flush_s=0.2)
+    log = EpisodeLog(sys.argv[1])  # the default flush deadline
     i = 0
     while True:
         log.write("/mori/step", {"step": i, "sent": time.monotonic()})
         print(i, time.monotonic(), flush=True)
         i += 1
-        time.sleep(0.01)
+        # Steps at 60 Hz, and every 10th a 0.3 s pause, as the learner's updates make.
+        time.sleep(0.3 if i % 10 == 0 else 1 / 60)
     """
 )
 
 
-def test_a_killed_writer_loses_at_most_the_last_second(tmp_path):
+def test_a_killed_writer_loses_at_most_the_last_half_second(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-P", "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
@@ -144,7 +145,7 @@ def test_a_killed_writer_loses_at_most_the_last_second(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     steps = [m["step"] for m in read_log(path)["/mori/step"]]
-    must_have = [i for i, t in sent if t < kill_time - 1.0]
+    must_have = [i for i, t in sent if t < kill_time - 0.5]  # the documented bound
     assert must_have and set(must_have) <= set(steps)
     assert steps == list(range(len(steps)))  # in order, nothing invented
 
@@ -211,3 +212,25 @@ def test_a_logged_learner_episode_on_the_fr3_analyses_like_the_episode_in_memory
     assert replayed["initial_qpos_err"] == 0.0
     assert replayed["max_tcp_deviation_m"] < 1e-6
     assert replayed["steps"] == result.length
+
+
+def test_every_message_reaches_the_disk_within_half_a_second(tmp_path):
+    """The flush schedule itself: each message's wait from ``write`` to the first flush after
+    it, with messages 0.48 s apart (a poll-driven flush let such a message wait ~0.75 s)."""
+    log = EpisodeLog(tmp_path / "timed.mcap")
+    flushes: list[float] = []
+    flush = log._writer.flush
+
+    def timed_flush():
+        flush()
+        flushes.append(time.monotonic())
+
+    log._writer.flush = timed_flush
+    written = []
+    for i in range(8):
+        written.append(time.monotonic())
+        log.write("/mori/step", {"step": i})
+        time.sleep(0.48)
+    log.close()
+    waits = [min(f for f in flushes if f >= t) - t for t in written]
+    assert max(waits) <= 0.5, waits

@@ -4,15 +4,20 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from collections import Counter
 
+import flax.serialization
+import jax
+import numpy as np
 import pytest
 
 from mori import experiments, run_config
+from mori.checkpoint import latest_checkpoint
 from mori.episode_log import read_log
 from mori.errors import ConfigError
 from mori.tools.cli import build_parser, main, resolve_train_config
@@ -131,8 +136,11 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # The killed episode was run again, not counted twice; nothing was skipped.
     assert episodes == list(range(report["episodes"]))
     assert [m["kind"] for m in lines].count("stage1") == 1
-    logs = {p.name for p in (run / "logs").iterdir()}
+    logs = {p.name for p in (run / "logs").glob("*.mcap")}
     assert logs == {f"episode-{k:05d}.mcap" for k in episodes}
+    # The killed episode's log is kept beside the one its re-run wrote.
+    killed = [p.name for p in (run / "logs" / "killed").iterdir()]
+    assert len(killed) == 1 and killed[0] in logs
     assert (run / "plots" / "learning_curve.png").exists() and (run / "report.json").exists()
     assert 0.0 <= report["demo_ratio"] and 0.0 <= report["deterministic"]["success_rate"] <= 1.0
     assert main(["eval", str(run), "--episodes", "1", "--json"]) == 0
@@ -202,6 +210,32 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     )
     assert logged and set(logged) <= {"stuck", "drift", "gripper", "tilt", "workspace"}
     assert all(logged[k] <= counted[k] for k in logged)
+    # Damaged files of a run: one line that names the file and says what is wrong, exit 2.
+    ckpt = latest_checkpoint(run / "checkpoints").relative_to(run)
+    nan_state = flax.serialization.msgpack_serialize(
+        jax.tree.map(
+            lambda x: (
+                np.full(np.shape(x), np.nan, np.asarray(x).dtype)
+                if np.issubdtype(np.asarray(x).dtype, np.floating)
+                else np.asarray(x)
+            ),
+            flax.serialization.msgpack_restore((run / ckpt / "state.msgpack").read_bytes()),
+        )
+    )
+    for file, content, message in [
+        (ckpt / "state.msgpack", os.urandom(4096), "not a readable parameter file"),
+        (ckpt / "state.msgpack", nan_state, "non-finite"),
+        (ckpt / "buffers.npz", b"PK\x03\x04cut", "cannot be read"),
+        (ckpt / "meta.json", b"{garbage", "not readable JSON"),
+        ("config.toml", b'[run]\ntask = "\xff\xfe"\n', "not UTF-8"),
+    ]:
+        damaged = tmp_path / "damaged"
+        shutil.rmtree(damaged, ignore_errors=True)
+        shutil.copytree(run, damaged)
+        (damaged / file).write_bytes(content)
+        assert main(["eval", str(damaged), "--episodes", "1"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(damaged / file) in err and message in err
 
 
 @pytest.mark.slow
@@ -338,3 +372,29 @@ def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():
     line = next(x for x in text.splitlines() if "pooled over seeds" in x)
     assert line.startswith("Final deterministic successes pooled over seeds: mori 55/60, bc 45/60")
     assert text.index(f"## {title}") < text.index(line)
+
+
+@pytest.mark.slow
+def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
+    from mori.pipeline import train
+
+    config = resolve_train_config(build_parser().parse_args(["train", *TINY]))
+    run = tmp_path / "run"
+    train(config, run, progress=False, max_episodes=1)
+
+    def evals():
+        lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        return [m for m in lines if m["kind"] == "eval"]
+
+    while not evals():  # one episode a session, until one crosses the first boundary
+        train(config, run, resume=True, progress=False, max_episodes=1)
+    (first,) = evals()
+    assert first["boundary"] == 60 and first["env_steps"] >= 60
+    # Killed during that evaluation: the checkpoint after the episode is there, the record not.
+    kept = [x for x in (run / "metrics.jsonl").read_text().splitlines() if '"eval"' not in x]
+    (run / "metrics.jsonl").write_text("\n".join(kept) + "\n")
+    stopped = train(config, run, resume=True, progress=False, max_episodes=0)
+    (again,) = evals()
+    assert again["boundary"] == 60 and again["env_steps"] == first["env_steps"]
+    assert stopped["env_steps"] == first["env_steps"]  # no episode ran before it
+    assert again["success_rate"] == first["success_rate"]  # the same checkpoint, same seeds
