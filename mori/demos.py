@@ -242,12 +242,15 @@ def record(
     max_attempts: int | None = None,
     make_policy: Callable[[int], Callable] | None = None,
     execution_noise: ExecutionNoise | None = None,
+    success_key: str = "is_success",
 ) -> tuple[list[list[RawStep]], int]:
     """Roll out ``n`` episodes (successful ones only, by default); returns (episodes, attempts).
 
     ``make_policy(episode_seed)`` builds a fresh policy per episode (a scripted expert with its
     own state); otherwise ``policy(env, obs)`` is called every step. With ``execution_noise``
-    the disturbed action is executed and the policy's own action is stored.
+    the disturbed action is executed and the policy's own action is stored. With
+    ``only_successes`` an episode is kept when its last ``info[success_key]`` is true; an
+    environment that never reports that key is an error, not a recording that keeps nothing.
     """
     episodes: list[list[RawStep]] = []
     attempts = 0
@@ -280,6 +283,12 @@ def record(
             obs = nxt
             if term or trunc:
                 break
-        if not only_successes or info.get("is_success", False):
+        if only_successes and success_key not in info:
+            raise ConfigError(
+                f"the environment's info has no {success_key!r} at the end of an episode (it "
+                f"has {sorted(info)}): give record() the success_key it reports, or "
+                "only_successes=False"
+            )
+        if not only_successes or info[success_key]:
             episodes.append(steps)
     return episodes, attempts

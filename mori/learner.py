@@ -29,7 +29,7 @@ from mori.checkpoint import (
 from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.errors import ConfigError
 from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
-from mori.policies.gripper import command_to_mode, mode_to_command
+from mori.policies.gripper import GripperMap
 
 Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
 """(raw observation, proposed env action) -> the human's env action, or None to let it be."""
@@ -45,7 +45,18 @@ class LearnerConfig:
     gripper_index: int | None = -1
     """Action dimension that is the gripper command; None for an arm-only action."""
     gripper_threshold: float = 0.5
-    """|command| at or above which a gripper command is open (+) or close (-)."""
+    """How far (a fraction of the way) from the hold command toward open or close a recorded
+    gripper command must lie to count as that mode."""
+    gripper_close: str = "low"
+    """Which bound of the gripper dimension closes the gripper: low (the FR3 tasks: -1 closes,
+    +1 opens) or high (an environment whose command grows toward closing)."""
+    gripper_commands: tuple[float, float, float] | None = None
+    """The commands executed for open, hold and close, in the environment's units (e.g.
+    (0, 1, 2) for a gripper dimension that takes 0 = open, 1 = hold, 2 = close); None: the
+    dimension's bounds and their midpoint, as ``gripper_close`` orders them."""
+    success_key: str = "is_success"
+    """The ``info`` key whose value says an episode succeeded (gymnasium's ``is_success`` by
+    default); without it in ``info``, a positive terminal reward is a success."""
     batch_size: int = 256
     offline_iterations: int = 2000
     """N_offline: Stage I iterations on D_demo."""
@@ -70,14 +81,28 @@ class LearnerConfig:
             raise ConfigError("updates_per_step must be >= 0")
         if not self.obs_std_floor > 0:
             raise ConfigError("obs_std_floor must be > 0")
+        if self.gripper_close not in ("low", "high"):
+            raise ConfigError(f"gripper_close must be low or high, got {self.gripper_close!r}")
+        if not 0 < self.gripper_threshold <= 1:
+            raise ConfigError("gripper_threshold must be in (0, 1]")
+        if self.gripper_commands is not None and len(self.gripper_commands) != 3:
+            raise ConfigError("gripper_commands must be three numbers: open, hold, close")
+        if not self.success_key:
+            raise ConfigError("success_key must name an info key")
 
 
 class SpaceAdapter:
     """Flattens observations and normalises actions of a gymnasium environment."""
 
     def __init__(
-        self, observation_space: gym.Space, action_space: gym.Space, gripper_index: int | None
+        self,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        gripper_index: int | None,
+        gripper: GripperMap | None = None,
     ) -> None:
+        """``gripper``: the gripper dimension's modes in env units (default: its bounds, low
+        closes, high opens)."""
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ConfigError(f"the action space must be a 1-D Box, got {action_space}")
         if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
@@ -88,6 +113,16 @@ class SpaceAdapter:
         self.gripper_index = None if gripper_index is None else gripper_index % n
         self.arm_idx = np.array([i for i in range(n) if i != self.gripper_index])
         self.action_dim = n
+        self.gripper = None
+        if self.gripper_index is not None:
+            g = self.gripper_index
+            self.gripper = gripper or GripperMap.of_bounds(self.low[g], self.high[g])
+            lo, hi = self.low[g], self.high[g]
+            if np.any(self.gripper.commands < lo) or np.any(self.gripper.commands > hi):
+                raise ConfigError(
+                    f"gripper commands {self.gripper.commands.tolist()} lie outside the gripper "
+                    f"dimension's bounds [{lo}, {hi}]"
+                )
         if isinstance(observation_space, gym.spaces.Box):
             self.keys: list[str] | None = None
             self.image_keys: list[str] = []
@@ -136,16 +171,28 @@ class SpaceAdapter:
         """Normalised full action from the arm action and a gripper mode."""
         a = np.zeros(self.action_dim, np.float32)
         a[self.arm_idx] = arm
-        if self.gripper_index is not None:
-            a[self.gripper_index] = mode_to_command(gripper_mode)
+        if self.gripper is not None:
+            g = self.gripper_index
+            command = self.gripper.command(gripper_mode)
+            a[g] = 2.0 * (command - self.low[g]) / (self.high[g] - self.low[g]) - 1.0
         return a
 
+    def gripper_modes(self, normalized_commands: np.ndarray) -> np.ndarray:
+        """The modes of normalised gripper commands (N,) (HOLD without a gripper)."""
+        if self.gripper is None:
+            return np.full(np.shape(normalized_commands), 1, np.int32)
+        g = self.gripper_index
+        env = self.low[g] + 0.5 * (np.asarray(normalized_commands, float) + 1.0) * (
+            self.high[g] - self.low[g]
+        )
+        return self.gripper.mode(env)
 
-def default_success(reward: float, terminated: bool, info: dict) -> bool:
-    """gymnasium's ``is_success`` where the environment reports it, else a positive terminal
-    reward (the sparse-reward convention)."""
-    if "is_success" in info:
-        return bool(info["is_success"])
+
+def default_success(reward: float, terminated: bool, info: dict, key: str = "is_success") -> bool:
+    """``info[key]`` (gymnasium's ``is_success`` by default) where the environment reports it,
+    else a positive terminal reward (the sparse-reward convention)."""
+    if key in info:
+        return bool(info[key])
     return bool(terminated and reward > 0)
 
 
@@ -169,17 +216,37 @@ class MoRILearner:
         env: gym.Env,
         config: LearnerConfig | None = None,
         *,
-        success_fn: Callable[[float, bool, dict], bool] = default_success,
+        success_fn: Callable[[float, bool, dict], bool] | None = None,
     ) -> None:
+        """``success_fn(reward, terminated, info)`` judges an episode's end (default:
+        :func:`default_success` with the configured ``success_key``)."""
         self.env = env
         self.config = cfg = config or LearnerConfig()
-        self.spaces = SpaceAdapter(env.observation_space, env.action_space, cfg.gripper_index)
+        gripper = None
+        if cfg.gripper_index is not None:
+            try:
+                if cfg.gripper_commands is not None:
+                    gripper = GripperMap(*cfg.gripper_commands, threshold=cfg.gripper_threshold)
+                elif isinstance(env.action_space, gym.spaces.Box):
+                    g = cfg.gripper_index % env.action_space.shape[0]
+                    gripper = GripperMap.of_bounds(
+                        float(env.action_space.low[g]),
+                        float(env.action_space.high[g]),
+                        close=cfg.gripper_close,
+                        threshold=cfg.gripper_threshold,
+                    )
+            except ValueError as exc:
+                raise ConfigError(f"the gripper's commands: {exc}") from exc
+        self.spaces = SpaceAdapter(
+            env.observation_space, env.action_space, cfg.gripper_index, gripper
+        )
         if self.spaces.cameras != cfg.agent.cameras:
             raise ConfigError(
                 f"the environment has {self.spaces.cameras} cameras, the agent expects "
                 f"{cfg.agent.cameras}"
             )
-        self.success_fn = success_fn
+        key = cfg.success_key
+        self.success_fn = success_fn or (lambda r, t, info: default_success(r, t, info, key))
         self.agent = shared_agent(self.spaces.obs_dim, len(self.spaces.arm_idx), cfg.agent)
         self.state: MoRIState = self.agent.init(jax.random.PRNGKey(cfg.seed))
         image_shape = None
@@ -254,12 +321,12 @@ class MoRILearner:
         return len(episodes)
 
     def _batch(self, d: dict[str, np.ndarray]) -> Batch:
-        sp, cfg = self.spaces, self.config
+        sp = self.spaces
         action, label = d["action"], d["label"]
         if sp.gripper_index is None:
             gripper = np.full(action.shape[0], 1, np.int32)
         else:
-            gripper = command_to_mode(label[:, sp.gripper_index], cfg.gripper_threshold)
+            gripper = sp.gripper_modes(label[:, sp.gripper_index])
         return Batch(
             obs=d["obs"],
             action=action[:, sp.arm_idx],
@@ -492,7 +559,9 @@ class MoRILearner:
         seed: int = EVAL_SEED,
         force_expert: int | None = None,
     ) -> dict:
-        """Success rate, mean length and RL-expert selection ratio, no learning."""
+        """Success rate, mean length and RL-expert selection ratio, no learning; ``results``
+        holds each episode's own (seed, success, length, return, interventions, rl_steps,
+        policy_steps)."""
         t0 = time.perf_counter()
         res = [
             self.run_episode(
@@ -507,6 +576,18 @@ class MoRILearner:
             "episode_length": float(np.mean([r.length for r in res])),
             "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
             "eval_s": time.perf_counter() - t0,
+            "results": [
+                {
+                    "seed": seed + i,
+                    "success": r.success,
+                    "length": r.length,
+                    "return": r.return_,
+                    "interventions": r.interventions,
+                    "rl_steps": r.rl_steps,
+                    "policy_steps": r.policy_steps,
+                }
+                for i, r in enumerate(res)
+            ],
         }
 
     # -- checkpoints --

@@ -112,6 +112,10 @@ class MoRIConfig:
     gripper_learner: str = "dbc"
     """dbc: discrete BC of the gripper mode on D_bc (eq. 4, the paper's); dqn: a Q-function over
     the three modes trained by TD on D_rl (the ablation of the paper's Table 4)."""
+    gripper_class_weighting: str = "balanced"
+    """The DBC loss's weighting of the three modes: balanced, each mode present in a batch
+    weighs as much as any other (demonstrations that close once and hold for hundreds of
+    steps otherwise teach a head that never closes); none, eq. 4's plain mean."""
     dqn_epsilon: float = 0.1
     """epsilon-greedy exploration of the DQN gripper when acting stochastically."""
     algorithm: str = "mori"
@@ -148,6 +152,11 @@ class MoRIConfig:
             raise ConfigError("utd and value_samples must be >= 1")
         if self.gripper_learner not in ("dbc", "dqn"):
             raise ConfigError(f"gripper_learner must be dbc or dqn, got {self.gripper_learner!r}")
+        if self.gripper_class_weighting not in ("balanced", "none"):
+            raise ConfigError(
+                "gripper_class_weighting must be balanced or none, got "
+                f"{self.gripper_class_weighting!r}"
+            )
         if not 0.0 <= self.dqn_epsilon <= 1.0:
             raise ConfigError("dqn_epsilon must be in [0, 1]")
         if self.bc_variance not in ("ensemble", "predictive"):
@@ -498,9 +507,13 @@ class MoRIAgent:
         return state, metrics
 
     def _dbc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
+        weight = None
+        if self.config.gripper_class_weighting == "balanced":
+            weight = losses.balanced_class_weights(batch.gripper)
+
         def loss_fn(gripper_params):
             logits = self.gripper.apply({"params": gripper_params}, feat)
-            return losses.dbc_loss(logits, batch.gripper)
+            return losses.dbc_loss(logits, batch.gripper, weight)
 
         loss, grads = jax.value_and_grad(loss_fn)(state.params["gripper"])
         return self._apply(state, "gripper", grads), {"dbc_loss": loss}

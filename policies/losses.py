@@ -93,10 +93,28 @@ def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: 
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
 
 
-def dbc_loss(logits: jax.Array, label: jax.Array) -> jax.Array:
-    """Eq. 4: -E log pi_dbc(a_g|s) over the three gripper modes (open, hold, close)."""
+def dbc_loss(
+    logits: jax.Array, label: jax.Array, class_weight: jax.Array | None = None
+) -> jax.Array:
+    """Eq. 4: -E log pi_dbc(a_g|s) over the three gripper modes (open, hold, close).
+
+    ``class_weight`` (modes,), optional, weighs each sample by its label's weight (a weighted
+    mean): :func:`balanced_class_weights` makes a rare mode count as much as a common one.
+    """
     log_p = jax.nn.log_softmax(logits, axis=-1)
-    return -jnp.mean(jnp.take_along_axis(log_p, label[..., None], axis=-1)[..., 0])
+    nll = -jnp.take_along_axis(log_p, label[..., None], axis=-1)[..., 0]
+    if class_weight is None:
+        return jnp.mean(nll)
+    w = class_weight[label]
+    return jnp.sum(w * nll) / jnp.maximum(jnp.sum(w), 1e-8)
+
+
+def balanced_class_weights(label: jax.Array, classes: int = 3) -> jax.Array:
+    """(classes,) weights inverse to each label's count in the batch, so every mode present
+    carries the same total weight (a mode absent from the batch gets 0)."""
+    counts = jnp.sum(jax.nn.one_hot(label, classes), axis=tuple(range(label.ndim)))
+    present = jnp.sum(counts > 0)
+    return jnp.where(counts > 0, label.size / (present * jnp.maximum(counts, 1.0)), 0.0)
 
 
 def dqn_gripper_loss(

@@ -1,0 +1,120 @@
+"""A user's own gymnasium environment: its gripper either way round, its success key, a gripper
+expert that learns a single close event, and evaluations episode by episode."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from carry import CarryEnv, demonstrator
+from pointmass import PointMassGrasp
+
+from mori.demos import record
+from mori.errors import ConfigError
+from mori.learner import LearnerConfig, MoRILearner
+from mori.policies.agent import MoRIConfig
+from mori.policies.gripper import CLOSE, HOLD, OPEN, GripperMap, command_to_mode
+
+SMALL = MoRIConfig(hidden=(16,), gate_hidden=(8,))
+
+
+def test_the_default_map_is_the_fr3_convention_and_either_direction_round_trips():
+    c = np.random.default_rng(0).uniform(-1.5, 1.5, 10_000)
+    fr3 = GripperMap.of_bounds(-1.0, 1.0)
+    np.testing.assert_array_equal(fr3.mode(c), command_to_mode(c))
+    carry = GripperMap.of_bounds(0.0, 2.0, close="high")
+    np.testing.assert_array_equal(carry.command([OPEN, HOLD, CLOSE]), [0.0, 1.0, 2.0])
+    np.testing.assert_array_equal(
+        carry.mode([0.0, 0.4, 0.6, 1.0, 1.4, 1.6, 2.0]), [0, 0, 1, 1, 1, 2, 2]
+    )
+    # A map given by its commands: the threshold is a fraction of the way from hold.
+    odd = GripperMap(open=5.0, hold=1.0, close=0.0, threshold=0.5)
+    np.testing.assert_array_equal(odd.mode([5.0, 3.1, 2.9, 1.0, 0.6, 0.4]), [0, 0, 1, 1, 1, 2])
+    with pytest.raises(ValueError, match="strictly between"):
+        GripperMap(open=0.0, hold=2.0, close=1.0)
+
+
+def test_a_gripper_that_closes_toward_high_gets_its_modes_the_right_way_round():
+    env = CarryEnv()
+    learner = MoRILearner(env, LearnerConfig(agent=SMALL, gripper_close="high"))
+    sp = learner.spaces
+    for mode, command in ((OPEN, 0.0), (HOLD, 1.0), (CLOSE, 2.0)):
+        executed = sp.denormalize(sp.compose(np.zeros(2, np.float32), mode))
+        assert executed[2] == pytest.approx(command, abs=1e-6)  # exact, not snapped to an end
+        assert int(sp.gripper_modes(sp.normalize(executed)[None, 2])[0]) == mode
+    explicit = MoRILearner(env, LearnerConfig(agent=SMALL, gripper_commands=(0.0, 1.0, 2.0)))
+    np.testing.assert_array_equal(explicit.spaces.gripper.commands, sp.gripper.commands)
+    # The FR3 convention (low closes) on this environment would call 2.0 "open".
+    wrong = MoRILearner(env, LearnerConfig(agent=SMALL)).spaces
+    assert int(wrong.gripper_modes(wrong.normalize(np.array([0, 0, 2.0]))[None, 2])[0]) == OPEN
+    with pytest.raises(ConfigError, match="outside the gripper"):
+        MoRILearner(env, LearnerConfig(agent=SMALL, gripper_commands=(0.0, 1.0, 3.0)))
+    with pytest.raises(ConfigError, match="gripper_close"):
+        LearnerConfig(gripper_close="up")
+
+
+def test_the_success_key_is_the_environments_own():
+    env = CarryEnv()
+    with pytest.raises(ConfigError, match="no 'is_success'"):
+        record(env, demonstrator, 1, seed=0)  # not a silent recording of nothing
+    episodes, attempts = record(env, demonstrator, 2, seed=0, success_key="solved")
+    assert len(episodes) == 2 and attempts == 2 and all(e[-1].terminated for e in episodes)
+    learner = MoRILearner(env, LearnerConfig(agent=SMALL, gripper_close="high"))
+    assert learner.success_fn(0.0, False, {"solved": True, "is_success": False}) is False
+    keyed = MoRILearner(env, LearnerConfig(agent=SMALL, gripper_close="high", success_key="solved"))
+    assert keyed.success_fn(0.0, False, {"solved": True, "is_success": False}) is True
+
+
+def test_evaluate_returns_each_episode():
+    learner = MoRILearner(PointMassGrasp(), LearnerConfig(agent=SMALL))
+    ev = learner.evaluate(3, seed=50)
+    assert [r["seed"] for r in ev["results"]] == [50, 51, 52]
+    assert ev["success_rate"] == np.mean([r["success"] for r in ev["results"]])
+    assert ev["episode_length"] == np.mean([r["length"] for r in ev["results"]])
+    assert all(r["policy_steps"] == r["length"] for r in ev["results"])  # no human here
+
+
+@pytest.mark.slow
+def test_the_gripper_expert_learns_a_single_close_event_with_balanced_modes():
+    """20 demonstrations with one close among ~23 holds each: the close states of 40 unseen
+    demonstrations, recognised by the DBC head with balanced modes and with eq. 4's plain
+    mean (measured recall over 3 seeds: 0.72 against 0.57; false closes 3.8% against 2.7%)."""
+    env = CarryEnv()
+    train, _ = record(env, demonstrator, 20, seed=0, success_key="solved")
+    held_out, _ = record(env, demonstrator, 40, seed=500, success_key="solved")
+    labels = np.array([s.action[2] for e in train for s in e])
+    assert (labels == 2.0).sum() == 20 and (labels == 1.0).sum() > 400  # one close each
+    obs = jnp.asarray(np.stack([s.obs for e in held_out for s in e]))
+    truth = np.array([s.action[2] for e in held_out for s in e])
+    recall, false_close = {}, {}
+    for weighting in ("balanced", "none"):
+        r, f = [], []
+        for seed in range(3):
+            cfg = LearnerConfig(
+                agent=MoRIConfig(
+                    hidden=(64, 64), gate_hidden=(16, 16), gripper_class_weighting=weighting
+                ),
+                gripper_close="high",
+                success_key="solved",
+                batch_size=128,
+                offline_iterations=1500,
+                seed=seed,
+            )
+            learner = MoRILearner(env, cfg)
+            learner.add_demonstrations(
+                [
+                    [
+                        learner.transition(s.obs, s.action, s.reward, s.next_obs, s.terminated)
+                        for s in e
+                    ]
+                    for e in train
+                ]
+            )
+            learner.pretrain()
+            mode = np.asarray(
+                learner.agent.act(learner.state.params, obs, jax.random.PRNGKey(0)).gripper
+            )
+            r.append(np.mean(mode[truth == 2.0] == CLOSE))
+            f.append(np.mean(mode[truth == 1.0] == CLOSE))
+        recall[weighting], false_close[weighting] = np.mean(r), np.mean(f)
+    assert recall["balanced"] > recall["none"] + 0.1
+    assert false_close["balanced"] < 0.06
