@@ -378,7 +378,9 @@ def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():
 def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
     from mori.pipeline import train
 
-    config = resolve_train_config(build_parser().parse_args(["train", *TINY]))
+    # An evaluation every 20 steps: the first episode (up to 50 steps) crosses a boundary.
+    argv = ["train", *TINY, "--set", "run.eval_every=20"]
+    config = resolve_train_config(build_parser().parse_args(argv))
     run = tmp_path / "run"
     train(config, run, progress=False, max_episodes=1)
 
@@ -386,15 +388,13 @@ def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
         lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
         return [m for m in lines if m["kind"] == "eval"]
 
-    while not evals():  # one episode a session, until one crosses the first boundary
-        train(config, run, resume=True, progress=False, max_episodes=1)
     (first,) = evals()
-    assert first["boundary"] == 60 and first["env_steps"] >= 60
+    assert first["boundary"] == 20 and first["env_steps"] >= 20
     # Killed during that evaluation: the checkpoint after the episode is there, the record not.
     kept = [x for x in (run / "metrics.jsonl").read_text().splitlines() if '"eval"' not in x]
     (run / "metrics.jsonl").write_text("\n".join(kept) + "\n")
     stopped = train(config, run, resume=True, progress=False, max_episodes=0)
     (again,) = evals()
-    assert again["boundary"] == 60 and again["env_steps"] == first["env_steps"]
+    assert again["boundary"] == 20 and again["env_steps"] == first["env_steps"]
     assert stopped["env_steps"] == first["env_steps"]  # no episode ran before it
     assert again["success_rate"] == first["success_rate"]  # the same checkpoint, same seeds
