@@ -87,6 +87,8 @@ class MujocoDriver(Driver):
         self._finger_target = 0.5 * gripper_width0
         self._finger_speed = 0.5 * fr3.GRIPPER_MAX_SPEED
         self._qfrc_contact = np.zeros(m.nv)
+        self._tau_ext_stale = True
+        self._bind_views()
         self.refused_torques = 0
         self._closed = False
         self.reset(q0 if q0 is not None else fr3.Q_HOME, gripper_width0)
@@ -105,6 +107,14 @@ class MujocoDriver(Driver):
         self._update_state()
 
     def read(self) -> RobotState:
+        if self._tau_ext_stale:
+            self._update_tau_ext()
+        return self._state
+
+    def read_motion(self) -> RobotState:
+        """The same record as :meth:`read` without refreshing ``tau_ext`` (a contact Jacobian
+        product): for a 1 kHz loop that reads only time, q, dq and tau_J. ``tau_ext`` there
+        is the last one :meth:`read` computed."""
         return self._state
 
     def write(self, tau: np.ndarray) -> None:
@@ -114,9 +124,9 @@ class MujocoDriver(Driver):
         if tau.shape != (7,) or not math.isfinite(float(np.dot(tau, tau))):
             # The last line of defence: a bad torque is never applied, the arm floats instead.
             self.refused_torques += 1
-            d.ctrl[self._arm_ctrl] = 0.0
+            self._arm_ctrl_view[:] = 0.0
         else:
-            d.ctrl[self._arm_ctrl] = tau
+            self._arm_ctrl_view[:] = tau
         for _ in range(self.substeps):
             self._slew_fingers()
             mujoco.mj_step(self.model, d)
@@ -151,9 +161,22 @@ class MujocoDriver(Driver):
                     return True
         return False
 
+    def _bind_views(self) -> None:
+        """Views into MjData's arrays, made once: its buffers live as long as ``data`` (a
+        reset rewrites them in place), and each attribute access would build a new array."""
+        d = self.data
+        self._ctrl = d.ctrl
+        self._arm_ctrl_view = d.ctrl[self._arm_ctrl]
+        self._qpos = d.qpos
+        contiguous = isinstance(self._qadr, slice) and isinstance(self._vadr, slice)
+        self._q_view = d.qpos[self._qadr] if contiguous else None
+        self._dq_view = d.qvel[self._vadr] if contiguous else None
+        self._grav_view = d.qfrc_gravcomp[self._vadr] if contiguous else None
+        self._timestep = float(self.model.opt.timestep)
+
     def _slew_fingers(self) -> None:
-        ctrl = self.data.ctrl
-        step = self._finger_speed * self.model.opt.timestep
+        ctrl = self._ctrl
+        step = self._finger_speed * self._timestep
         target = self._finger_target
         for a in self._finger_act_list:
             c = float(ctrl[a])
@@ -162,11 +185,21 @@ class MujocoDriver(Driver):
     def _update_state(self) -> None:
         d, s = self.data, self._state
         s.time = float(d.time)
-        s.q[:] = d.qpos[self._qadr]
-        s.dq[:] = d.qvel[self._vadr]
-        np.add(d.ctrl[self._arm_ctrl], d.qfrc_gravcomp[self._vadr], out=s.tau_J)
-        qpos = d.qpos
+        if self._q_view is not None:
+            s.q[:] = self._q_view
+            s.dq[:] = self._dq_view
+            np.add(self._arm_ctrl_view, self._grav_view, out=s.tau_J)
+        else:
+            s.q[:] = d.qpos[self._qadr]
+            s.dq[:] = d.qvel[self._vadr]
+            np.add(d.ctrl[self._arm_ctrl], d.qfrc_gravcomp[self._vadr], out=s.tau_J)
+        qpos = self._qpos
         s.gripper_width = float(qpos[self._finger_qadr[0]]) + float(qpos[self._finger_qadr[1]])
+        self._tau_ext_stale = True  # computed when read() asks for it
+
+    def _update_tau_ext(self) -> None:
+        d, s = self.data, self._state
+        self._tau_ext_stale = False
         if d.ncon:
             n = d.nefc
             forces = np.where(d.efc_type[:n] >= _FIRST_CONTACT_TYPE, d.efc_force[:n], 0.0)

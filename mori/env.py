@@ -273,7 +273,7 @@ class Fr3Env(gym.Env):
         sink = self._telemetry
         dq_max, lo, hi = self._reflex_dq_max, self._reflex_lo, self._reflex_hi
         for _ in range(n):
-            s = drv.read()
+            s = drv.read_motion()  # tau_ext is computed for observations only (10 Hz)
             tau = ctl.tick(s.time, s.q, s.dq)
             # Checked before the torque is written: a reflex commands nothing more.
             reflex = kernels.reflex_code(s.dq, dq_max, ctl.model.p_tcp, lo, hi)
