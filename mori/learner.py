@@ -8,6 +8,7 @@ arm action the BC and RL experts produce. Actions are stored normalised to [-1, 
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,6 +65,13 @@ class LearnerConfig:
     """Stage II updates per environment step."""
     update_every: int = 10
     """Environment steps between update calls (updates are scanned in one call)."""
+    overlap: bool = True
+    """`mori train`'s Stage II runs the updates on a thread beside the environment
+    (:class:`mori.background.BackgroundUpdates`): the policy acts with the newest parameters
+    and the updates keep ``updates_per_step`` on average. False: between steps, in turn."""
+    max_update_lag: int = 500
+    """With ``overlap``: at an episode's end the environment waits while more than this many
+    updates are due (the learner slower than the environment), so the ratio holds."""
     seed: int = 0
     control_log_every: int = 0
     """Episode logs get the 1 kHz controller's telemetry every this many ticks (0: none)."""
@@ -79,6 +87,8 @@ class LearnerConfig:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
         if self.updates_per_step < 0:
             raise ConfigError("updates_per_step must be >= 0")
+        if self.max_update_lag < 1:
+            raise ConfigError("max_update_lag must be >= 1")
         if not self.obs_std_floor > 0:
             raise ConfigError("obs_std_floor must be > 0")
         if self.gripper_close not in ("low", "high"):
@@ -262,6 +272,9 @@ class MoRILearner:
         self._act_key = jax.random.PRNGKey(cfg.seed + 1)
         self.counters = {"episodes": 0, "env_steps": 0, "updates": 0, "offline_updates": 0}
         self._pending_updates = 0.0
+        self.buffer_lock = threading.Lock()
+        """Held while the buffers change or are sampled (an update thread samples them while
+        the environment's episodes are added)."""
         self.last_update: dict[str, float] = {}
         """The losses and gate statistics of the latest Stage II update (for the metrics file)."""
 
@@ -379,8 +392,9 @@ class MoRILearner:
         """n Stage II updates (D_bc for BC, DBC and gate; D_rl for critic and actor)."""
         if n <= 0:
             return {}
-        bc = self._stacked(self.buffers.sample_bc, n)
-        rl = self._stacked(self.buffers.sample_rl, n)
+        with self.buffer_lock:
+            bc = self._stacked(self.buffers.sample_bc, n)
+            rl = self._stacked(self.buffers.sample_rl, n)
         self.state, metrics = self.agent.online_scan(self.state, bc, rl)
         self.counters["updates"] += n
         self.last_update = {k: float(v) for k, v in metrics.items()}
@@ -418,9 +432,12 @@ class MoRILearner:
         on_step: Callable[[dict], None] | None = None,
         force_expert: int | None = None,
         log: EpisodeLog | None = None,
+        inline_updates: bool = True,
     ) -> EpisodeResult:
-        """One episode; with ``train`` it goes to the buffers and updates run as it goes.
-        With ``log`` every step, expert switch and intervention goes to that MCAP log."""
+        """One episode; with ``train`` it goes to the buffers and updates run as it goes
+        (``inline_updates`` False: none here, an update thread makes them, see
+        :mod:`mori.background`). With ``log`` every step, expert switch and intervention goes
+        to that MCAP log."""
         cfg = self.config
         if seed is None and train:
             # Seeded per training episode, so a resumed run replays the same scenes.
@@ -496,7 +513,7 @@ class MoRILearner:
                     },
                     info.get("intervention_event", ""),
                 )
-            if train:
+            if train and inline_updates:
                 self.counters["env_steps"] += 1
                 self._pending_updates += cfg.updates_per_step
                 if self.counters["env_steps"] % cfg.update_every == 0 and len(self.buffers.replay):
@@ -512,10 +529,12 @@ class MoRILearner:
             if telemetry is not None:
                 telemetry(None)
         if train:
-            self.buffers.add_online_episode(
-                with_mc_returns(transitions, self.config.agent.discount), success
-            )
-            self.counters["episodes"] += 1
+            episode = with_mc_returns(transitions, self.config.agent.discount)
+            with self.buffer_lock:
+                self.buffers.add_online_episode(episode, success)
+                self.counters["episodes"] += 1
+                if not inline_updates:
+                    self.counters["env_steps"] += len(transitions)
         return EpisodeResult(
             transitions, success, len(transitions), total, interventions, rl_steps, policy_steps
         )

@@ -14,12 +14,13 @@ import json
 import shutil
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
 
 from mori import run_config
+from mori.background import BackgroundUpdates
 from mori.checkpoint import NoCheckpointError
 from mori.env import Fr3Env
 from mori.episode_log import EpisodeLog, episode_log_path
@@ -200,12 +201,17 @@ def train(
     metrics = Metrics(run_dir / "metrics.jsonl")
     ckpt_dir = run_dir / "checkpoints"
     force = FORCE_EXPERT[r.algo]
-    with simulated_setup(config, human=r.human) as env:
+    with simulated_setup(config, human=r.human) as env, ExitStack() as stack:
         learner = MoRILearner(env, config.learner_config())
         history = metrics.read()
         train_s = _train_seconds(history) + restore_or_pretrain(
             learner, config, run_dir, metrics, resume=resume
         )
+        # Stage II's updates on their own thread, beside the environment (LearnerConfig.overlap).
+        updates = (
+            stack.enter_context(BackgroundUpdates(learner)) if learner.config.overlap else None
+        )
+        paused = updates.paused if updates is not None else nullcontext
         bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
         # The next evaluation is the one after the last that was recorded: one a kill
         # interrupted is made on resume (its boundary is already passed).
@@ -215,7 +221,8 @@ def train(
             nonlocal next_eval
             if learner.counters["env_steps"] < next_eval:
                 return
-            ev = _evaluate(learner, env, r.eval_episodes, force)
+            with paused():  # one set of parameters for the whole evaluation
+                ev = _evaluate(learner, env, r.eval_episodes, force)
             metrics.write("eval", env_steps=learner.counters["env_steps"], boundary=next_eval, **ev)
             bar.write(
                 f"eval at {learner.counters['env_steps']} steps: success "
@@ -238,13 +245,18 @@ def train(
             person = env.human  # the simulated human, None on a real spacemouse
             reasons0 = dict(person.reasons) if person is not None else {}
             try:
-                result = learner.run_episode(train=True, force_expert=force, log=log)
+                result = learner.run_episode(
+                    train=True, force_expert=force, log=log, inline_updates=updates is None
+                )
             finally:
                 if log is not None:
                     log.close()
+            if updates is not None:
+                updates.add_steps(result.length)  # waits while the learner is far behind
             wall = time.perf_counter() - t0
             train_s += wall
-            learner.save(ckpt_dir)
+            with paused():  # a consistent checkpoint: no update half-way
+                learner.save(ckpt_dir)
             episodes_now += 1
             recent.append(result.success)
             ratios = learner.buffers.ratios()
@@ -274,6 +286,11 @@ def train(
             )
             evaluate_if_due()
         bar.close()
+        if updates is not None:
+            t0 = time.perf_counter()
+            updates.drain()  # the updates still due, so the ratio holds to the end
+            train_s += time.perf_counter() - t0
+            updates.close()
         report = final_report(learner, env, config, metrics, train_s)
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
