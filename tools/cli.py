@@ -132,6 +132,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_learner
 
         result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
+    elif args.what == "train":
+        from mori.tools import bench_train
+
+        result = bench_train.run(
+            task=args.task, steps=args.stage2_steps, overlap=not args.no_overlap, seed=args.seed
+        )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
 
@@ -420,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure a part of the stack")
     bench.add_argument(
         "what",
-        choices=["control", "learner", "env", "intervention", "node"],
+        choices=["control", "learner", "env", "train", "intervention", "node"],
         help="which part to measure",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -451,6 +457,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="env: also run this many seeded episodes of the task's scripted expert",
+    )
+    bench.add_argument(
+        "--stage2-steps", type=int, default=2000, help="train: Stage II steps of the preset"
+    )
+    bench.add_argument(
+        "--no-overlap",
+        action="store_true",
+        help="train: the updates between environment steps, not on their own thread",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
