@@ -406,15 +406,11 @@ class MoRILearner:
         ``force_expert`` (0 = BC, 1 = RL) bypasses the gate: the single-expert baselines.
         """
         sp = self.spaces
-        self._act_key, key = jax.random.split(self._act_key)
         images = sp.images(obs)
-        out = self.agent.act(
-            self.state.params,
-            jnp.asarray(sp.state(obs)),
-            key,
-            None if images is None else jnp.asarray(images),
-            deterministic=deterministic,
+        self._act_key, out = self.agent.act_and_split(
+            self.state.params, sp.state(obs), self._act_key, images, deterministic=deterministic
         )
+        out = jax.device_get(out)  # every field to the host in one transfer
         arm, expert = np.asarray(out.action), int(out.expert)
         if force_expert is not None:
             arm = np.asarray(out.bc_action if force_expert == 0 else out.rl_action)

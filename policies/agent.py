@@ -284,6 +284,7 @@ class MoRIAgent:
         self.offline_scan = jax.jit(self._scan(self._offline_update))
         self.online_scan = jax.jit(self._scan(self._online_update))
         self.act = jax.jit(self._act, static_argnames=("deterministic",))
+        self.act_and_split = jax.jit(self._act_and_split, static_argnames=("deterministic",))
 
     # -- initialisation --
 
@@ -397,6 +398,12 @@ class MoRIAgent:
             q_bc=q[0],
             q_rl=q[1],
         )
+
+    def _act_and_split(self, params, obs, key, images=None, *, deterministic: bool = True):
+        """(the next key, the action of :meth:`_act` with this key's split): one call per
+        step, where splitting the key outside would cost an eager dispatch of its own."""
+        key, sub = jax.random.split(key)
+        return key, self._act(params, obs, sub, images, deterministic=deterministic)
 
     def _bc_log_var(self, params, feat) -> jax.Array | None:
         """The ``bc_var`` head's log expected squared error, None without the head."""
