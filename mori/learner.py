@@ -65,10 +65,12 @@ class LearnerConfig:
     """Stage II updates per environment step."""
     update_every: int = 10
     """Environment steps between update calls (updates are scanned in one call)."""
-    overlap: bool = True
+    overlap: bool = False
     """`mori train`'s Stage II runs the updates on a thread beside the environment
     (:class:`mori.background.BackgroundUpdates`): the policy acts with the newest parameters
-    and the updates keep ``updates_per_step`` on average. False: between steps, in turn."""
+    and the updates keep ``updates_per_step`` on average, but which parameters act at a step
+    depends on timing, so a seed no longer repeats. False (default): between steps, in turn,
+    reproducibly."""
     max_update_lag: int = 500
     """With ``overlap``: at an episode's end the environment waits while more than this many
     updates are due (the learner slower than the environment), so the ratio holds."""
@@ -375,7 +377,7 @@ class MoRILearner:
             self.state, metrics = self.agent.offline_scan(self.state, batch)
             done += k
         self.counters["offline_updates"] += n
-        return {k: float(v) for k, v in metrics.items()}
+        return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
     def fit_obs_normalizer(self) -> tuple[np.ndarray, np.ndarray]:
         """Fix the agent's observation normaliser to D_demo's per-dimension mean and std."""
@@ -397,7 +399,9 @@ class MoRILearner:
             rl = self._stacked(self.buffers.sample_rl, n)
         self.state, metrics = self.agent.online_scan(self.state, bc, rl)
         self.counters["updates"] += n
-        self.last_update = {k: float(v) for k, v in metrics.items()}
+        # One transfer: converting field by field re-takes the GIL for each (an update thread
+        # then waits a switch interval per metric behind the environment's thread).
+        self.last_update = {k: float(v) for k, v in jax.device_get(metrics).items()}
         return self.last_update
 
     def policy_action(self, obs, *, deterministic: bool, force_expert: int | None = None):

@@ -105,6 +105,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
             "mori.tools.cli",
             "train",
             *TINY,
+            "--set",
+            "learner.overlap=true",  # killed with the update thread running
             "--runs-dir",
             str(runs),
             "--json",
