@@ -32,9 +32,11 @@ def test_mori_reaches_its_golden_score_and_beats_bc_alone():
     bc_alone = learner.evaluate(50, force_expert=0)["success_rate"]
     learner.finetune(1500)
     mori = learner.evaluate(50)
-    # Golden score of this seeded run: 0.68 (BC alone after Stage I: 0.54). With the observation
-    # normaliser off, the same run scores 0.82 (BC alone 0.76): this task's observation is
-    # already unit-scaled, and the normaliser serves the FR3's mixed units (m, N, quaternions).
+    # Golden score of this seeded run: 0.76 (BC alone after Stage I: 0.70) since the fixed
+    # bootstrap, single-use keys and balanced gripper modes (611833e..); 0.68 (0.54) before.
+    # With the observation normaliser off, the run before scored 0.82 (BC alone 0.76): this
+    # task's observation is already unit-scaled, and the normaliser serves the FR3's mixed
+    # units (m, N, quaternions).
     assert mori["success_rate"] >= 0.6
     assert mori["success_rate"] > bc_alone
     assert 0.0 < mori["rl_ratio"] < 1.0  # the gate uses both experts
