@@ -66,6 +66,7 @@ def test_bench_learner_reports_its_keys(capsys):
     assert main(["bench", "learner", "--json", "--scan", "2", "--calls", "1"]) == 0
     out = _json(capsys)
     assert out["updates_per_s"] > 0 and out["act_us_p99"] > 0 and out["jit_s"] > 0
+    assert out["sac_updates_per_s"] > 0 and out["cores"] >= 1
     assert out["last_metrics_finite"]
 
 

@@ -3,7 +3,7 @@
 - updates_per_s: full Stage II updates (critic, SAC actor + temperature, BC ensemble, DBC,
   gate; utd 1), batch 256, 40-D state observations, critic ensemble 2, default network sizes,
   scanned ``scan`` updates per call as the learner runs them;
-- sac_only_updates_per_s: the critic + SAC actor + temperature part alone, for scale against
+- sac_updates_per_s: the critic + SAC actor + temperature part alone, for scale against
   other SAC implementations on the same machine;
 - act_us_p50/p99: the deterministic MoRI action at batch 1, warm, as the control process calls
   it (NumPy: gate, the selected expert, the gripper expert); jax_act_us_*: the same through jit;
@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -57,9 +58,10 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
     updates_per_s = scan * calls / (time.perf_counter() - t0)
 
     def sac_only(s, b):
-        s, _ = agent._critic_step(s, b, s.rng)
-        feat = agent._detached_features(s, b, s.rng)
-        return agent._sac_step(s, b, feat, s.rng)
+        rng, k_c, k_f, k_a = jax.random.split(s.rng, 4)
+        s, _ = agent._critic_step(s.replace(rng=rng), b, k_c)
+        feat = agent._detached_features(s, b, k_f)
+        return agent._sac_step(s, b, feat, k_a)
 
     sac_scan = jax.jit(agent._scan(sac_only))
     s2, _ = sac_scan(state, rl)
@@ -91,7 +93,8 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
     us, jus = times * 1e6, jax_times * 1e6
     return {
         "updates_per_s": round(updates_per_s, 1),
-        "sac_only_updates_per_s": round(sac_per_s, 1),
+        "sac_updates_per_s": round(sac_per_s, 1),
+        "cores": len(os.sched_getaffinity(0)),
         "act_us_p50": round(float(np.percentile(us, 50)), 1),
         "act_us_p99": round(float(np.percentile(us, 99)), 1),
         "jax_act_us_p50": round(float(np.percentile(jus, 50)), 1),
