@@ -97,6 +97,7 @@ def save_checkpoint(
     """Write checkpoint ``step`` into ``directory``; keeps the newest ``keep`` checkpoints."""
     if keep < 1:
         raise MoriError("keep must be >= 1")
+    fault = fault or (lambda _point: None)
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     _clear_leftovers(directory)
@@ -112,22 +113,18 @@ def save_checkpoint(
         os.fsync(f.fileno())
     _write(tmp / "meta.json", json.dumps({"step": step, **meta}).encode())
     _fsync_dir(tmp)
-    if fault is not None:
-        fault("written")
+    fault("written")
     os.replace(tmp, final)
     _fsync_dir(directory)
-    if fault is not None:
-        fault("renamed")
+    fault("renamed")
     pointer_tmp = directory / f".{LATEST}-{uuid.uuid4().hex}"
     _write(pointer_tmp, final.name.encode())
     os.replace(pointer_tmp, directory / LATEST)
     _fsync_dir(directory)
-    if fault is not None:
-        fault("pointed")
+    fault("pointed")
     for old in [p for p in checkpoints(directory) if p != final][: -(keep - 1) or None]:
         shutil.rmtree(old, ignore_errors=True)
-    if fault is not None:
-        fault("cleaned")
+    fault("cleaned")
     return final
 
 

@@ -154,14 +154,15 @@ def _check_arrays(path: Path, data: dict[str, np.ndarray], keys: list[str] | Non
     n = len(data["action"])
     if n == 0 or data["action"].ndim != 2:
         raise ConfigError(f"{path}: 'action' must be (N, action_dim) with N >= 1")
-    for k in [*names, *(["executed"] if "executed" in data else [])]:
+    executed = ["executed"] if "executed" in data else []
+    for k in [*names, *executed]:
         if len(data[k]) != n:
             raise ConfigError(f"{path}: {k!r} has {len(data[k])} rows, 'action' has {n}")
     if "executed" in data and data["executed"].shape != data["action"].shape:
         raise ConfigError(
             f"{path}: 'executed' is {data['executed'].shape}, 'action' is {data['action'].shape}"
         )
-    for k in [*obs_names, "action", "reward", *(["executed"] if "executed" in data else [])]:
+    for k in [*obs_names, "action", "reward", *executed]:
         if not np.issubdtype(data[k].dtype, np.number) or not np.all(np.isfinite(data[k])):
             raise ConfigError(f"{path}: {k!r} holds non-finite or non-numeric values")
 

@@ -30,7 +30,7 @@ from mori.checkpoint import (
 from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.errors import ConfigError
 from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
-from mori.policies.gripper import GripperMap
+from mori.policies.gripper import HOLD, GripperMap
 
 Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
 """(raw observation, proposed env action) -> the human's env action, or None to let it be."""
@@ -111,10 +111,13 @@ class SpaceAdapter:
         observation_space: gym.Space,
         action_space: gym.Space,
         gripper_index: int | None,
-        gripper: GripperMap | None = None,
+        *,
+        gripper_close: str = "low",
+        gripper_commands: tuple[float, float, float] | None = None,
+        gripper_threshold: float = 0.5,
     ) -> None:
-        """``gripper``: the gripper dimension's modes in env units (default: its bounds, low
-        closes, high opens)."""
+        """The gripper dimension's modes: ``gripper_commands`` (open, hold, close) in env units,
+        or else its bounds with ``gripper_close`` naming the closing one (see LearnerConfig)."""
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ConfigError(f"the action space must be a 1-D Box, got {action_space}")
         if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
@@ -125,11 +128,20 @@ class SpaceAdapter:
         self.gripper_index = None if gripper_index is None else gripper_index % n
         self.arm_idx = np.array([i for i in range(n) if i != self.gripper_index])
         self.action_dim = n
-        self.gripper = None
+        self.gripper: GripperMap | None = None
         if self.gripper_index is not None:
             g = self.gripper_index
-            self.gripper = gripper or GripperMap.of_bounds(self.low[g], self.high[g])
-            lo, hi = self.low[g], self.high[g]
+            lo, hi = float(self.low[g]), float(self.high[g])
+            try:
+                self.gripper = (
+                    GripperMap(*gripper_commands, threshold=gripper_threshold)
+                    if gripper_commands is not None
+                    else GripperMap.of_bounds(
+                        lo, hi, close=gripper_close, threshold=gripper_threshold
+                    )
+                )
+            except ValueError as exc:
+                raise ConfigError(f"the gripper's commands: {exc}") from exc
             if np.any(self.gripper.commands < lo) or np.any(self.gripper.commands > hi):
                 raise ConfigError(
                     f"gripper commands {self.gripper.commands.tolist()} lie outside the gripper "
@@ -189,15 +201,15 @@ class SpaceAdapter:
             a[g] = 2.0 * (command - self.low[g]) / (self.high[g] - self.low[g]) - 1.0
         return a
 
-    def gripper_modes(self, normalized_commands: np.ndarray) -> np.ndarray:
-        """The modes of normalised gripper commands (N,) (HOLD without a gripper)."""
+    def gripper_modes(self, normalized_actions: np.ndarray) -> np.ndarray:
+        """The gripper modes (N,) of normalised full actions (N, action_dim); HOLD without a
+        gripper."""
         if self.gripper is None:
-            return np.full(np.shape(normalized_commands), 1, np.int32)
+            return np.full(len(normalized_actions), HOLD, np.int32)
         g = self.gripper_index
-        env = self.low[g] + 0.5 * (np.asarray(normalized_commands, float) + 1.0) * (
-            self.high[g] - self.low[g]
-        )
-        return self.gripper.mode(env)
+        lo, hi = self.low[g], self.high[g]
+        command = lo + 0.5 * (np.asarray(normalized_actions[:, g], np.float64) + 1.0) * (hi - lo)
+        return self.gripper.mode(command)
 
 
 def default_success(reward: float, terminated: bool, info: dict, key: str = "is_success") -> bool:
@@ -234,23 +246,13 @@ class MoRILearner:
         :func:`default_success` with the configured ``success_key``)."""
         self.env = env
         self.config = cfg = config or LearnerConfig()
-        gripper = None
-        if cfg.gripper_index is not None:
-            try:
-                if cfg.gripper_commands is not None:
-                    gripper = GripperMap(*cfg.gripper_commands, threshold=cfg.gripper_threshold)
-                elif isinstance(env.action_space, gym.spaces.Box):
-                    g = cfg.gripper_index % env.action_space.shape[0]
-                    gripper = GripperMap.of_bounds(
-                        float(env.action_space.low[g]),
-                        float(env.action_space.high[g]),
-                        close=cfg.gripper_close,
-                        threshold=cfg.gripper_threshold,
-                    )
-            except ValueError as exc:
-                raise ConfigError(f"the gripper's commands: {exc}") from exc
         self.spaces = SpaceAdapter(
-            env.observation_space, env.action_space, cfg.gripper_index, gripper
+            env.observation_space,
+            env.action_space,
+            cfg.gripper_index,
+            gripper_close=cfg.gripper_close,
+            gripper_commands=cfg.gripper_commands,
+            gripper_threshold=cfg.gripper_threshold,
         )
         if self.spaces.cameras != cfg.agent.cameras:
             raise ConfigError(
@@ -338,15 +340,11 @@ class MoRILearner:
     def _batch(self, d: dict[str, np.ndarray]) -> Batch:
         sp = self.spaces
         action, label = d["action"], d["label"]
-        if sp.gripper_index is None:
-            gripper = np.full(action.shape[0], 1, np.int32)
-        else:
-            gripper = sp.gripper_modes(label[:, sp.gripper_index])
         return Batch(
             obs=d["obs"],
             action=action[:, sp.arm_idx],
             label=label[:, sp.arm_idx],
-            gripper=gripper,
+            gripper=sp.gripper_modes(label),
             reward=d["reward"],
             next_obs=d["next_obs"],
             done=d["done"],

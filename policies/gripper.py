@@ -16,9 +16,8 @@ MODE_COMMAND = np.array([1.0, 0.0, -1.0])
 
 
 def command_to_mode(command, threshold: float = 0.5) -> np.ndarray:
-    """Modes (int) of continuous gripper commands (any shape)."""
-    c = np.asarray(command, dtype=float)
-    return np.where(c >= threshold, OPEN, np.where(c <= -threshold, CLOSE, HOLD)).astype(np.int32)
+    """Modes (int) of continuous gripper commands (any shape), the FR3 convention."""
+    return GripperMap(1.0, 0.0, -1.0, threshold).mode(command)
 
 
 def mode_to_command(mode) -> np.ndarray:

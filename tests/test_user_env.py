@@ -40,12 +40,12 @@ def test_a_gripper_that_closes_toward_high_gets_its_modes_the_right_way_round():
     for mode, command in ((OPEN, 0.0), (HOLD, 1.0), (CLOSE, 2.0)):
         executed = sp.denormalize(sp.compose(np.zeros(2, np.float32), mode))
         assert executed[2] == pytest.approx(command, abs=1e-6)  # exact, not snapped to an end
-        assert int(sp.gripper_modes(sp.normalize(executed)[None, 2])[0]) == mode
+        assert int(sp.gripper_modes(sp.normalize(executed)[None])[0]) == mode
     explicit = MoRILearner(env, LearnerConfig(agent=SMALL, gripper_commands=(0.0, 1.0, 2.0)))
     np.testing.assert_array_equal(explicit.spaces.gripper.commands, sp.gripper.commands)
     # The FR3 convention (low closes) on this environment would call 2.0 "open".
     wrong = MoRILearner(env, LearnerConfig(agent=SMALL)).spaces
-    assert int(wrong.gripper_modes(wrong.normalize(np.array([0, 0, 2.0]))[None, 2])[0]) == OPEN
+    assert int(wrong.gripper_modes(wrong.normalize(np.array([0, 0, 2.0]))[None])[0]) == OPEN
     with pytest.raises(ConfigError, match="outside the gripper"):
         MoRILearner(env, LearnerConfig(agent=SMALL, gripper_commands=(0.0, 1.0, 3.0)))
     with pytest.raises(ConfigError, match="gripper_close"):

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 
-def run(*, task: str = "drawer", steps: int = 2000, overlap: bool = True, seed: int = 0) -> dict:
+def run(*, task: str = "drawer", steps: int = 2000, overlap: bool = False, seed: int = 0) -> dict:
     """Train the task's preset to ``steps`` Stage II steps (no periodic evaluation, one final
     episode) and report Stage II's environment steps and updates per second of its episodes'
     wall time, and the measured update-to-data ratio."""

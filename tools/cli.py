@@ -136,7 +136,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_train
 
         result = bench_train.run(
-            task=args.task, steps=args.stage2_steps, overlap=not args.no_overlap, seed=args.seed
+            task=args.task, steps=args.stage2_steps, overlap=args.overlap, seed=args.seed
         )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
@@ -462,9 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--stage2-steps", type=int, default=2000, help="train: Stage II steps of the preset"
     )
     bench.add_argument(
-        "--no-overlap",
+        "--overlap",
         action="store_true",
-        help="train: the updates between environment steps, not on their own thread",
+        help="train: the updates on their own thread (learner.overlap), not between steps",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
