@@ -26,7 +26,8 @@ from mori.net.codec import (
 
 
 class ZenohArm:
-    """Holds a lease (its liveliness token) on the node and streams targets to it."""
+    """Holds a lease (its liveliness token and the key the node returned to ``acquire``) on
+    the node and streams signed targets to it."""
 
     def __init__(self, session: zenoh.Session, name: str = "fr3", client: int | None = None):
         self.session = session
@@ -39,48 +40,90 @@ class ZenohArm:
         self._scene = session.declare_subscriber(k["scene"], ring(8))
         self._target = session.declare_publisher(k["target"])
         self._gripper = session.declare_publisher(k["gripper"])
+        self._key: bytes | None = None
+        """The lease key, from the node's reply to ``acquire`` (never on the wire again)."""
         self.seq = 0
         self._gripper_seq = 0
+        self._command_seq = 0
         self.state: ArmStateMsg | None = None
         self.status: StatusMsg | None = None
         self.scene: SceneStateMsg | None = None
         self.refused = 0
         """Messages from the node this build could not decode (another version)."""
 
-    def command(self, name: str, timeout_s: float = 2.0) -> CommandReply:
-        if name not in COMMANDS:
-            raise ValueError(f"unknown command {name!r}; known: {COMMANDS}")
-        payload = CommandMsg(COMMANDS.index(name), self.client).encode()
-        for reply in self.session.get(
-            f"{self.keys['cmd']}/{name}", payload=payload, timeout=timeout_s
-        ):
+    @property
+    def holds_lease(self) -> bool:
+        return self._key is not None
+
+    def _lease_key(self) -> bytes:
+        if self._key is None:
+            raise DriverError("acquire the arm's lease first (this client holds no lease key)")
+        return self._key
+
+    def _query(self, key: str, payload: bytes, what: str, timeout_s: float) -> CommandReply:
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
             if reply.ok is not None:
                 return CommandReply.decode(reply.ok.payload.to_bytes())
-        raise DriverError(f"no reply to {name!r} from the arm node within {timeout_s} s")
+        raise DriverError(
+            f"no reply to {what} from the arm node at {key} within {timeout_s} s: the node is "
+            "unreachable, or its access control refused this session"
+        )
+
+    def command(self, name: str, timeout_s: float = 2.0) -> CommandReply:
+        """Send a command (``acquire`` takes the lease: see :meth:`acquire`)."""
+        if name not in COMMANDS:
+            raise ValueError(f"unknown command {name!r}; known: {COMMANDS}")
+        if name == "acquire":
+            payload = CommandMsg(COMMANDS.index(name), self.client).encode()
+        else:
+            key = self._lease_key()
+            self._command_seq += 1
+            payload = CommandMsg(COMMANDS.index(name), self.client, self._command_seq).encode(key)
+        reply = self._query(f"{self.keys['cmd']}/{name}", payload, repr(name), timeout_s)
+        if name == "acquire" and reply.ok:
+            self._key = reply.key
+            self.seq = self._gripper_seq = self._command_seq = 0  # a new lease: new sequences
+        if name == "release" and reply.ok:
+            self._key = None
+        return reply
 
     def reset_scene(self, seed: int, timeout_s: float = 5.0) -> CommandReply:
         """A new episode's simulated scene drawn from ``seed`` (the node stops; enable)."""
-        payload = SceneResetMsg(self.client, seed).encode()
-        for reply in self.session.get(self.keys["reset"], payload=payload, timeout=timeout_s):
-            if reply.ok is not None:
-                return CommandReply.decode(reply.ok.payload.to_bytes())
-        raise DriverError(f"no reply to a scene reset from the arm node within {timeout_s} s")
+        key = self._lease_key()
+        self._command_seq += 1
+        payload = SceneResetMsg(self.client, self._command_seq, seed).encode(key)
+        return self._query(self.keys["reset"], payload, "a scene reset", timeout_s)
 
     def acquire(self, timeout_s: float = 5.0) -> CommandReply:
-        """Take the lease (retrying while the node has not yet seen this client's token)."""
+        """Take the lease (retrying while the node has not yet seen this client's token).
+
+        If the node says this very client holds the lease, an earlier reply (and its key) was
+        lost: the client drops its token (the node ends that lease) and tries again under a
+        new id.
+        """
         deadline = time.monotonic() + timeout_s
         while True:
             try:
                 reply = self.command("acquire", timeout_s=1.0)
             except DriverError:
                 reply = None
-            if reply is not None and (reply.ok or "held by" in reply.text):
+            if reply is not None and reply.ok:
+                return reply
+            if reply is not None and reply.text == f"the lease is held by {self.client}":
+                self._new_identity()
+            elif reply is not None and "held by" in reply.text:
                 return reply
             if time.monotonic() > deadline:
                 raise DriverError(f"could not acquire the arm: {reply}")
             time.sleep(0.05)
 
+    def _new_identity(self) -> None:
+        self._token.undeclare()
+        self.client = secrets.randbits(31) + 1
+        self._token = self.session.liveliness().declare_token(f"{self.keys['lease']}/{self.client}")
+
     def send_target(self, pos, quat_xyzw) -> int:
+        key = self._lease_key()
         self.seq += 1
         msg = TargetMsg(
             self.client,
@@ -89,12 +132,14 @@ class ZenohArm:
             tuple(float(v) for v in pos),
             tuple(float(v) for v in quat_xyzw),
         )
-        self._target.put(msg.encode())
+        self._target.put(msg.encode(key))
         return self.seq
 
     def move_gripper(self, width: float, speed: float = 0.1) -> None:
+        key = self._lease_key()
         self._gripper_seq += 1
-        self._gripper.put(GripperTargetMsg(self.client, self._gripper_seq, width, speed).encode())
+        msg = GripperTargetMsg(self.client, self._gripper_seq, width, speed)
+        self._gripper.put(msg.encode(key))
 
     def poll(self) -> ArmStateMsg | None:
         """Drain the state, status and scene channels; returns the newest state."""
@@ -116,7 +161,11 @@ class ZenohArm:
         deadline = time.monotonic() + timeout_s
         while self.poll() is None:
             if time.monotonic() > deadline:
-                raise DriverError("no state from the arm node")
+                raise DriverError(
+                    f"no state from the arm node on {self.keys['state']} within {timeout_s} s: "
+                    "the node is not running, unreachable, or its access control refused "
+                    "this session"
+                )
             time.sleep(0.005)
         return self.state
 

@@ -29,9 +29,12 @@ once (and stop on time).
 
 from __future__ import annotations
 
+import secrets
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -49,6 +52,8 @@ from mori.env import rotation_to_quat_xyzw
 from mori.errors import ConfigError
 from mori.net.codec import (
     COMMANDS,
+    COUNTER_MAX,
+    LEASE_KEY_SIZE,
     MODES,
     STATUS_COUNTERS,
     ArmStateMsg,
@@ -60,6 +65,7 @@ from mori.net.codec import (
     SceneStateMsg,
     StatusMsg,
     TargetMsg,
+    authentic,
 )
 from mori.tasks.base import SimView, Task
 
@@ -95,6 +101,10 @@ class NodeConfig:
     """Largest distance of a target from the measured TCP."""
     max_lead_rad: float = 0.6
     max_target_hz: float = 250.0
+    max_seq_jump: int = 2**32
+    """A holder's message whose sequence number jumps further than this past the last is
+    refused (``range``) and does not advance the sequence: one corrupt number cannot make
+    every later message a replay."""
     workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
     pacing: str = "spin"
     """spin: busy-wait each 1 ms deadline (one core, microsecond jitter); sleep: time.sleep
@@ -219,25 +229,41 @@ class SimBackend(ControlledBackend):
 class ArmNode:
     PERIOD_WINDOW = 600_000
     """Loop periods kept for ``run``'s percentiles: the last 10 minutes."""
+    INPUTS: ClassVar[dict[str, tuple[int, int]]] = {
+        "target": (256, 32), "gripper": (64, 8), "cmd": (32, 4), "reset": (8, 1),
+        "lease": (256, 16),
+    }  # fmt: skip
+    """Per input: its FIFO's depth and the most messages one tick handles. A full FIFO makes
+    Zenoh wait (backpressure to the senders) rather than drop: every message that reaches the
+    node is handled and counted, and a flood costs each tick a bounded time."""
+    MAX_LIVE_CLIENTS = 1024
+    """Lease tokens the node keeps; beyond them a token is refused (``range``)."""
+    STREAMS = ("target", "gripper", "command")
+    """The holder's sequence numbers, one per kind (scene resets are in ``command``)."""
 
     def __init__(self, backend, session: zenoh.Session, config: NodeConfig | None = None):
         self.backend = backend
         self.config = cfg = config or NodeConfig()
         self.keys = k = arm_keys(cfg.name)
-        ring = zenoh.handlers.RingChannel
-        self._targets = session.declare_subscriber(k["target"], ring(64))
-        self._gripper = session.declare_subscriber(k["gripper"], ring(8))
-        self._commands = session.declare_queryable(f"{k['cmd']}/*", ring(16))
-        self._leases = session.liveliness().declare_subscriber(f"{k['lease']}/*", ring(64))
-        self._resets = session.declare_queryable(k["reset"], ring(4))
+        fifo = zenoh.handlers.FifoChannel
+        depth = {name: depth for name, (depth, _) in self.INPUTS.items()}
+        self._targets = session.declare_subscriber(k["target"], fifo(depth["target"]))
+        self._gripper = session.declare_subscriber(k["gripper"], fifo(depth["gripper"]))
+        self._commands = session.declare_queryable(f"{k['cmd']}/*", fifo(depth["cmd"]))
+        self._leases = session.liveliness().declare_subscriber(
+            f"{k['lease']}/*", fifo(depth["lease"])
+        )
+        self._resets = session.declare_queryable(k["reset"], fifo(depth["reset"]))
         self._state_pub = session.declare_publisher(k["state"])
         self._status_pub = session.declare_publisher(k["status"])
         self._scene_pub = session.declare_publisher(k["scene"])
         self.counters = dict.fromkeys(STATUS_COUNTERS, 0)
         self.mode = IDLE
         self.holder = 0
+        self._key = secrets.token_bytes(LEASE_KEY_SIZE)
+        """The lease key: drawn at each acquire, known to the holder alone."""
+        self._seq = dict.fromkeys(self.STREAMS, 0)
         self.live_clients: set[int] = set()
-        self._last_seq: dict[int, int] = {}
         self._last_target_t = -np.inf
         self._last_accept_t = -np.inf
         self._target_p: np.ndarray | None = None
@@ -246,6 +272,7 @@ class ArmNode:
         self._min_interval = 1.0 / cfg.max_target_hz
         self._state_seq = 0
         self._status_seq = 0
+        self._last_error_print = -np.inf
         self.ticks = 0
         # The loop's latest periods (a node runs for hours: 1 kHz into a list grew by 117 MB
         # an hour, measured; the window holds ~19 MB).
@@ -254,11 +281,12 @@ class ArmNode:
     # -- one tick --
 
     def step(self, now: float) -> None:
-        self._poll_leases(now)
-        self._poll_commands(now)
-        self._poll_resets()
-        self._poll_targets(now)
-        self._poll_gripper()
+        self._drain("lease", self._leases, self._lease_sample)
+        self._drain("cmd", self._commands, lambda q: self._answer(q, self._command_query, now))
+        self._drain("reset", self._resets, lambda q: self._answer(q, self._reset_query, now))
+        self._drain("target", self._targets, self._target_sample)
+        self._apply_pending(now)
+        self._drain("gripper", self._gripper, self._gripper_sample)
         self._timeouts(now)
         s = self.backend.tick()
         if self.backend.fault is not None and self.mode != FAULT:
@@ -310,77 +338,140 @@ class ArmNode:
             "mode": MODES[self.mode],
         }
 
-    # -- inputs --
+    # -- inputs: each message received is counted once, as accepted or by why it was not --
 
-    def _poll_leases(self, now: float) -> None:
-        sample = self._leases.try_recv()
-        while sample is not None:
+    def _count(self, name: str, n: int = 1) -> None:
+        self.counters[name] = min(self.counters[name] + n, COUNTER_MAX)
+
+    def _drain(self, name: str, channel, handle) -> None:
+        """Handle up to the input's per-tick budget of waiting messages; no input may end the
+        node (a handler that raises is counted as ``errors``, reported and survived)."""
+        for _ in range(self.INPUTS[name][1]):
+            item = channel.try_recv()
+            if item is None:
+                return
+            self._count("received")
             try:
-                client = int(str(sample.key_expr).rsplit("/", 1)[1])
-            except ValueError:
-                self.counters["malformed"] += 1
+                handle(item)
+            except Exception as exc:
+                self._count("errors")
+                if time.monotonic() - self._last_error_print > 1.0:
+                    self._last_error_print = time.monotonic()
+                    print(f"mori node: a {name} message raised {exc!r}", file=sys.stderr)
+
+    def _authentic(self, stream: str, client: int, seq: int, data: bytes) -> bool:
+        """The holder's message, signed with the lease key, with a sequence number above the
+        stream's last by at most ``max_seq_jump``; advances the stream's sequence. Otherwise
+        counts why not (only the holder can advance its sequence: nothing another peer sends
+        can make the holder's next message a replay)."""
+        if self.holder == 0 or client != self.holder:
+            self._count("not_holder")
+            return False
+        if not authentic(self._key, data):
+            self._count("forged")
+            return False
+        last = self._seq[stream]
+        if seq <= last:
+            self._count("replayed")
+            return False
+        if seq - last > self.config.max_seq_jump:
+            self._count("range")
+            return False
+        if seq > last + 1:
+            self._count("dropped", seq - last - 1)
+        self._seq[stream] = seq
+        return True
+
+    def _lease_sample(self, sample) -> None:
+        chunk = str(sample.key_expr).rsplit("/", 1)[1]
+        client = int(chunk) if chunk.isascii() and chunk.isdigit() else 0
+        if not 0 < client < 2**32:
+            self._count("malformed")
+        elif sample.kind == zenoh.SampleKind.PUT:
+            if client in self.live_clients or len(self.live_clients) < self.MAX_LIVE_CLIENTS:
+                self.live_clients.add(client)
+                self._count("accepted")
             else:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    self.live_clients.add(client)
-                else:
-                    self.live_clients.discard(client)
-                    if client == self.holder:
-                        self._lease_lost()
-            sample = self._leases.try_recv()
+                self._count("range")
+        else:
+            self.live_clients.discard(client)
+            self._count("accepted")
+            if client == self.holder:
+                self._lease_lost()
+
+    def _end_lease(self) -> None:
+        self.holder = 0
+        self._key = secrets.token_bytes(LEASE_KEY_SIZE)  # what the old holder knew is void
+        self._drop_pending()
 
     def _lease_lost(self) -> None:
-        self.holder = 0
-        self._pending = None
+        self._end_lease()
         if self.mode in (TRACKING, READY):
             self.backend.hold()
             self.mode = HOLDING
 
-    def _refused(self, exc: DecodeError) -> None:
-        self.counters[exc.reason if exc.reason in self.counters else "malformed"] += 1
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self._pending = None
+            self._count("not_enabled")  # the node left tracking before it could be applied
 
-    def _answer(self, queryable, handle) -> None:
-        """Answer every pending query with ``handle(payload) -> CommandReply``; a payload that
+    def _refuse(self, reason: str, text: str) -> CommandReply:
+        self._count(reason)
+        return CommandReply(False, self.mode, text)
+
+    def _answer(self, query, handle, now: float) -> None:
+        """Answer one query with ``handle(payload, key, now) -> CommandReply``; a payload that
         does not decode is refused, counted and answered with the reason."""
-        query = queryable.try_recv()
-        while query is not None:
+        try:
+            data = query.payload.to_bytes() if query.payload is not None else b""
             try:
-                reply = handle(query.payload.to_bytes() if query.payload else b"")
+                reply = handle(data, str(query.key_expr), now)
             except DecodeError as exc:
-                self._refused(exc)
+                self._count(exc.reason if exc.reason in self.counters else "malformed")
                 reply = CommandReply(False, self.mode, str(exc))
             query.reply(query.key_expr, reply.encode())
+        finally:
             query.drop()
-            query = queryable.try_recv()
 
-    def _poll_commands(self, now: float) -> None:
-        def handle(data: bytes) -> CommandReply:
-            cmd = CommandMsg.decode(data)
-            return self._command(COMMANDS[cmd.command], cmd.client, now)
-
-        self._answer(self._commands, handle)
-
-    def _command(self, name: str, client: int, now: float) -> CommandReply:
+    def _command_query(self, data: bytes, key: str, now: float) -> CommandReply:
+        cmd = CommandMsg.decode(data)
+        name = COMMANDS[cmd.command]
+        if key != f"{self.keys['cmd']}/{name}":
+            return self._refuse("malformed", f"a {name} command sent to {key}")
         if name == "acquire":
-            if self.holder not in (0, client):
-                return CommandReply(False, self.mode, f"the lease is held by {self.holder}")
-            if client not in self.live_clients:
-                return CommandReply(False, self.mode, "no liveliness token from this client yet")
-            self.holder = client
-            if self.mode == IDLE:
-                self.mode = STOPPED
-            return CommandReply(True, self.mode, "acquired; enable to move")
-        if client != self.holder:
-            self.counters["not_holder"] += 1
-            return CommandReply(False, self.mode, "only the lease holder may command")
+            return self._acquire(cmd.client)
+        if not self._authentic("command", cmd.client, cmd.seq, data):
+            return CommandReply(False, self.mode, "not the lease holder's command")
+        return self._command(name, now)
+
+    def _acquire(self, client: int) -> CommandReply:
+        if client == 0:
+            return self._refuse("range", "client id 0 names no client")
+        if self.holder != 0:
+            return self._refuse("not_holder", f"the lease is held by {self.holder}")
+        if client not in self.live_clients:
+            return self._refuse("not_holder", "no liveliness token from this client yet")
+        self.holder = client
+        self._key = secrets.token_bytes(LEASE_KEY_SIZE)
+        self._seq = dict.fromkeys(self.STREAMS, 0)
+        if self.mode == IDLE:
+            self.mode = STOPPED
+        self._count("accepted")
+        return CommandReply(True, self.mode, "acquired; enable to move", self._key)
+
+    def _command(self, name: str, now: float) -> CommandReply:
+        """An authenticated command of the holder."""
         if name == "release":
             self.backend.hold()
-            self.holder, self.mode = 0, IDLE
+            self._end_lease()
+            self.mode = IDLE
         elif name == "stop":
             self.backend.hold()
+            self._drop_pending()
             self.mode = STOPPED
         elif name == "enable":
             if self.mode == FAULT:
-                return CommandReply(False, self.mode, "recover from the fault first")
+                return self._refuse("not_enabled", "recover from the fault first")
             self.backend.hold()
             self._target_p, self._target_R = None, None
             self._last_target_t = now
@@ -391,81 +482,73 @@ class ArmNode:
                 try:
                     self.backend.recover()
                 except Exception as exc:  # the robot refused: stay in the fault, say why
-                    return CommandReply(False, self.mode, f"recovery failed: {exc}")
+                    return self._refuse("errors", f"recovery failed: {exc}")
                 self.mode = STOPPED
+                self._count("accepted")
                 return CommandReply(True, self.mode, f"recovered from {reason}")
         elif name == "home":
             if self.mode not in ENABLED:
-                return CommandReply(False, self.mode, "enable first")
+                return self._refuse("not_enabled", "enable first")
             p, R = self.backend.home_pose()
             self.backend.set_target(p, R)
             self._target_p, self._target_R = p.copy(), R.copy()
             self._last_target_t = now
             self.mode = TRACKING
+        self._count("accepted")
         return CommandReply(True, self.mode, name)
 
-    def _poll_resets(self) -> None:
-        self._answer(self._resets, lambda data: self._reset_scene(SceneResetMsg.decode(data)))
-
-    def _reset_scene(self, msg: SceneResetMsg) -> CommandReply:
-        if msg.client != self.holder or self.holder == 0:
-            self.counters["not_holder"] += 1
+    def _reset_query(self, data: bytes, key: str, now: float) -> CommandReply:
+        msg = SceneResetMsg.decode(data)
+        if not self._authentic("command", msg.client, msg.seq, data):
             return CommandReply(False, self.mode, "only the lease holder may reset the scene")
         if not self.backend.serves_scene:
-            return CommandReply(False, self.mode, "this node serves no simulated scene")
+            return self._refuse("range", "this node serves no simulated scene")
         if self.mode == FAULT:
-            return CommandReply(False, self.mode, "recover from the fault first")
+            return self._refuse("not_enabled", "recover from the fault first")
         self.backend.reset(seed=msg.seed)
-        self._pending = None
+        self._drop_pending()
         self._target_p, self._target_R = None, None
         self.mode = STOPPED
+        self._count("accepted")
         return CommandReply(True, self.mode, f"scene reset (seed {msg.seed}); enable to move")
 
-    def _poll_targets(self, now: float) -> None:
-        sample = self._targets.try_recv()
-        while sample is not None:
-            checked = self._check_target(sample.payload.to_bytes())
-            if checked is not None:
-                if self._pending is not None:
-                    self.counters["rate"] += 1  # superseded before it could be applied
-                self._pending = checked
-            sample = self._targets.try_recv()
+    def _target_sample(self, sample) -> None:
+        checked = self._check_target(sample.payload.to_bytes())
+        if checked is not None:
+            if self._pending is not None:
+                self._count("rate")  # superseded before it could be applied
+            self._pending = checked
+
+    def _apply_pending(self, now: float) -> None:
         # The rate limit delays the newest target to the next free slot; it never loses it.
         if self._pending is not None and now - self._last_accept_t >= self._min_interval:
             p, R = self._pending
             self._pending = None
             if self.backend.set_target(p, R):
-                self.counters["accepted"] += 1
+                self._count("accepted")
                 self._target_p, self._target_R = p, R
                 self._last_target_t = self._last_accept_t = now
                 self.mode = TRACKING
+            else:
+                self._count("range")
 
     def _check_target(self, data: bytes):
-        c = self.counters
         try:
             msg = TargetMsg.decode(data)
         except DecodeError as exc:
-            self._refused(exc)
+            self._count(exc.reason if exc.reason in self.counters else "malformed")
             return None
-        if msg.client != self.holder or self.holder == 0:
-            c["not_holder"] += 1
+        if not self._authentic("target", msg.client, msg.seq, data):
             return None
-        last = self._last_seq.get(msg.client)
-        if last is not None and msg.seq <= last:
-            c["replayed"] += 1
-            return None
-        if last is not None and msg.seq > last + 1:
-            c["dropped"] += msg.seq - last - 1
-        self._last_seq[msg.client] = msg.seq
         if self.mode not in ENABLED:
-            c["not_enabled"] += 1
+            self._count("not_enabled")
             return None
         p = np.asarray(msg.pos, float)
         x, y, z, w = msg.quat
         R = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
         ws = self.config.workspace
         if not ws.contains(p):
-            c["workspace"] += 1
+            self._count("workspace")
             return None
         p_meas, R_meas = self.backend.pose
         ref_p = p_meas if self._target_p is None else self._target_p
@@ -475,29 +558,30 @@ class ArmNode:
             np.linalg.norm(p - ref_p) > cfg.max_step_m
             or np.linalg.norm(pin.log3(R @ ref_R.T)) > cfg.max_step_rad
         ):
-            c["step"] += 1
+            self._count("step")
             return None
         if (
             np.linalg.norm(p - p_meas) > cfg.max_lead_m
             or np.linalg.norm(pin.log3(R @ R_meas.T)) > cfg.max_lead_rad
         ):
-            c["lead"] += 1
+            self._count("lead")
             return None
         return p, R
 
-    def _poll_gripper(self) -> None:
-        sample = self._gripper.try_recv()
-        while sample is not None:
-            try:
-                msg = GripperTargetMsg.decode(sample.payload.to_bytes())
-            except DecodeError as exc:
-                self._refused(exc)
-            else:
-                if msg.client == self.holder and self.mode in ENABLED:
-                    self.backend.move_gripper(msg.width)
-                else:
-                    self.counters["not_holder" if msg.client != self.holder else "not_enabled"] += 1
-            sample = self._gripper.try_recv()
+    def _gripper_sample(self, sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            msg = GripperTargetMsg.decode(data)
+        except DecodeError as exc:
+            self._count(exc.reason if exc.reason in self.counters else "malformed")
+            return
+        if not self._authentic("gripper", msg.client, msg.seq, data):
+            return
+        if self.mode not in ENABLED:
+            self._count("not_enabled")
+            return
+        self.backend.move_gripper(msg.width)
+        self._count("accepted")
 
     def _timeouts(self, now: float) -> None:
         if self.mode not in ENABLED:
@@ -505,7 +589,7 @@ class ArmNode:
         quiet_ms = (now - self._last_target_t) * 1e3
         if quiet_ms > self.config.stop_after_ms:
             self.backend.hold()
-            self._pending = None
+            self._drop_pending()
             self.mode = STOPPED
         elif quiet_ms > self.config.hold_after_ms and self.mode != HOLDING:
             self.backend.hold()
@@ -541,7 +625,7 @@ class ArmNode:
             )
 
     def _publish_status(self, now: float) -> None:
-        self.counters["lost_cycles"] = self.backend.lost_cycles
+        self.counters["lost_cycles"] = min(self.backend.lost_cycles, COUNTER_MAX)
         self._status_seq += 1
         msg = StatusMsg(
             self.mode,

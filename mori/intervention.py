@@ -16,8 +16,9 @@ device at rest during ``hold_s``, which only holds the arm still), ``info["execu
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -64,8 +65,35 @@ class InterventionConfig:
             raise ConfigError("max_age_s must be positive or None")
 
 
+@dataclass
+class _SourceState:
+    """What the receiver remembers of one publisher (one source id)."""
+
+    seen: deque[tuple[float, int]] = field(default_factory=deque)
+    """(receive time, seq) of its accepted messages in the replay window, oldest first."""
+    seqs: set[int] = field(default_factory=set)
+    """The sequence numbers in ``seen``."""
+    highest: int = -1
+    last_accepted: float = -np.inf
+
+
 class SpacemouseReceiver:
-    """Polls, validates and counts spacemouse messages; keeps the newest accepted one."""
+    """Polls, validates and counts spacemouse messages; keeps the newest accepted one.
+
+    Replays: a message is refused as ``replayed`` if the same (source, seq) was accepted within
+    the replay window (``2 * max_age_s``, or ``REPLAY_WINDOW_S`` with the age check off);
+    older ones are refused as ``stale`` by their stamp. There is no "sequence numbers only
+    rise" rule: on a channel anyone on the network can publish to, one message with a high
+    number under a device's source id would make every later real input a "replay" and lock
+    the person out. A restarted publisher draws a new source id (the spacemouse node does) or,
+    with the same id, is accepted at once unless it repeats a number of the last window.
+    The state is bounded: ``MAX_SOURCES`` sources (the least recently accepted is forgotten,
+    counted as ``evicted``), ``MAX_SEEN`` numbers each.
+    """
+
+    REPLAY_WINDOW_S = 2.0
+    MAX_SOURCES = 16
+    MAX_SEEN = 4096
 
     def __init__(
         self, session: zenoh.Session, config: InterventionConfig, *, capacity: int = 256
@@ -79,11 +107,14 @@ class SpacemouseReceiver:
             **dict.fromkeys(REJECT_REASONS, 0),
             "gaps": 0,
             "late": 0,
+            "evicted": 0,
         }
         self.latest: SpacemouseMsg | None = None
         self.latest_received = -np.inf
         """time.monotonic() when ``latest`` was accepted."""
-        self._last_seq: dict[int, int] = {}
+        self._sources: dict[int, _SourceState] = {}
+        age = config.max_age_s
+        self.replay_window_s = 2 * age if age is not None else self.REPLAY_WINDOW_S
 
     def accept(self, data: bytes, now_unix: float | None = None) -> SpacemouseMsg | None:
         """Validate one payload; returns it if accepted, else counts the reason."""
@@ -96,20 +127,40 @@ class SpacemouseReceiver:
         if self.config.max_age_s is not None and abs(age) > self.config.max_age_s:
             self.counters["stale"] += 1
             return None
-        last = self._last_seq.get(msg.source)
-        if last is not None and msg.seq <= last:
+        now = time.monotonic()
+        src = self._source(msg.source, now)
+        if msg.seq in src.seqs:
             self.counters["replayed"] += 1
             return None
-        if last is not None:
-            self.counters["gaps"] += msg.seq - last - 1
-        self._last_seq[msg.source] = msg.seq
+        if src.highest >= 0 and msg.seq > src.highest + 1:
+            self.counters["gaps"] += msg.seq - src.highest - 1
+        src.highest = max(src.highest, msg.seq)
+        src.seen.append((now, msg.seq))
+        src.seqs.add(msg.seq)
+        if len(src.seen) > self.MAX_SEEN:
+            src.seqs.discard(src.seen.popleft()[1])
+        src.last_accepted = now
         self.counters["accepted"] += 1
-        self.latest, self.latest_received = msg, time.monotonic()
+        self.latest, self.latest_received = msg, now
         return msg
+
+    def _source(self, source: int, now: float) -> _SourceState:
+        """The source's state, its window pruned; a new one (evicting the least recently
+        accepted source when full) for an unknown id."""
+        src = self._sources.get(source)
+        if src is None:
+            if len(self._sources) >= self.MAX_SOURCES:
+                oldest = min(self._sources, key=lambda k: self._sources[k].last_accepted)
+                del self._sources[oldest]
+                self.counters["evicted"] += 1
+            src = self._sources[source] = _SourceState()
+        while src.seen and now - src.seen[0][0] > self.replay_window_s:
+            src.seqs.discard(src.seen.popleft()[1])
+        return src
 
     def poll(self, *, until: tuple[int, int] | None = None, timeout_s: float = 1.0) -> None:
         """Drain the channel. With ``until=(source, seq)``, first wait (up to ``timeout_s``) for
-        that message to arrive: a simulated publisher in the same loop uses it so simulated
+        that message to be accepted: a simulated publisher in the same loop uses it so simulated
         time does not run ahead of the transport."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -117,7 +168,8 @@ class SpacemouseReceiver:
             while sample is not None:
                 self.accept(sample.payload.to_bytes())
                 sample = self._sub.try_recv()
-            if until is None or self._last_seq.get(until[0], -1) >= until[1]:
+            src = None if until is None else self._sources.get(until[0])
+            if until is None or (src is not None and until[1] in src.seqs):
                 return
             if time.monotonic() > deadline:
                 self.counters["late"] += 1

@@ -64,12 +64,16 @@ def check_arm_url(url: str, zenoh_config: str = "") -> tuple[str, int, str]:
     return host, port, name
 
 
+PEER_TIMEOUT_S = 5.0
+"""How long a client waits to reach the node before it says the node is unreachable."""
+
+
 def open_arm_session(url: str, zenoh_config: str = ""):
     """The client session for ``url``: loopback only unless a Zenoh file says otherwise."""
     _, port, _ = check_arm_url(url, zenoh_config)
     if zenoh_config:
-        return open_session(config_file=Path(zenoh_config))
-    return open_session(connect=port)
+        return open_session(config_file=Path(zenoh_config), require_peer_s=PEER_TIMEOUT_S)
+    return open_session(connect=port, require_peer_s=PEER_TIMEOUT_S)
 
 
 class ZenohFr3Env(gym.Env):
@@ -178,7 +182,7 @@ class ZenohFr3Env(gym.Env):
         arm = getattr(self, "arm", None)
         if arm is not None:
             try:
-                if arm.state is not None and arm.state.holder == arm.client:
+                if arm.holds_lease:
                     arm.command("release", timeout_s=1.0)
             except DriverError:
                 pass  # the node is gone; the lease goes with the session

@@ -35,3 +35,19 @@ def random_wins(env, seeds, rng_seed: int) -> int:
         run_episode(env, lambda e, o: rng.uniform(-1, 1, 7).astype(np.float32), s)["is_success"]
         for s in seeds
     )
+
+
+def start_sim_node(*args: str, port: int | None = None):
+    """A ``mori node --backend sim`` process on loopback (``sleep`` pacing); returns
+    (process, its first stdout line). ``args`` are more command-line options."""
+    import subprocess
+    import sys
+
+    from mori.net.zenoh_session import free_port
+
+    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--pacing", "sleep"]
+    cmd += ["--port", str(port if port is not None else free_port()), *args]
+    # -P: the checkout's mori/ folder in the working directory must not shadow the installed
+    # package (it maps folders such as tools/ into mori.*).
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    return proc, proc.stdout.readline()

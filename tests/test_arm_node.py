@@ -1,6 +1,8 @@
 """Hardware-in-the-loop against the simulator: the sim node in its own process, clients in
 others, over loopback Zenoh."""
 
+import hashlib
+import hmac
 import subprocess
 import sys
 import textwrap
@@ -9,8 +11,12 @@ import time
 import numpy as np
 import pytest
 
+from helpers import start_sim_node
 from mori.arm_client import ZenohArm
+from mori.errors import DriverError
 from mori.net.codec import (
+    COMMANDS,
+    STATUS_COUNTERS,
     ArmStateMsg,
     CommandMsg,
     CommandReply,
@@ -20,73 +26,77 @@ from mori.net.codec import (
     SceneStateMsg,
     StatusMsg,
     TargetMsg,
+    authentic,
 )
-from mori.net.zenoh_session import free_port, open_session
+from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
 
-# The v3 wire format of the arm protocol, pinned.
-GOLDEN = {
+KEY = bytes(range(16))
+# The v4 wire format of the arm protocol, pinned: each signed message's bytes before its MAC;
+# the MAC is HMAC-SHA256 under the lease key, first 16 bytes (checked with hmac here).
+SIGNED = {
     TargetMsg(7, 3, 1.5e9, (0.4, 0.0, 0.3), (1.0, 0.0, 0.0, 0.0)): (
-        "41540300070000000300000000000000000000c00b5ad6419a9999999999d93f0000000000000000"
+        "41540400070000000300000000000000000000c00b5ad6419a9999999999d93f0000000000000000"
         "333333333333d33f000000000000f03f000000000000000000000000000000000000000000000000"
     ),
-    CommandMsg(2, 7): "4143030207000000",
-    CommandReply(True, 1, "ok"): "415203010" + "16f6b",
-    SceneStateMsg(9, 0.5, True, (0.25, -1.0)): (
-        "414f030109000000000000000000e03f0200000000000000d03f000000000000f0bf"
+    CommandMsg(2, 7, 5): "41430402070000000500000000000000",
+    SceneResetMsg(7, 4, 42): "415a04000700000004000000000000002a00000000000000",
+    GripperTargetMsg(7, 1, 0.02, 0.05): (
+        "414704000700000001000000000000007b14ae47e17a943f9a9999999999a93f"
     ),
-    SceneResetMsg(7, 42): "415a0300070000002a00000000000000",
+}
+UNSIGNED = {
+    CommandMsg(0, 7): "41430400070000000000000000000000" + "00" * 16,  # acquire: no key yet
+    CommandReply(True, 1, "ok", KEY): "4152040101" + KEY.hex() + "6f6b",
+    SceneStateMsg(9, 0.5, True, (0.25, -1.0)): (
+        "414f040109000000000000000000e03f0200000000000000d03f000000000000f0bf"
+    ),
 }
 
 
-def test_the_arm_codec_matches_its_golden_bytes_and_round_trips():
-    for msg, hex_ in GOLDEN.items():
+def test_the_arm_codec_matches_its_golden_bytes_signs_and_round_trips():
+    for msg, body in SIGNED.items():
+        body = bytes.fromhex(body)
+        data = msg.encode(KEY)
+        assert data[:-16].hex() == body.hex()
+        assert data[-16:] == hmac.new(KEY, body, hashlib.sha256).digest()[:16]
+        assert type(msg).decode(data) == msg and authentic(KEY, data)
+        assert not authentic(bytes(16), data)  # another key
+        flipped = bytearray(data)
+        flipped[len(body) // 2] ^= 1
+        assert not authentic(KEY, bytes(flipped))
+    for msg, hex_ in UNSIGNED.items():
         assert msg.encode().hex() == hex_
         assert type(msg).decode(bytes.fromhex(hex_)) == msg
+    assert CommandReply.decode(bytes.fromhex(UNSIGNED[CommandReply(True, 1, "ok", KEY)])).key == KEY
+    assert "key" not in repr(CommandReply(True, 1, "ok", KEY))  # a key never reaches a log
     state = ArmStateMsg(2, 7, 9, 1.25, (0.1,) * 7, (0.0,) * 7, (1.0,) * 7, (0.3, 0, 0.5),
                         (1.0, 0, 0, 0), 0.04, (0.5,) * 7)  # fmt: skip
     assert ArmStateMsg.decode(state.encode()) == state and len(state.encode()) == 312
-    status = StatusMsg(1, 7, 3, 2.0, tuple(range(13)))
-    assert StatusMsg.decode(status.encode()) == status and status.counter("replayed") == 4
-    assert status.counter("lost_cycles") == 12 and len(status.encode()) == 128
-    grip = GripperTargetMsg(7, 1, 0.02, 0.05)
-    assert GripperTargetMsg.decode(grip.encode()) == grip
-    target = next(iter(GOLDEN)).encode()
+    n = len(STATUS_COUNTERS)
+    status = StatusMsg(1, 7, 3, 2.0, tuple(range(n)))
+    assert StatusMsg.decode(status.encode()) == status and status.counter("replayed") == 6
+    assert status.counter("lost_cycles") == n - 1 and len(status.encode()) == 24 + 8 * n
+    # Counters saturate: no value can make the status unencodable.
+    worst = StatusMsg(1, 7, 3, 2.0, (2**70, -5) + (0,) * (n - 2)).encode()
+    assert StatusMsg.decode(worst).counters[:2] == (2**64 - 1, 0)
+    target = next(iter(SIGNED)).encode(KEY)
     for bad, reason in (
         (target[:-1], "malformed"),
         (target[:2] + b"\x09" + target[3:], "version"),
-        (TargetMsg(7, 3, 0.0, (np.nan, 0, 0), (1.0, 0, 0, 0)).encode(), "nonfinite"),
-        (TargetMsg(7, 3, 0.0, (0.4, 0, 0.3), (2.0, 0, 0, 0)).encode(), "nonfinite"),
+        (TargetMsg(7, 3, 0.0, (np.nan, 0, 0), (1.0, 0, 0, 0)).encode(KEY), "nonfinite"),
+        (TargetMsg(7, 3, 0.0, (0.4, 0, 0.3), (2.0, 0, 0, 0)).encode(KEY), "nonfinite"),
     ):
         with pytest.raises(DecodeError) as err:
             TargetMsg.decode(bad)
         assert err.value.reason == reason
 
 
-# Child processes run with -P: the checkout's mori/ folder in the working directory must
-# not shadow the installed package (it maps folders such as tools/ into mori.*).
-
-
 @pytest.fixture
 def node():
     """A sim node process on a fresh loopback port; yields the port."""
     port = free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-P",
-            "-m",
-            "mori.tools.cli",
-            "node",
-            "--port",
-            str(port),
-            "--pacing",
-            "sleep",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    assert "serving" in proc.stdout.readline()
+    proc, first_line = start_sim_node(port=port)
+    assert f"serving mori/arm/fr3/** on tcp/127.0.0.1:{port}" in first_line
     yield port
     proc.terminate()
     proc.wait(timeout=10)
@@ -111,29 +121,67 @@ def _wait(pred, timeout=3.0):
         time.sleep(0.01)
 
 
+def _status_after(arm, **counts):
+    """The first status that shows at least ``counts`` (name=value) and this client's lease
+    state as the node now has it."""
+    _wait(
+        lambda: (
+            arm.poll() is not None
+            and arm.status is not None
+            and all(arm.status.counter(k) >= n for k, n in counts.items())
+        )
+    )
+    return arm.status
+
+
+def _fresh_status(arm):
+    """A status published after this call (the node's at 10 Hz)."""
+    arm.poll()
+    seq = -1 if arm.status is None else arm.status.seq
+    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1)
+    return arm.status
+
+
+def _query(session, key, payload):
+    replies = [r for r in session.get(key, payload=payload, timeout=2.0) if r.ok is not None]
+    assert replies, f"no reply on {key}"
+    return CommandReply.decode(replies[0].ok.payload.to_bytes())
+
+
+def _publisher(session, key):
+    pub = session.declare_publisher(key)
+    assert wait_for_subscriber(pub)
+    return pub
+
+
 def test_a_client_tracks_a_target_line_and_a_second_client_cannot_command(node):
     session, arm = _client(node)
     other_session, other = _client(node)
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+        before = _fresh_status(arm)
         for k in range(50):  # 5 cm along x in 1 s at 50 Hz
             arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
             time.sleep(0.02)
         time.sleep(0.15)  # before the 200 ms hold
         arm.poll()
         np.testing.assert_allclose(arm.tcp_pos - p0, [0.05, 0, 0], atol=0.003)
-        # The second client: no lease, no commands, its targets refused and counted.
+        # The second client: no lease, no key, no commands; what it sends anyway is refused.
         reply = other.acquire()
         assert not reply.ok and "held by" in reply.text
-        assert not other.command("enable").ok
-        for _ in range(5):
-            other.send_target(p0, q0)
-        _wait(lambda: arm.poll() and arm.status and arm.status.counter("not_holder") >= 6)
-        assert arm.status.counter("accepted") == 50
+        with pytest.raises(DriverError, match="acquire"):
+            other.command("enable")  # the client itself refuses: it holds no lease key
+        enable = CommandMsg(COMMANDS.index("enable"), other.client, 1).encode(bytes(16))
+        assert not _query(other_session, f"{arm.keys['cmd']}/enable", enable).ok
+        pub = _publisher(other_session, arm.keys["target"])
+        for k in range(5):
+            pub.put(TargetMsg(other.client, k + 1, 0.0, tuple(p0), tuple(q0)).encode(bytes(16)))
+        after = _status_after(arm, not_holder=before.counter("not_holder") + 7)
+        assert after.counter("accepted") - before.counter("accepted") == 50
         # Released, the lease passes on.
-        assert arm.command("release").ok
-        assert other.acquire().ok
+        assert arm.command("release").ok and not arm.holds_lease
+        assert other.acquire().ok and other.holds_lease
     finally:
         _close(other_session, other)
         _close(session, arm)
@@ -144,9 +192,11 @@ def test_malformed_replayed_and_unsafe_targets_are_refused_and_counted(node):
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        pub = session.declare_publisher(arm.keys["target"])
+        before = _fresh_status(arm)
+        key = arm._key  # the holder's own messages, signed, built by hand
+        pub = _publisher(session, arm.keys["target"])
         pub.put(b"\x00" * 11)  # malformed
-        pub.put(TargetMsg(arm.client, 10, 0.0, tuple(p0), (3.0, 0, 0, 0)).encode())  # bad quat
+        pub.put(TargetMsg(arm.client, 10, 0.0, tuple(p0), (3.0, 0, 0, 0)).encode(key))  # quat
         arm.seq = 20
         arm.send_target(p0 + [0.2, 0, 0], q0)  # a 20 cm jump: step
         time.sleep(0.01)
@@ -154,16 +204,11 @@ def test_malformed_replayed_and_unsafe_targets_are_refused_and_counted(node):
         time.sleep(0.01)
         arm.send_target(p0 + [0.01, 0, 0], q0)  # fine
         time.sleep(0.01)
-        pub.put(TargetMsg(arm.client, 5, 0.0, tuple(p0), tuple(q0)).encode())  # replayed
+        pub.put(TargetMsg(arm.client, 5, 0.0, tuple(p0), tuple(q0)).encode(key))  # replayed
         expected = {"malformed": 1, "nonfinite": 1, "step": 1, "workspace": 1, "replayed": 1}
-        _wait(
-            lambda: (
-                arm.poll()
-                and arm.status
-                and all(arm.status.counter(k) >= n for k, n in expected.items())
-            )
-        )
-        assert arm.status.counter("accepted") == 1
+        after = _status_after(arm, **{k: before.counter(k) + n for k, n in expected.items()})
+        assert after.counter("accepted") - before.counter("accepted") == 1
+        assert after.counter("dropped") - before.counter("dropped") == 20  # seq 1-20 never sent
         pub.undeclare()
     finally:
         _close(session, arm)

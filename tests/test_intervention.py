@@ -179,6 +179,45 @@ def test_malformed_stale_out_of_range_and_replayed_messages_are_counted_never_ex
     assert action is None and event == ""  # only the idle message got through
 
 
+def test_one_message_with_a_huge_sequence_number_cannot_lock_the_person_out(link):
+    """A peer publishes one idle message under the device's source id with seq 2**64 - 1;
+    the person's 30 real inputs that follow still arrive and take over."""
+    attacker = link.pub_session.declare_publisher(spacemouse_key(link.receiver.config.name))
+    assert wait_for_subscriber(attacker)
+    link.receiver.poll(until=link.send((0, 0, 0, 0, 0, 0), seq=1))
+    attacker.put(SpacemouseMsg((0.0,) * 6, 0, 42, 2**64 - 1, time.time()).encode())
+    _wait_counted(link.receiver, "accepted", 2)
+    switch = InterventionSwitch(link.receiver.config)
+    for k in range(30):
+        link.receiver.poll(until=link.send((0.5, 0, 0, 0, 0, 0), seq=2 + k))
+        action, _ = switch.update(link.receiver, now=0.1 * k)
+        assert action is not None and action[0] == pytest.approx(0.5)
+    assert link.receiver.counters["accepted"] == 32 and link.receiver.counters["replayed"] == 0
+    # An exact copy of an accepted message is still a replay; a restarted publisher under the
+    # same source id (its numbers from 1 again) is accepted once its old numbers leave the
+    # replay window.
+    link.send((0.5, 0, 0, 0, 0, 0), seq=10)
+    _wait_counted(link.receiver, "replayed", 1)
+    receiver = link.receiver
+    receiver.replay_window_s = 0.05
+    time.sleep(0.06)
+    assert receiver.accept(SpacemouseMsg((0.0,) * 6, 0, 42, 1, time.time()).encode()) is not None
+    attacker.undeclare()
+
+
+def test_the_receiver_remembers_a_bounded_number_of_sources(link):
+    receiver = link.receiver
+    now = time.time()
+    for source in range(20_000):
+        receiver.accept(SpacemouseMsg((0.0,) * 6, 0, source, 1, now).encode(), now_unix=now)
+    assert receiver.counters["accepted"] == 20_000
+    assert len(receiver._sources) == receiver.MAX_SOURCES
+    assert receiver.counters["evicted"] == 20_000 - receiver.MAX_SOURCES
+    for seq in range(2 * receiver.MAX_SEEN):  # one source's window is bounded too
+        receiver.accept(SpacemouseMsg((0.0,) * 6, 0, 7, seq + 10, now).encode(), now_unix=now)
+    assert len(receiver._sources[7].seen) == receiver.MAX_SEEN
+
+
 def test_the_spacemouse_node_publishes_device_reports_at_its_rate():
     """The node's real loop over a socket pair that delivers HID reports one per read."""
     port = free_port()

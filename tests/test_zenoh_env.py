@@ -50,8 +50,8 @@ def test_scene_messages_round_trip_and_refuse_bad_input():
     with pytest.raises(DecodeError) as err:
         SceneStateMsg.decode(nan)
     assert err.value.reason == "nonfinite"
-    reset = SceneResetMsg(7, 2**63 - 1)
-    assert SceneResetMsg.decode(reset.encode()) == reset
+    reset = SceneResetMsg(7, 1, 2**63 - 1)
+    assert SceneResetMsg.decode(reset.encode(bytes(16))) == reset
     assert parse_arm_url("zenoh://127.0.0.1:7447/left") == ("127.0.0.1", 7447, "left")
     assert parse_arm_url("zenoh://127.0.0.1:7447")[2] == "fr3"
     for bad in ("sim2", "zenoh://127.0.0.1/fr3", "tcp://127.0.0.1:7447/fr3"):

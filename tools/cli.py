@@ -352,9 +352,11 @@ def node_canopen_gripper(args: argparse.Namespace):
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
+    import zenoh
+
     from mori.arm_node import ArmNode, NodeConfig, SimBackend
     from mori.errors import ConfigError, DriverError
-    from mori.net.zenoh_session import open_session
+    from mori.net.zenoh_session import endpoints, session_config
 
     task = None
     if args.task is not None:
@@ -395,9 +397,11 @@ def _cmd_node(args: argparse.Namespace) -> int:
         backend = SimBackend(config.workspace, task)
     # SIGTERM ends the node like Ctrl-C: the robot's control and the hand's connection close.
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
-    session = open_session(listen=args.port, config_file=args.zenoh_config)
+    zenoh_config = session_config(listen=args.port, config_file=args.zenoh_config)
+    where = ", ".join(endpoints(zenoh_config, "listen")) or "no listen endpoint"
+    session = zenoh.open(zenoh_config)
     node = ArmNode(backend, session, config)
-    print(f"serving mori/arm/{args.name}/** on tcp/127.0.0.1:{args.port}", flush=True)
+    print(f"serving mori/arm/{args.name}/** on {where}", flush=True)
     try:
         result = node.run(duration_s=args.duration)
     finally:

@@ -23,6 +23,7 @@ Spacemouse twist, key ``mori/spacemouse/<name>/twist``, version 1, 48 bytes::
 
 from __future__ import annotations
 
+import hmac
 import json
 import math
 import struct
@@ -95,9 +96,12 @@ def decode_spacemouse(data: bytes) -> SpacemouseMsg:
 
 # -- the arm node protocol (see mori/arm_node.py for the key expressions) --
 
-ARM_VERSION = 3
+ARM_VERSION = 4
 """2: the state carries the estimated external torque; scene state and scene reset added.
-3: the status counts the robot's cycles the loop missed (``lost_cycles``)."""
+3: the status counts the robot's cycles the loop missed (``lost_cycles``).
+4: the lease is a secret key: the reply to ``acquire`` carries it, and every target, gripper
+target, command and scene reset of the holder carries a sequence number and a MAC under it;
+the status counts every message received and saturates."""
 STATE_MAGIC, TARGET_MAGIC, GRIPPER_MAGIC, STATUS_MAGIC, COMMAND_MAGIC = (
     0x5341,  # "AS"
     0x5441,  # "AT"
@@ -109,29 +113,64 @@ SCENE_MAGIC, RESET_MAGIC = 0x4F41, 0x5A41  # "AO", "AZ"
 MODES = ("idle", "ready", "tracking", "holding", "stopped", "fault")
 COMMANDS = ("acquire", "release", "enable", "stop", "recover", "home")
 STATUS_COUNTERS = (
+    "received",
     "accepted",
     "malformed",
     "version",
     "nonfinite",
+    "range",
     "replayed",
     "not_holder",
+    "forged",
     "not_enabled",
     "step",
     "lead",
     "workspace",
     "rate",
     "dropped",
+    "errors",
     "lost_cycles",
 )
+"""``received``: every message delivered to one of the node's inputs (targets, gripper
+targets, commands, scene resets, lease tokens); each one that is not executed is counted once
+by its reason. ``forged``: a message under the holder's id whose MAC is wrong. ``dropped``:
+sequence numbers the holder skipped (lost on the way). ``errors``: a message whose handling
+raised (the node goes on). Every counter saturates at 2**64 - 1."""
+COUNTER_MAX = 2**64 - 1
+
+LEASE_KEY_SIZE = 16
+"""Bytes of the lease key the node draws per ``acquire`` (``secrets.token_bytes``)."""
+MAC_SIZE = 16
+"""Bytes of HMAC-SHA256 (truncated) that end every signed message."""
+NO_KEY = bytes(LEASE_KEY_SIZE)
+
+
+def sign(key: bytes, body: bytes) -> bytes:
+    """``body`` followed by its MAC under ``key`` (HMAC-SHA256, first ``MAC_SIZE`` bytes)."""
+    return body + hmac.digest(key, body, "sha256")[:MAC_SIZE]
+
+
+def authentic(key: bytes, data: bytes) -> bool:
+    """Whether ``data`` ends with the MAC of the rest under ``key`` (constant-time compare)."""
+    if len(data) <= MAC_SIZE:
+        return False
+    mac = hmac.digest(key, data[:-MAC_SIZE], "sha256")[:MAC_SIZE]
+    return hmac.compare_digest(mac, data[-MAC_SIZE:])
+
 
 _STATE = struct.Struct("<HBBIQd7d7d7d3d4dd7d")
-_TARGET = struct.Struct("<HBBIQd3d4d")
-_GRIPPER = struct.Struct("<HBBIQdd")
+_TARGET = struct.Struct(f"<HBBIQd3d4d{MAC_SIZE}x")
+_GRIPPER = struct.Struct(f"<HBBIQdd{MAC_SIZE}x")
 _STATUS = struct.Struct(f"<HBBIQd{len(STATUS_COUNTERS)}Q")
-_COMMAND = struct.Struct("<HBBI")
+_COMMAND = struct.Struct(f"<HBBIQ{MAC_SIZE}x")
 _SCENE_HEAD = struct.Struct("<HBBIdH")
-_RESET = struct.Struct("<HBBIQ")
+_RESET = struct.Struct(f"<HBBIQQ{MAC_SIZE}x")
 SCENE_MAX_VALUES = 1024
+
+
+def _body(st: struct.Struct, *fields) -> bytes:
+    """A signed message's bytes before its MAC (the struct's trailing pad is the MAC)."""
+    return st.pack(*fields)[:-MAC_SIZE]
 
 
 def _check(data: bytes, st: struct.Struct, magic: int, name: str) -> tuple:
@@ -199,7 +238,8 @@ class ArmStateMsg:
 
 @dataclass(frozen=True)
 class TargetMsg:
-    """Client -> node: an absolute TCP target pose (base frame), latest wins."""
+    """Client -> node: an absolute TCP target pose (base frame), latest wins; signed with the
+    lease key."""
 
     client: int
     seq: int
@@ -208,10 +248,12 @@ class TargetMsg:
     quat: tuple[float, float, float, float]
     """xyzw, unit norm."""
 
-    def encode(self) -> bytes:
-        return _TARGET.pack(
-            TARGET_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.stamp, *self.pos, *self.quat
-        )
+    def encode(self, key: bytes) -> bytes:
+        return sign(
+            key,
+            _body(_TARGET, TARGET_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.stamp,
+                  *self.pos, *self.quat),
+        )  # fmt: skip
 
     @staticmethod
     def decode(data: bytes) -> TargetMsg:
@@ -225,6 +267,8 @@ class TargetMsg:
 
 @dataclass(frozen=True)
 class GripperTargetMsg:
+    """Client -> node: a gripper width to move to; signed with the lease key."""
+
     client: int
     seq: int
     width: float
@@ -232,10 +276,11 @@ class GripperTargetMsg:
     speed: float
     """m/s."""
 
-    def encode(self) -> bytes:
-        return _GRIPPER.pack(
-            GRIPPER_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.width, self.speed
+    def encode(self, key: bytes) -> bytes:
+        body = _body(
+            _GRIPPER, GRIPPER_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.width, self.speed
         )
+        return sign(key, body)
 
     @staticmethod
     def decode(data: bytes) -> GripperTargetMsg:
@@ -256,8 +301,9 @@ class StatusMsg:
     """In the order of STATUS_COUNTERS."""
 
     def encode(self) -> bytes:
+        counters = (min(max(int(v), 0), COUNTER_MAX) for v in self.counters)
         return _STATUS.pack(
-            STATUS_MAGIC, ARM_VERSION, self.mode, self.holder, self.seq, self.time, *self.counters
+            STATUS_MAGIC, ARM_VERSION, self.mode, self.holder, self.seq, self.time, *counters
         )
 
     @staticmethod
@@ -271,49 +317,61 @@ class StatusMsg:
 
 @dataclass(frozen=True)
 class CommandMsg:
-    """A command query's payload; the node answers with a :class:`CommandReply`."""
+    """A command query's payload; the node answers with a :class:`CommandReply`. Every
+    command but ``acquire`` is signed with the lease key; ``acquire`` (there is no key yet)
+    carries a zero MAC."""
 
     command: int
     client: int
+    seq: int = 0
+    """+1 per command or scene reset of this lease (one sequence for both)."""
 
-    def encode(self) -> bytes:
-        return _COMMAND.pack(COMMAND_MAGIC, ARM_VERSION, self.command, self.client)
+    def encode(self, key: bytes = NO_KEY) -> bytes:
+        body = _body(_COMMAND, COMMAND_MAGIC, ARM_VERSION, self.command, self.client, self.seq)
+        return sign(key, body) if key != NO_KEY else body + bytes(MAC_SIZE)
 
     @staticmethod
     def decode(data: bytes) -> CommandMsg:
         f = _check(data, _COMMAND, COMMAND_MAGIC, "command")
         if f[2] >= len(COMMANDS):
             raise DecodeError("range", f"command: unknown command {f[2]}")
-        return CommandMsg(f[2], f[3])
+        return CommandMsg(f[2], f[3], f[4])
 
 
 REPLY_MAGIC = 0x5241  # "AR"
-_REPLY = struct.Struct("<HBBB")
+_REPLY = struct.Struct(f"<HBBB{LEASE_KEY_SIZE}s")
 
 
 @dataclass(frozen=True)
 class CommandReply:
-    """The node's reply to a command: accepted or not, the mode after it, and why (UTF-8,
-    at most 255 bytes)."""
+    """The node's reply to a command: accepted or not, the mode after it, why (UTF-8, at
+    most 255 bytes) and, in the reply to a successful ``acquire`` only, the lease key (a
+    query's reply goes to the querier alone; zeros otherwise)."""
 
     ok: bool
     mode: int
     text: str = ""
+    key: bytes = NO_KEY
+
+    def __repr__(self) -> str:  # never print the key
+        return f"CommandReply(ok={self.ok}, mode={self.mode}, text={self.text!r})"
 
     def encode(self) -> bytes:
         body = self.text.encode()[:255]
-        return _REPLY.pack(REPLY_MAGIC, ARM_VERSION, int(self.ok), self.mode) + body
+        if len(self.key) != LEASE_KEY_SIZE:
+            raise ValueError(f"a lease key has {LEASE_KEY_SIZE} bytes, got {len(self.key)}")
+        return _REPLY.pack(REPLY_MAGIC, ARM_VERSION, int(self.ok), self.mode, self.key) + body
 
     @staticmethod
     def decode(data: bytes) -> CommandReply:
         if len(data) < _REPLY.size or len(data) > _REPLY.size + 255:
             raise DecodeError("malformed", f"reply: {len(data)} bytes")
-        magic, version, ok, mode = _REPLY.unpack_from(data)
+        magic, version, ok, mode, key = _REPLY.unpack_from(data)
         if magic != REPLY_MAGIC:
             raise DecodeError("malformed", f"reply: magic {magic:#06x}")
         if version != ARM_VERSION:
             raise DecodeError("version", f"reply: version {version}")
-        return CommandReply(bool(ok), mode, data[_REPLY.size :].decode(errors="replace"))
+        return CommandReply(bool(ok), mode, data[_REPLY.size :].decode(errors="replace"), key)
 
 
 @dataclass(frozen=True)
@@ -357,15 +415,19 @@ class SceneResetMsg:
     :class:`CommandReply`."""
 
     client: int
+    seq: int
+    """In the lease's command sequence (:attr:`CommandMsg.seq`)."""
     seed: int
 
-    def encode(self) -> bytes:
-        return _RESET.pack(RESET_MAGIC, ARM_VERSION, 0, self.client, self.seed)
+    def encode(self, key: bytes) -> bytes:
+        return sign(
+            key, _body(_RESET, RESET_MAGIC, ARM_VERSION, 0, self.client, self.seq, self.seed)
+        )
 
     @staticmethod
     def decode(data: bytes) -> SceneResetMsg:
         f = _check(data, _RESET, RESET_MAGIC, "reset")
-        return SceneResetMsg(f[3], f[4])
+        return SceneResetMsg(f[3], f[4], f[5])
 
 
 # -- actor <-> learner (see mori/actor_learner.py for the key expressions) --

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import zenoh
 
-from mori.errors import ConfigError
+from mori.errors import ConfigError, DriverError
 
 SPACEMOUSE_PORT = 7448
 """Default loopback port the spacemouse node listens on."""
@@ -30,20 +30,55 @@ def loopback_config(*, listen: int | None = None, connect: int | None = None) ->
     }
 
 
-def open_session(
+def session_config(
     *, listen: int | None = None, connect: int | None = None, config_file: Path | None = None
+) -> zenoh.Config:
+    """The configuration in ``config_file`` if given, else the loopback configuration."""
+    if config_file is None:
+        return zenoh.Config.from_json5(json.dumps(loopback_config(listen=listen, connect=connect)))
+    try:
+        return zenoh.Config.from_file(str(config_file))
+    except Exception as exc:  # zenoh raises its own error type for a bad file
+        raise ConfigError(f"cannot read Zenoh configuration {config_file}: {exc}") from exc
+
+
+def endpoints(config: zenoh.Config, which: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints a configuration names."""
+    value = json.loads(config.get_json(f"{which}/endpoints"))
+    if isinstance(value, dict):  # per-role endpoints: {"peer": [...], "router": [...]}
+        return [e for role in value.values() for e in role]
+    return list(value)
+
+
+def open_session(
+    *,
+    listen: int | None = None,
+    connect: int | None = None,
+    config_file: Path | None = None,
+    require_peer_s: float | None = None,
 ) -> zenoh.Session:
-    """A Zenoh session from ``config_file`` if given, else the loopback configuration."""
-    if config_file is not None:
-        try:
-            config = zenoh.Config.from_file(str(config_file))
-        except Exception as exc:  # zenoh raises its own error type for a bad file
-            raise ConfigError(f"cannot read Zenoh configuration {config_file}: {exc}") from exc
-    else:
-        config = zenoh.Config.from_json5(
-            json.dumps(loopback_config(listen=listen, connect=connect))
-        )
-    return zenoh.open(config)
+    """A Zenoh session from ``config_file`` if given, else the loopback configuration.
+
+    ``require_peer_s``: a client's session must reach a peer within this time, else
+    :class:`DriverError` naming the endpoints. Zenoh itself raises nothing when no one listens
+    or when the listener refuses the session (no or wrong credentials): the session just
+    stays alone.
+    """
+    config = session_config(listen=listen, connect=connect, config_file=config_file)
+    session = zenoh.open(config)
+    if require_peer_s is None:
+        return session
+    deadline = time.monotonic() + require_peer_s
+    while not list(session.info.peers_zid()) and not list(session.info.routers_zid()):
+        if time.monotonic() > deadline:
+            session.close()
+            where = ", ".join(endpoints(config, "connect")) or "no connect endpoint"
+            raise DriverError(
+                f"no Zenoh peer at {where} within {require_peer_s} s: nothing listens there, "
+                "or it refused this session (authentication: a missing or wrong user/password)"
+            )
+        time.sleep(0.01)
+    return session
 
 
 def wait_for_subscriber(publisher: zenoh.Publisher, timeout_s: float = 5.0) -> bool:
