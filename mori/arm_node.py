@@ -390,12 +390,12 @@ class ArmNode:
         elif sample.kind == zenoh.SampleKind.PUT:
             if client in self.live_clients or len(self.live_clients) < self.MAX_LIVE_CLIENTS:
                 self.live_clients.add(client)
-                self._count("accepted")
+                self._count("tokens")
             else:
                 self._count("range")
         else:
             self.live_clients.discard(client)
-            self._count("accepted")
+            self._count("tokens")
             if client == self.holder:
                 self._lease_lost()
 

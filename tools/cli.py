@@ -143,9 +143,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench_intervention.run(trials=args.trials, seed=args.seed)
     elif args.what == "node":
-        from mori.tools import bench_node
+        if args.fuzz:
+            from mori.tools import fuzz_node
 
-        result = bench_node.run(trials=args.trials, pacing=args.pacing, robot_ip=args.robot_ip)
+            result = fuzz_node.run(n=args.fuzz, seed=args.seed, pacing=args.pacing)
+        else:
+            from mori.tools import bench_node
+
+            result = bench_node.run(trials=args.trials, pacing=args.pacing, robot_ip=args.robot_ip)
     else:  # pragma: no cover - argparse restricts the choices
         raise SystemExit(f"unknown benchmark {args.what!r}")
     _print_report(result, args.json)
@@ -471,6 +476,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="train: the updates on their own thread (learner.overlap), not between steps",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
+    bench.add_argument(
+        "--fuzz",
+        type=int,
+        default=0,
+        metavar="N",
+        help="node: send N random and mutated messages to every input instead (0: timings)",
+    )
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
     bench.add_argument(
         "--robot-ip",

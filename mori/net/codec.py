@@ -115,6 +115,7 @@ COMMANDS = ("acquire", "release", "enable", "stop", "recover", "home")
 STATUS_COUNTERS = (
     "received",
     "accepted",
+    "tokens",
     "malformed",
     "version",
     "nonfinite",
@@ -132,8 +133,9 @@ STATUS_COUNTERS = (
     "lost_cycles",
 )
 """``received``: every message delivered to one of the node's inputs (targets, gripper
-targets, commands, scene resets, lease tokens); each one that is not executed is counted once
-by its reason. ``forged``: a message under the holder's id whose MAC is wrong. ``dropped``:
+targets, commands, scene resets, lease tokens); each is counted once more: ``accepted``
+(executed), ``tokens`` (a lease token's appearance or end, recorded) or the reason it was
+refused. ``forged``: a message under the holder's id whose MAC is wrong. ``dropped``:
 sequence numbers the holder skipped (lost on the way). ``errors``: a message whose handling
 raised (the node goes on). Every counter saturates at 2**64 - 1."""
 COUNTER_MAX = 2**64 - 1
