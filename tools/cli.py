@@ -146,7 +146,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.fuzz:
             from mori.tools import fuzz_node
 
-            result = fuzz_node.run(n=args.fuzz, seed=args.seed, pacing=args.pacing)
+            result = fuzz_node.run(
+                n=args.fuzz, seed=args.seed, pacing=args.pacing, flood_s=args.flood_s
+            )
         else:
             from mori.tools import bench_node
 
@@ -482,6 +484,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="N",
         help="node: send N random and mutated messages to every input instead (0: timings)",
+    )
+    bench.add_argument(
+        "--flood-s",
+        type=float,
+        default=0.0,
+        help="node --fuzz: then flood the target input for this many seconds",
     )
     bench.add_argument("--pacing", choices=["spin", "sleep"], default="spin", help="node: pacing")
     bench.add_argument(

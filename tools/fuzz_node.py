@@ -17,6 +17,7 @@ and commanded torque seen while the fuzz ran.
 
 from __future__ import annotations
 
+import json
 import struct
 import subprocess
 import sys
@@ -217,7 +218,49 @@ def _status(arm: ZenohArm, after_seq: int, timeout_s: float = 5.0) -> StatusMsg:
     return arm.status
 
 
-def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep") -> dict:
+def _flood(arm: ZenohArm, attacker: zenoh.Session, seconds: float) -> dict:
+    """Garbage puts at the target key as fast as one thread can send them (Zenoh's default
+    congestion control: what the sender's queue cannot take is dropped there) while the holder
+    keeps tracking at 20 Hz; what the node counted and how many holder targets it applied."""
+    import threading
+
+    pub = attacker.declare_publisher(arm.keys["target"])
+    wait_for_subscriber(pub)
+    p, q = arm.tcp_pos.copy(), arm.state.tcp_quat
+    before = _status(arm, _status(arm, -1).seq + 1)
+    stop, puts = threading.Event(), [0]
+
+    def attack() -> None:
+        junk = bytes(96)
+        while not stop.is_set():
+            pub.put(junk)
+            puts[0] += 1
+
+    thread = threading.Thread(target=attack)
+    t0 = time.monotonic()
+    thread.start()
+    sent = 0
+    while time.monotonic() - t0 < seconds:
+        arm.send_target(p, q)
+        sent += 1
+        time.sleep(0.05)
+    stop.set()
+    thread.join()
+    pub.undeclare()
+    time.sleep(0.5)
+    after = _status(arm, _status(arm, -1).seq + 1)
+    received = after.counter("received") - before.counter("received") - sent
+    return {
+        "flood_s": seconds,
+        "flood_puts": puts[0],
+        "flood_received": received,
+        "flood_counted_malformed": after.counter("malformed") - before.counter("malformed"),
+        "holder_targets_sent": sent,
+        "holder_targets_applied": after.counter("accepted") - before.counter("accepted"),
+    }
+
+
+def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep", flood_s: float = 0.0) -> dict:
     port = free_port()
     cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
     proc = subprocess.Popen([*cmd, "--pacing", pacing], stdout=subprocess.PIPE, text=True)
@@ -250,9 +293,9 @@ def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep") -> dict:
                 sniffed.setdefault(k, []).append(sample.payload.to_bytes())
         messages = fuzz_messages(rng, "fr3", arm.client, sniffed, n)
         fuzzer = Fuzzer(attacker, "fr3")
-        time.sleep(0.2)
-        before = _status(arm, -1)
-        before = _status(arm, before.seq)
+        if not arm.command("enable").ok:  # the quiet while sniffing may have stopped it
+            raise RuntimeError("the holder could not enable the arm again")
+        before = _status(arm, _status(arm, -1).seq + 1)  # one published after the enable
         holder_targets, tau_before = 0, float(np.max(np.abs(arm.state.tau)))
         motion, tau_max, t_hold = 0.0, 0.0, 0.0
         t0 = time.monotonic()
@@ -283,7 +326,7 @@ def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep") -> dict:
         }
         received = delta["received"] - holder_targets
         sent = expected_received(messages, arm.client)
-        return {
+        result = {
             "messages": n,
             "seed": seed,
             "sent_per_input": {i: sum(m.input == i for m in messages) for i in INPUTS},
@@ -306,9 +349,15 @@ def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep") -> dict:
             "node_mode_at_end": after.mode,
             "lease_holder_unchanged": after.holder == arm.client,
         }
+        if flood_s > 0:
+            result.update(_flood(arm, attacker, flood_s))
     finally:
         arm.close()
         for s in (attacker, holder_session):
             s.close()
         proc.terminate()
-        proc.wait(timeout=10)
+        out, _ = proc.communicate(timeout=10)
+    node = json.loads(out.strip().splitlines()[-1])  # its loop over the whole run
+    result["node_rate_hz"] = round(node["rate_hz"], 1)
+    result["node_period_ms_p99"] = round(node["period_ms_p99"], 3)
+    return result
