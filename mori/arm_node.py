@@ -8,7 +8,7 @@ Key expressions (``<name>`` defaults to ``fr3``), every payload a :mod:`mori.net
 - ``mori/arm/<name>/gripper/target``: :class:`GripperTargetMsg`;
 - ``mori/arm/<name>/cmd/<command>``: a queryable per command (acquire, release, enable, stop,
   recover, home) taking a :class:`CommandMsg`, answering a :class:`CommandReply`;
-- ``mori/arm/<name>/lease/<client id>``: the client's liveliness token, its lease;
+- ``mori/arm/<name>/lease/<client id>``: the client's liveliness token (its session's life);
 - ``mori/arm/<name>/scene/state``: :class:`SceneStateMsg`, the task's object state and success
   detector, at ``state_hz`` with the state (a simulated node serving a task; on the real arm a
   perception process publishes it);
@@ -16,12 +16,16 @@ Key expressions (``<name>`` defaults to ``fr3``), every payload a :mod:`mori.net
   lease holder: a new episode's scene, drawn as :meth:`mori.env.Fr3Env.reset` draws it, the arm
   at home, the node stopped (``enable`` to move).
 
-Everything Zenoh delivers is polled from ring channels inside the loop (no Python callbacks on
-Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it waits). A target is accepted
-only from the lease holder, in the ready/tracking/holding modes, with a new sequence number,
-within ``max_step`` of the previous target, ``max_lead`` of the measured pose, the workspace
-box; targets faster than ``max_target_hz`` wait for the next slot (the newest wins, the
-superseded ones are counted as ``rate``); every refusal is counted by reason in the status.
+Everything Zenoh delivers is polled from FIFO channels inside the loop, a bounded number per
+tick (no Python callbacks on Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it
+waits; a full channel makes Zenoh wait, so nothing that arrives is lost uncounted). The lease
+is a key drawn at ``acquire`` and returned only in its reply: a target, gripper target,
+command or scene reset is the holder's only with its id, a valid MAC under that key and a new
+sequence number (see docs/arm-node.md for the threat model). A target is accepted only from
+the holder, in the ready/tracking/holding modes, within ``max_step`` of the previous target,
+``max_lead`` of the measured pose, the workspace box; targets faster than ``max_target_hz``
+wait for the next slot (the newest wins, the superseded ones are counted as ``rate``); every
+message received is counted, as accepted or by the reason it was refused, in the status.
 With no accepted target for ``hold_after_ms`` the node holds the measured pose; for
 ``stop_after_ms`` it stops (targets refused until ``enable``). A lost lease makes it hold at
 once (and stop on time).
