@@ -27,7 +27,7 @@ from mori.episode_log import EpisodeLog, episode_log_path
 from mori.errors import ConfigError
 from mori.intervention import InterventionWrapper, SpacemouseReceiver
 from mori.learner import EVAL_SEED, MoRILearner
-from mori.net.zenoh_session import free_port, open_session
+from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
 from mori.plots import pyplot, save_figure
 from mori.run_config import EXPERTS, GATED_ALGOS, NOT_BUILT, TrainConfig
 from mori.sim_human import SimulatedHuman
@@ -68,8 +68,12 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
     port = r.spacemouse_port if r.spacemouse_port else free_port()
     # The simulated person's session plays the spacemouse node's part (it listens).
     human_session = None if external else open_session(listen=port)
+    # A real spacemouse node (or a deployment's Zenoh file) must answer: a run that cannot reach
+    # it would train with no human and say nothing.
     env_session = open_session(
-        connect=port, config_file=Path(r.zenoh_config) if r.zenoh_config else None
+        connect=port,
+        config_file=Path(r.zenoh_config) if r.zenoh_config else None,
+        require_peer_s=PEER_TIMEOUT_S if external else None,
     )
     receiver = SpacemouseReceiver(env_session, config.intervention)
     person = None

@@ -35,7 +35,7 @@ from mori.env import (
 )
 from mori.errors import ConfigError, DriverError
 from mori.net.codec import MODES
-from mori.net.zenoh_session import open_session
+from mori.net.zenoh_session import PEER_TIMEOUT_S, open_session
 from mori.tasks.base import Task
 
 LOOPBACK = ("127.0.0.1", "localhost")
@@ -62,10 +62,6 @@ def check_arm_url(url: str, zenoh_config: str = "") -> tuple[str, int, str]:
             "authentication (run.zenoh_config; see configs/zenoh-arm-node.json5)"
         )
     return host, port, name
-
-
-PEER_TIMEOUT_S = 5.0
-"""How long a client waits to reach the node before it says the node is unreachable."""
 
 
 def open_arm_session(url: str, zenoh_config: str = ""):

@@ -74,8 +74,13 @@ def test_the_arm_codec_matches_its_golden_bytes_signs_and_round_trips():
     assert ArmStateMsg.decode(state.encode()) == state and len(state.encode()) == 312
     n = len(STATUS_COUNTERS)
     status = StatusMsg(1, 7, 3, 2.0, tuple(range(n)))
-    assert StatusMsg.decode(status.encode()) == status and status.counter("replayed") == 6
-    assert status.counter("lost_cycles") == n - 1 and len(status.encode()) == 24 + 8 * n
+    assert StatusMsg.decode(status.encode()) == status and len(status.encode()) == 24 + 8 * n
+    assert STATUS_COUNTERS == (  # their order on the wire
+        "received", "accepted", "tokens", "malformed", "version", "nonfinite", "range",
+        "replayed", "not_holder", "forged", "not_enabled", "step", "lead", "workspace", "rate",
+        "dropped", "errors", "lost_cycles",
+    )  # fmt: skip
+    assert status.counter("replayed") == 7 and status.counter("lost_cycles") == 17
     # Counters saturate: no value can make the status unencodable.
     worst = StatusMsg(1, 7, 3, 2.0, (2**70, -5) + (0,) * (n - 2)).encode()
     assert StatusMsg.decode(worst).counters[:2] == (2**64 - 1, 0)

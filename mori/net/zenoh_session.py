@@ -18,6 +18,8 @@ from mori.errors import ConfigError, DriverError
 
 SPACEMOUSE_PORT = 7448
 """Default loopback port the spacemouse node listens on."""
+PEER_TIMEOUT_S = 5.0
+"""How long a client waits to reach its peer before it says the peer is unreachable."""
 
 
 def loopback_config(*, listen: int | None = None, connect: int | None = None) -> dict:
