@@ -51,3 +51,42 @@ def start_sim_node(*args: str, port: int | None = None):
     # package (it maps folders such as tools/ into mori.*).
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     return proc, proc.stdout.readline()
+
+
+def wait_until(pred, timeout: float = 5.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+def fresh_status(arm):
+    """A status the arm node published after this call (it publishes at 10 Hz)."""
+    arm.poll()
+    seq = -1 if arm.status is None else arm.status.seq
+    wait_until(
+        lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1
+    )
+    return arm.status
+
+
+def query_reply(session, key: str, payload: bytes):
+    """The node's decoded reply to one query (it must answer within 2 s)."""
+    from mori.net.codec import CommandReply
+
+    replies = [r for r in session.get(key, payload=payload, timeout=2.0) if r.ok is not None]
+    assert replies, f"no reply on {key}"
+    return CommandReply.decode(replies[0].ok.payload.to_bytes())
+
+
+def node_publisher(session, key: str):
+    """A publisher whose puts wait rather than drop, once the node's subscriber is matched."""
+    import zenoh
+
+    from mori.net.zenoh_session import wait_for_subscriber
+
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    assert wait_for_subscriber(pub)
+    return pub

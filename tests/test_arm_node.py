@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers import start_sim_node
+from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
 from mori.arm_client import ZenohArm
 from mori.errors import DriverError
 from mori.net.codec import (
@@ -28,7 +28,7 @@ from mori.net.codec import (
     TargetMsg,
     authentic,
 )
-from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
+from mori.net.zenoh_session import free_port, open_session
 
 KEY = bytes(range(16))
 # The v4 wire format of the arm protocol, pinned: each signed message's bytes before its MAC;
@@ -119,17 +119,9 @@ def _close(session, arm):
     session.close()
 
 
-def _wait(pred, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached"
-        time.sleep(0.01)
-
-
 def _status_after(arm, **counts):
-    """The first status that shows at least ``counts`` (name=value) and this client's lease
-    state as the node now has it."""
-    _wait(
+    """The first status that shows at least ``counts`` (name=value)."""
+    wait_until(
         lambda: (
             arm.poll() is not None
             and arm.status is not None
@@ -139,33 +131,13 @@ def _status_after(arm, **counts):
     return arm.status
 
 
-def _fresh_status(arm):
-    """A status published after this call (the node's at 10 Hz)."""
-    arm.poll()
-    seq = -1 if arm.status is None else arm.status.seq
-    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1)
-    return arm.status
-
-
-def _query(session, key, payload):
-    replies = [r for r in session.get(key, payload=payload, timeout=2.0) if r.ok is not None]
-    assert replies, f"no reply on {key}"
-    return CommandReply.decode(replies[0].ok.payload.to_bytes())
-
-
-def _publisher(session, key):
-    pub = session.declare_publisher(key)
-    assert wait_for_subscriber(pub)
-    return pub
-
-
 def test_a_client_tracks_a_target_line_and_a_second_client_cannot_command(node):
     session, arm = _client(node)
     other_session, other = _client(node)
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        before = _fresh_status(arm)
+        before = fresh_status(arm)
         for k in range(50):  # 5 cm along x in 1 s at 50 Hz
             arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
             time.sleep(0.02)
@@ -178,8 +150,8 @@ def test_a_client_tracks_a_target_line_and_a_second_client_cannot_command(node):
         with pytest.raises(DriverError, match="acquire"):
             other.command("enable")  # the client itself refuses: it holds no lease key
         enable = CommandMsg(COMMANDS.index("enable"), other.client, 1).encode(bytes(16))
-        assert not _query(other_session, f"{arm.keys['cmd']}/enable", enable).ok
-        pub = _publisher(other_session, arm.keys["target"])
+        assert not query_reply(other_session, f"{arm.keys['cmd']}/enable", enable).ok
+        pub = node_publisher(other_session, arm.keys["target"])
         for k in range(5):
             pub.put(TargetMsg(other.client, k + 1, 0.0, tuple(p0), tuple(q0)).encode(bytes(16)))
         after = _status_after(arm, not_holder=before.counter("not_holder") + 7)
@@ -197,9 +169,9 @@ def test_malformed_replayed_and_unsafe_targets_are_refused_and_counted(node):
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        before = _fresh_status(arm)
+        before = fresh_status(arm)
         key = arm._key  # the holder's own messages, signed, built by hand
-        pub = _publisher(session, arm.keys["target"])
+        pub = node_publisher(session, arm.keys["target"])
         pub.put(b"\x00" * 11)  # malformed
         pub.put(TargetMsg(arm.client, 10, 0.0, tuple(p0), (3.0, 0, 0, 0)).encode(key))  # quat
         arm.seq = 20
@@ -243,7 +215,7 @@ def test_killing_the_client_makes_the_node_hold_then_stop_on_time(node):
     session, watcher = _client(node)
     try:
         assert proc.stdout.readline().strip() == "streaming"
-        _wait(lambda: watcher.poll() and watcher.mode == "tracking", timeout=5)
+        wait_until(lambda: watcher.poll() and watcher.mode == "tracking", timeout=5)
         proc.kill()
         t_kill = time.monotonic()
         seen = {}

@@ -9,18 +9,17 @@ import numpy as np
 import pytest
 import zenoh
 
-from helpers import start_sim_node
+from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
 from mori.arm_client import ZenohArm
 from mori.net.codec import (
     COMMANDS,
     STATUS_COUNTERS,
     CommandMsg,
-    CommandReply,
     GripperTargetMsg,
     SceneResetMsg,
     TargetMsg,
 )
-from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
+from mori.net.zenoh_session import free_port, open_session
 from mori.tools.fuzz_node import Fuzzer, expected_received, fuzz_messages
 
 NO_COUNT = ("received", "dropped", "lost_cycles")
@@ -56,41 +55,14 @@ def attacker(node):
     session.close()
 
 
-def _wait(pred, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached"
-        time.sleep(0.01)
-
-
-def _status(arm):
-    """A status the node published after this call."""
-    arm.poll()
-    seq = -1 if arm.status is None else arm.status.seq
-    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1)
-    return arm.status
-
-
 def _settled(arm, more_than: int):
     """The first status whose ``received`` exceeds ``more_than``, then one more (all counted)."""
-    _wait(lambda: _status(arm).counter("received") > more_than)
-    return _status(arm)
+    wait_until(lambda: fresh_status(arm).counter("received") > more_than)
+    return fresh_status(arm)
 
 
 def _counted(before, after):
     return {k: after.counter(k) - before.counter(k) for k in STATUS_COUNTERS}
-
-
-def _query(session, key, payload):
-    replies = [r for r in session.get(key, payload=payload, timeout=2.0) if r.ok is not None]
-    assert replies, f"no reply on {key}"
-    return CommandReply.decode(replies[0].ok.payload.to_bytes())
-
-
-def _publisher(session, key):
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-    assert wait_for_subscriber(pub)
-    return pub
 
 
 def _hold(arm, p, q, seconds):
@@ -106,11 +78,14 @@ def test_a_peer_that_copies_the_holders_id_cannot_move_command_or_take_the_arm(h
     arm = holder
     p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
     width0 = arm.state.gripper_width
-    before = _status(arm)
+    before = fresh_status(arm)
     victim = arm.state.holder  # published in every state message
     assert victim == arm.client
     keys = arm.keys
-    targets, grippers = _publisher(attacker, keys["target"]), _publisher(attacker, keys["gripper"])
+    targets, grippers = (
+        node_publisher(attacker, keys["target"]),
+        node_publisher(attacker, keys["gripper"]),
+    )
     goal = tuple(p0 + [0.025, 0, 0])
     rng = np.random.default_rng(0)
     for seq in (1, 2, 3, 100, 2**63, 2**64 - 1):
@@ -122,12 +97,12 @@ def test_a_peer_that_copies_the_holders_id_cannot_move_command_or_take_the_arm(h
     for name in ("enable", "home", "stop", "release", "recover"):
         for seq in (1, 2**64 - 1):
             cmd = CommandMsg(COMMANDS.index(name), victim, seq).encode(rng.bytes(16))
-            replies.append(_query(attacker, f"{keys['cmd']}/{name}", cmd))
+            replies.append(query_reply(attacker, f"{keys['cmd']}/{name}", cmd))
     reset = SceneResetMsg(victim, 1, 7).encode(rng.bytes(16))
-    replies.append(_query(attacker, keys["reset"], reset))
+    replies.append(query_reply(attacker, keys["reset"], reset))
     # acquire under the holder's id (its token is live): refused, the lease is held.
     acquire = CommandMsg(COMMANDS.index("acquire"), victim).encode()
-    replies.append(_query(attacker, f"{keys['cmd']}/acquire", acquire))
+    replies.append(query_reply(attacker, f"{keys['cmd']}/acquire", acquire))
     assert not any(r.ok for r in replies) and all(r.key == bytes(16) for r in replies)
     _hold(arm, p0, q0, 0.5)
     after = _settled(arm, before.counter("received") + sent + len(replies))
@@ -145,7 +120,7 @@ def test_a_peer_that_copies_the_holders_id_cannot_move_command_or_take_the_arm(h
     time.sleep(0.3)
     arm.poll()
     assert arm.tcp_pos[0] - p0[0] == pytest.approx(0.01, abs=2e-3)
-    assert _counted(before, _status(arm))["replayed"] == 0
+    assert _counted(before, fresh_status(arm))["replayed"] == 0
 
 
 def test_client_id_zero_commands_nothing_when_no_one_holds_the_lease(node, attacker):
@@ -153,13 +128,15 @@ def test_client_id_zero_commands_nothing_when_no_one_holds_the_lease(node, attac
     watcher.wait_state(10)
     p0, width0 = watcher.tcp_pos.copy(), watcher.state.gripper_width
     assert watcher.state.holder == 0
-    before = _status(watcher)
+    before = fresh_status(watcher)
     keys = watcher.keys
     replies = [
-        _query(attacker, f"{keys['cmd']}/{name}", CommandMsg(COMMANDS.index(name), 0, 1).encode())
+        query_reply(
+            attacker, f"{keys['cmd']}/{name}", CommandMsg(COMMANDS.index(name), 0, 1).encode()
+        )
         for name in ("acquire", "enable", "home", "release")
     ]
-    grippers = _publisher(attacker, keys["gripper"])
+    grippers = node_publisher(attacker, keys["gripper"])
     grippers.put(GripperTargetMsg(0, 1, 0.0, 0.1).encode(bytes(16)))
     time.sleep(0.5)
     after = _settled(watcher, before.counter("received") + 4)
@@ -190,16 +167,16 @@ def test_sniffed_gripper_and_target_messages_replayed_are_refused(holder, attack
     for k, sub in sniff.items():
         while (sample := sub.try_recv()) is not None:
             captured[k].append(sample.payload.to_bytes())
-    before = _status(arm)
+    before = fresh_status(arm)
     grippers, targets = (
-        _publisher(attacker, arm.keys["gripper"]),
-        _publisher(attacker, arm.keys["target"]),
+        node_publisher(attacker, arm.keys["gripper"]),
+        node_publisher(attacker, arm.keys["target"]),
     )
     assert arm.command("enable").ok  # (the capture may outlast stop_after_ms)
     grippers.put(captured["gripper"][0])  # "close to 2 cm", replayed
     targets.put(captured["target"][0])  # the first target, at p0 + 1 cm
     _hold(arm, p0, q0, 1.0)  # the holder moves back to p0 meanwhile
-    delta = _counted(before, _status(arm))
+    delta = _counted(before, fresh_status(arm))
     assert delta["replayed"] == 2, {k: v for k, v in delta.items() if v}
     assert arm.state.gripper_width > 0.07  # never closed again
     assert np.linalg.norm(arm.tcp_pos - p0) < 2e-3, {k: v for k, v in delta.items() if v}
@@ -211,7 +188,7 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
     arm = holder
     p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
     assert arm.command("enable").ok
-    before = _status(arm)
+    before = fresh_status(arm)
     # The holder's own target, signed, with seq 2**64 - 1 and outside the workspace.
     arm.seq = 2**64 - 2
     arm.send_target(p0 + [0, 0, -0.6], q0)
@@ -220,7 +197,7 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
         arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
         time.sleep(0.02)
     _hold(arm, p0 + [0.01, 0, 0], q0, 0.3)
-    delta = _counted(before, _status(arm))
+    delta = _counted(before, fresh_status(arm))
     assert delta["range"] == 1 and delta["replayed"] == 0
     assert arm.tcp_pos[0] - p0[0] == pytest.approx(0.01, abs=2e-3)
     # The worst value in every field of every message, signed by the holder (so the node's
@@ -228,8 +205,8 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
     key = arm._key
     worst_ints = (0, 2**32 - 1, 2**64 - 1)
     worst_floats = (np.nan, np.inf, -np.inf, 1e308, -1e308, 5e-324)
-    pub = _publisher(arm.session, arm.keys["target"])
-    grip = _publisher(arm.session, arm.keys["gripper"])
+    pub = node_publisher(arm.session, arm.keys["target"])
+    grip = node_publisher(arm.session, arm.keys["gripper"])
     sent = 0
 
     def seqs(stream_seq):
@@ -248,11 +225,11 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
     for client in (0, 2**32 - 1, arm.client):
         for seed in worst_ints:
             reset = SceneResetMsg(client, 2**64 - 1, seed).encode(key)
-            assert not _query(arm.session, arm.keys["reset"], reset).ok
+            assert not query_reply(arm.session, arm.keys["reset"], reset).ok
             sent += 1
         for command in range(len(COMMANDS)):  # acquire included: the lease is held
             cmd = CommandMsg(command, client, 2**64 - 1).encode(key)
-            assert not _query(arm.session, f"{arm.keys['cmd']}/{COMMANDS[command]}", cmd).ok
+            assert not query_reply(arm.session, f"{arm.keys['cmd']}/{COMMANDS[command]}", cmd).ok
             sent += 1
     _hold(arm, p0 + [0.01, 0, 0], q0, 0.3)
     after = _settled(arm, before.counter("received") + sent)
@@ -278,7 +255,7 @@ def test_a_fuzzed_flood_is_counted_whole_and_executes_nothing(holder, attacker):
     messages = fuzz_messages(np.random.default_rng(3), "fr3", arm.client, sniffed, 2500)
     fuzzer = Fuzzer(attacker, "fr3")
     assert arm.command("enable").ok  # (the set-up may outlast stop_after_ms)
-    before = _status(arm)
+    before = fresh_status(arm)
     holder_targets, t_hold = 0, 0.0
     for msg in messages:
         fuzzer.send(msg)
