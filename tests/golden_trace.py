@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mori.env import Fr3Env
+from mori.envs.fr3_env import Fr3Env
 from mori.tasks import make_task
 
 PATH = Path(__file__).parent / "data" / "golden_drawer_trace.npz"

@@ -16,7 +16,7 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 
-from mori.buffers import Transition
+from mori.learning.buffers import Transition
 
 STEP = 0.1
 RADIUS = 0.05

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from mori.actor_learner import episode_message, episode_transitions
-from mori.buffers import HUMAN, Transition
-from mori.learner import EpisodeResult
+from mori.learning.actor_learner import episode_message, episode_transitions
+from mori.learning.buffers import HUMAN, Transition
+from mori.learning.learner import EpisodeResult
 from mori.net.codec import DecodeError, EpisodeMsg, ParamsMsg
 from mori.net.zenoh_session import free_port
 from mori.tools.cli import main

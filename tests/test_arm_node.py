@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
-from mori.arm_client import ZenohArm
 from mori.errors import DriverError
 from mori.net.codec import (
     COMMANDS,
@@ -29,6 +28,7 @@ from mori.net.codec import (
     authentic,
 )
 from mori.net.zenoh_session import free_port, open_session
+from mori.node.arm_client import ZenohArm
 
 KEY = bytes(range(16))
 # The v4 wire format of the arm protocol, pinned: each signed message's bytes before its MAC;
@@ -194,7 +194,7 @@ def test_malformed_replayed_and_unsafe_targets_are_refused_and_counted(node):
 KILLED_CLIENT = textwrap.dedent(
     """
     import sys, time
-    from mori.arm_client import ZenohArm
+    from mori.node.arm_client import ZenohArm
     from mori.net.zenoh_session import open_session
     arm = ZenohArm(open_session(connect=int(sys.argv[1])))
     arm.wait_state(10)

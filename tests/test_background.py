@@ -5,8 +5,8 @@ import time
 import pytest
 from pointmass import PointMassGrasp, demonstrations
 
-from mori.background import BackgroundUpdates
-from mori.learner import LearnerConfig, MoRILearner
+from mori.learning.background import BackgroundUpdates
+from mori.learning.learner import LearnerConfig, MoRILearner
 from mori.policies.agent import MoRIConfig
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from mori.buffers import MoRIBuffers, Transition
+from mori.learning.buffers import MoRIBuffers, Transition
 from mori.policies import losses
 from mori.policies.agent import Batch, MoRIAgent, MoRIConfig, sigma_bc_of
 from mori.policies.bootstrap import bootstrap_mask

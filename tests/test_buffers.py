@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mori.buffers import HUMAN, MoRIBuffers, ReplayBuffer, Transition
+from mori.learning.buffers import HUMAN, MoRIBuffers, ReplayBuffer, Transition
 
 
 def _t(i: float, *, intervened=False, expert=HUMAN, done=False) -> Transition:

@@ -8,7 +8,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from mori.checkpoint import (
+from mori.learning.checkpoint import (
     CheckpointError,
     NoCheckpointError,
     checkpoints,
@@ -39,7 +39,7 @@ KILLER = textwrap.dedent(
     """
     import os, signal, sys
     import numpy as np
-    from mori.checkpoint import save_checkpoint
+    from mori.learning.checkpoint import save_checkpoint
     directory, point = sys.argv[1], sys.argv[2]
 
     def fault(where):

@@ -8,7 +8,7 @@ import pytest
 from pointmass import PointMassGrasp, demonstrations
 
 from mori.errors import ConfigError
-from mori.learner import LearnerConfig, MoRILearner
+from mori.learning.learner import LearnerConfig, MoRILearner
 from mori.policies import losses
 from mori.policies.agent import MoRIConfig
 from mori.policies.conrft import ConRFTAgent, bc_weights, c_skip_out, noise_levels

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from pointmass import STEP, PointMassGrasp, scripted_action
 
-from mori.demos import ExecutionNoise, record
 from mori.errors import ConfigError
+from mori.learning.demos import ExecutionNoise, record
 
 
 def test_execution_noise_is_ar1_with_the_stated_std_and_spares_the_gripper():
@@ -55,8 +55,8 @@ def test_recorded_labels_are_clean_while_the_motion_follows_the_disturbed_action
 def test_the_critic_learns_from_the_executed_action_and_bc_from_the_clean_label(tmp_path):
     # With execution noise, (s, clean label, s') would tell the critic that the label led to a
     # state the disturbed action reached. The file keeps both; the learner routes each.
-    from mori.demos import load_demos, save_demos
-    from mori.learner import LearnerConfig, MoRILearner
+    from mori.learning.demos import load_demos, save_demos
+    from mori.learning.learner import LearnerConfig, MoRILearner
     from mori.policies.agent import MoRIConfig
 
     env = PointMassGrasp()
@@ -116,8 +116,8 @@ def _corrupt(path, out, change):
     ],
 )
 def test_a_bad_demonstration_file_is_an_error_that_names_it(tmp_path, change, message):
-    from mori.demos import save_demos
-    from mori.learner import LearnerConfig, MoRILearner
+    from mori.learning.demos import save_demos
+    from mori.learning.learner import LearnerConfig, MoRILearner
     from mori.policies.agent import MoRIConfig
 
     env = PointMassGrasp()

@@ -13,9 +13,9 @@ import mori.tasks.drawer as drawer
 from helpers import expert_wins, random_wins, run_episode
 from mori.control.controller import ControllerConfig
 from mori.control.torque_qp import TorqueQpConfig
-from mori.demos import load_demos, record, save_demos
 from mori.description import fr3
-from mori.env import Fr3Env
+from mori.envs.fr3_env import Fr3Env
+from mori.learning.demos import load_demos, record, save_demos
 from mori.tasks.drawer import (
     BLOCK_AREA,
     BLOCK_CENTER,
@@ -265,7 +265,7 @@ def test_cameras_render_the_scene_into_the_observation():
 
 
 def test_learned_success_classifier_on_simulated_data(env, tmp_path):
-    from mori.reward import ClassifierConfig, SuccessClassifier, frames_from_rollouts
+    from mori.learning.reward import ClassifierConfig, SuccessClassifier, frames_from_rollouts
 
     make = _expert_policy(env)
     frames, labels = frames_from_rollouts(env, make, 4, seed=100)

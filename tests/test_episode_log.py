@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mori.episode_log import SCHEMAS, EpisodeLog, EpisodeRecorder, _plain, read_log
+from mori.learning.episode_log import SCHEMAS, EpisodeLog, EpisodeRecorder, _plain, read_log
 from mori.tools.log_tools import analyze_switches, plot_episode, replay, summarize
 
 GOLDEN = Path(__file__).parent / "data" / "golden_episode.mcap"
@@ -113,7 +113,7 @@ WRITER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from mori.episode_log import EpisodeLog
+    from mori.learning.episode_log import EpisodeLog
     log = EpisodeLog(sys.argv[1])  # the default flush deadline
     i = 0
     while True:
@@ -170,8 +170,8 @@ def test_analyze_switches_matches_a_direct_computation(tmp_path):
 def test_a_logged_learner_episode_on_the_fr3_analyses_like_the_episode_in_memory(tmp_path):
     """A seeded (untrained, stochastic) MoRI episode on the drawer task: the log's switch
     analysis equals a direct computation from the steps seen in memory."""
-    from mori.env import Fr3Env
-    from mori.learner import LearnerConfig, MoRILearner
+    from mori.envs.fr3_env import Fr3Env
+    from mori.learning.learner import LearnerConfig, MoRILearner
     from mori.policies.agent import MoRIConfig
     from mori.tasks import make_task
 

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mori.arm_client import ZenohArm
 from mori.description import fr3_mjcf
 from mori.drivers.gripper import FrankaHandGripper
-from mori.franka_backend import FrankaBackend
 from mori.net.zenoh_session import free_port, open_session
+from mori.node.arm_client import ZenohArm
+from mori.node.franka_backend import FrankaBackend
 
 ROOT = Path(__file__).resolve().parents[1]
 FRANKA_SIM = Path(os.environ.get("MORI_FRANKA_SIM_PYTHON", ROOT / ".franka-sim-venv/bin/python"))

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mori.drivers.spacemouse import HidSpacemouse
-from mori.env import Fr3Env
-from mori.intervention import (
+from mori.envs.fr3_env import Fr3Env
+from mori.hil.intervention import (
     InterventionConfig,
     InterventionSwitch,
     InterventionWrapper,

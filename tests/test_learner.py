@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from pointmass import PointMassGrasp, demonstrations
 
-from mori.checkpoint import latest_checkpoint
-from mori.learner import LearnerConfig, MoRILearner
+from mori.learning.checkpoint import latest_checkpoint
+from mori.learning.learner import LearnerConfig, MoRILearner
 from mori.policies.agent import MoRIConfig
 
 SMALL = MoRIConfig(hidden=(64, 64), gate_hidden=(32, 32), discount=0.95)

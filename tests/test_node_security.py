@@ -10,7 +10,6 @@ import pytest
 import zenoh
 
 from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
-from mori.arm_client import ZenohArm
 from mori.net.codec import (
     COMMANDS,
     STATUS_COUNTERS,
@@ -20,6 +19,7 @@ from mori.net.codec import (
     TargetMsg,
 )
 from mori.net.zenoh_session import free_port, open_session
+from mori.node.arm_client import ZenohArm
 from mori.tools.fuzz_node import Fuzzer, expected_received, fuzz_messages
 
 NO_COUNT = ("received", "dropped", "lost_cycles")

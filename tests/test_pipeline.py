@@ -16,10 +16,11 @@ import jax
 import numpy as np
 import pytest
 
-from mori import experiments, run_config
-from mori.checkpoint import latest_checkpoint
-from mori.episode_log import read_log
 from mori.errors import ConfigError
+from mori.learning.checkpoint import latest_checkpoint
+from mori.learning.episode_log import read_log
+from mori.pipeline import config as run_config
+from mori.pipeline import experiments
 from mori.tools.cli import build_parser, main, resolve_train_config
 
 
@@ -330,7 +331,7 @@ def test_a_run_is_its_config_less_its_folder_and_the_keys_its_algorithm_never_re
 
 
 def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):
-    from mori.pipeline import evaluate_run
+    from mori.pipeline.train import evaluate_run
 
     config = run_config.load(run_config.preset_path("drawer"))
     for algo, expert, message in (("conrft", "bc", "gated run"), ("mori", "dqn", "unknown")):
@@ -378,7 +379,7 @@ def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():
 
 @pytest.mark.slow
 def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
-    from mori.pipeline import train
+    from mori.pipeline.train import train
 
     # An evaluation every 20 steps: the first episode (up to 50 steps) crosses a boundary.
     argv = ["train", *TINY, "--set", "run.eval_every=20"]

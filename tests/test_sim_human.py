@@ -8,12 +8,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from mori.buffers import HUMAN, MoRIBuffers, Transition
-from mori.env import Fr3Env
-from mori.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
-from mori.learner import SpaceAdapter
+from mori.envs.fr3_env import Fr3Env
+from mori.hil.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
+from mori.hil.sim_human import SimulatedHuman, SimulatedHumanConfig
+from mori.learning.buffers import HUMAN, MoRIBuffers, Transition
+from mori.learning.learner import SpaceAdapter
 from mori.net.zenoh_session import free_port, open_session
-from mori.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.tasks import make_task
 from mori.tasks.drawer import DRAWER_OPEN, DrawerExpert
 from mori.tasks.sockets import BODY_HALF, PLUGS, SOCKETS, TOP_Z, SocketsExpert

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import expert_wins, random_wins
-from mori.env import Fr3Env
+from mori.envs.fr3_env import Fr3Env
 from mori.tasks.sockets import (
     BODY_HALF,
     HOLDERS,

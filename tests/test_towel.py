@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from helpers import expert_wins
-from mori.env import Fr3Env
+from mori.envs.fr3_env import Fr3Env
 from mori.tasks import make_task
 from mori.tasks.base import toward
 from mori.tasks.towel_box import (

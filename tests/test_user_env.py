@@ -8,9 +8,9 @@ import pytest
 from carry import CarryEnv, demonstrator
 from pointmass import PointMassGrasp
 
-from mori.demos import record
 from mori.errors import ConfigError
-from mori.learner import LearnerConfig, MoRILearner
+from mori.learning.demos import record
+from mori.learning.learner import LearnerConfig, MoRILearner
 from mori.policies.agent import MoRIConfig
 from mori.policies.gripper import CLOSE, HOLD, OPEN, GripperMap, command_to_mode
 

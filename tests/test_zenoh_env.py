@@ -8,13 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from mori.env import Fr3Env
+from mori.envs.fr3_env import Fr3Env
+from mori.envs.zenoh_env import ZenohFr3Env, parse_arm_url
 from mori.errors import ConfigError, DriverError
 from mori.net.codec import DecodeError, SceneResetMsg, SceneStateMsg
 from mori.net.zenoh_session import free_port
 from mori.tasks import make_task
 from mori.tools.cli import main
-from mori.zenoh_env import ZenohFr3Env, parse_arm_url
 
 # On the franka-sim tests' worker: this module's node (a 1 kHz simulation) lives between its
 # tests, when the machine lock (tests/conftest.py) does not hold it back, and would run beside

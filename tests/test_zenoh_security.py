@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from helpers import start_sim_node
-from mori.arm_client import ZenohArm
-from mori.arm_node import arm_keys
 from mori.errors import ConfigError, DriverError
 from mori.net.codec import COMMANDS, CommandMsg, StatusMsg
 from mori.net.zenoh_session import free_port, loopback_config, open_session
+from mori.node.arm_client import ZenohArm
+from mori.node.arm_node import arm_keys
 
 NODE_CONFIG = Path(__file__).parent.parent / "configs" / "zenoh-arm-node.json5"
 USERS = "mori-operator:op-secret\nmori-viewer:view-secret\n"

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from mori.env import Fr3Env
-from mori.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
+from mori.envs.fr3_env import Fr3Env
+from mori.hil.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
 from mori.net.codec import SpacemouseMsg, spacemouse_key
 from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
 from mori.tasks import make_task

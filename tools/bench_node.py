@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from mori.arm_client import ZenohArm
 from mori.net.zenoh_session import free_port, open_session
+from mori.node.arm_client import ZenohArm
 
 
 def run(trials: int = 10, pacing: str = "spin", robot_ip: str | None = None) -> dict:

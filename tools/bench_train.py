@@ -13,8 +13,8 @@ def run(*, task: str = "drawer", steps: int = 2000, overlap: bool = False, seed:
     """Train the task's preset to ``steps`` Stage II steps (no periodic evaluation, one final
     episode) and report Stage II's environment steps and updates per second of its episodes'
     wall time, and the measured update-to-data ratio."""
-    from mori import run_config
-    from mori.pipeline import train
+    from mori.pipeline import config as run_config
+    from mori.pipeline.train import train
 
     config = run_config.load(run_config.preset_path(task))
     config = dataclasses.replace(

@@ -74,7 +74,7 @@ def _cmd_demos_record(args: argparse.Namespace) -> int:
 
 
 def _cmd_reward_train(args: argparse.Namespace) -> int:
-    from mori.reward import (
+    from mori.learning.reward import (
         ClassifierConfig,
         SuccessClassifier,
         frames_from_demos,
@@ -86,7 +86,7 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
     else:
         import numpy as np
 
-        from mori.env import Fr3Env
+        from mori.envs.fr3_env import Fr3Env
         from mori.tasks import make_task
 
         env = Fr3Env(make_task(args.task))
@@ -219,7 +219,7 @@ def resolve_train_config(args: argparse.Namespace):
     """Preset, then --set overrides, then the dedicated flags, then --budget."""
     import dataclasses
 
-    from mori import run_config
+    from mori.pipeline import config as run_config
 
     preset = run_config.load(run_config.preset_path(args.preset))
     config = run_config.apply_overrides(preset, args.set)
@@ -242,13 +242,13 @@ def resolve_train_config(args: argparse.Namespace):
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from mori import pipeline
     from mori.errors import ConfigError
+    from mori.pipeline import train as pipeline
 
     if args.extend is not None and args.resume is not None:
         raise ConfigError("--extend copies a run and --resume continues one: give one of them")
     if args.role != "both":
-        from mori import split_train
+        from mori.pipeline import split_train
 
         if args.extend is not None:
             raise ConfigError("--extend runs in one process (--role both)")
@@ -281,8 +281,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from mori import pipeline
     from mori.errors import ConfigError
+    from mori.pipeline import train as pipeline
 
     if args.watch and args.expert is not None:
         raise ConfigError("--watch judges the run's own policy; it takes no --expert")
@@ -299,14 +299,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiments(args: argparse.Namespace) -> int:
-    from mori import experiments
     from mori.errors import ConfigError
+    from mori.pipeline import experiments
 
     if args.archive is not None and args.archive.resolve() == args.out.resolve():
         raise ConfigError("--archive needs a folder other than --out")
     if args.seeds < 1 or args.first_seed < 0:
         raise ConfigError("--seeds must be at least 1 and --first-seed at least 0")
-    from mori import run_config
+    from mori.pipeline import config as run_config
 
     base = run_config.apply_overrides(
         experiments.base_config(args.preset, args.task, args.budget), args.set
@@ -361,9 +361,9 @@ def node_canopen_gripper(args: argparse.Namespace):
 def _cmd_node(args: argparse.Namespace) -> int:
     import zenoh
 
-    from mori.arm_node import ArmNode, NodeConfig, SimBackend
     from mori.errors import ConfigError, DriverError
     from mori.net.zenoh_session import endpoints, session_config
+    from mori.node.arm_node import ArmNode, NodeConfig, SimBackend
 
     task = None
     if args.task is not None:
@@ -379,7 +379,7 @@ def _cmd_node(args: argparse.Namespace) -> int:
         if not args.robot_ip:
             raise ConfigError("--backend franka needs --robot-ip")
         from mori.drivers.gripper import FrankaHandGripper
-        from mori.franka_backend import FrankaBackend
+        from mori.node.franka_backend import FrankaBackend
 
         _raise_priority(args.nice)
         gripper = None
@@ -523,7 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--duration", type=float, default=None, help="stop after this many s")
     sm.set_defaults(func=_cmd_spacemouse)
 
-    from mori.run_config import ALGOS, EXPERTS
+    from mori.pipeline.algorithms import EXPERTS
+    from mori.pipeline.algorithms import NAMES as ALGOS
 
     tr = sub.add_parser(
         "train",

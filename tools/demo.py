@@ -80,7 +80,7 @@ def run_task(task: str, *, episodes: int = 3, seed: int = 0, noise: float = 0.0)
     """Episodes of a task's scripted expert on the simulated FR3: outcome, length, time."""
     import time
 
-    from mori.env import Fr3Env
+    from mori.envs.fr3_env import Fr3Env
     from mori.tasks import make_task
 
     env = Fr3Env(make_task(task))

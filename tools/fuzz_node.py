@@ -27,8 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from mori.arm_client import ZenohArm
-from mori.arm_node import arm_keys
 from mori.net.codec import (
     ARM_VERSION,
     COMMAND_MAGIC,
@@ -42,6 +40,8 @@ from mori.net.codec import (
     sign,
 )
 from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
+from mori.node.arm_client import ZenohArm
+from mori.node.arm_node import arm_keys
 
 EXTREME_FLOATS = (0.0, -0.0, 1.0, -1.0, 0.4, 1e308, -1e308, 5e-324, np.inf, -np.inf, np.nan)
 EXTREME_INTS = (0, 1, 2, 2**31, 2**32 - 1, 2**63, 2**64 - 2, 2**64 - 1)

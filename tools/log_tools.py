@@ -1,59 +1,18 @@
-"""`mori replay` and `mori analyze switches`: what the episode logs say.
-
-``analyze_switches`` reads every ``/mori/switch`` event: the end-effector position change across
-the switch step (the paper reports 0.017 m with the BC regulariser, above 0.029 m without), split
-by direction; and, per checkpoint (the update count an episode started at), the ratio of policy
-steps the RL expert acted.
-"""
+"""`mori replay` and `mori analyze switches`: what the episode logs say (the switch statistics
+themselves are :mod:`mori.pipeline.switches`)."""
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from mori.episode_log import read_log
 from mori.errors import ConfigError
-from mori.plots import pyplot, save_figure
+from mori.learning.episode_log import read_log
+from mori.pipeline.plots import pyplot, save_figure
+from mori.pipeline.switches import analyze_switches, switch_jumps
 
-
-def _stats(xs: list[float]) -> dict:
-    if not xs:
-        return {"n": 0, "mean": None, "std": None, "max": None}
-    a = np.asarray(xs)
-    return {"n": len(xs), "mean": float(a.mean()), "std": float(a.std()), "max": float(a.max())}
-
-
-def switch_jumps(switches: list[dict]) -> dict[str, list[float]]:
-    out: dict[str, list[float]] = {"all": [], "bc_to_rl": [], "rl_to_bc": []}
-    for s in switches:
-        d = float(np.linalg.norm(np.subtract(s["tcp_after"], s["tcp_before"])))
-        out["all"].append(d)
-        out[f"{s['from']}_to_{s['to']}"].append(d)
-    return out
-
-
-def analyze_switches(files: list[Path]) -> dict:
-    switches: list[dict] = []
-    rl, policy = defaultdict(int), defaultdict(int)
-    episodes = 0
-    for f in files:
-        log = read_log(f)
-        start = next((m for m in log["/mori/episode"] if m["kind"] == "start"), {})
-        ckpt = int(start.get("updates", 0))
-        switches += log["/mori/switch"]
-        for step in log["/mori/step"]:
-            if step["expert"] != "human":
-                policy[ckpt] += 1
-                rl[ckpt] += step["expert"] == "rl"
-        episodes += 1
-    jumps = switch_jumps(switches)
-    return {
-        "files": episodes,
-        "switch_jump_m": {k: _stats(v) for k, v in jumps.items()},
-        "rl_ratio_by_checkpoint": {str(k): rl[k] / policy[k] for k in sorted(policy)},
-    }
+__all__ = ["analyze_switches", "plot_episode", "replay", "summarize", "switch_jumps"]
 
 
 def plot_episode(file: Path, out: Path) -> Path:
@@ -104,7 +63,7 @@ def summarize(file: Path) -> dict:
 def replay(file: Path) -> dict:
     """Re-execute the logged actions from the logged initial state in the simulator; report
     how far the replayed TCP path departs from the logged one."""
-    from mori.env import Fr3Env
+    from mori.envs.fr3_env import Fr3Env
     from mori.tasks import make_task
 
     log = read_log(file)

@@ -94,7 +94,7 @@ def decode_spacemouse(data: bytes) -> SpacemouseMsg:
     return SpacemouseMsg(tuple(twist), buttons, source, seq, stamp)
 
 
-# -- the arm node protocol (see mori/arm_node.py for the key expressions) --
+# -- the arm node protocol (see mori/node/arm_node.py for the key expressions) --
 
 ARM_VERSION = 4
 """2: the state carries the estimated external torque; scene state and scene reset added.
@@ -413,7 +413,7 @@ class SceneStateMsg:
 @dataclass(frozen=True)
 class SceneResetMsg:
     """Client -> node (a query): put the simulated scene in a new episode's state, drawn from
-    ``seed`` exactly as :meth:`mori.env.Fr3Env.reset` draws it; answered by a
+    ``seed`` exactly as :meth:`mori.envs.fr3_env.Fr3Env.reset` draws it; answered by a
     :class:`CommandReply`."""
 
     client: int
@@ -432,7 +432,7 @@ class SceneResetMsg:
         return SceneResetMsg(f[3], f[4], f[5])
 
 
-# -- actor <-> learner (see mori/actor_learner.py for the key expressions) --
+# -- actor <-> learner (see mori/learning/actor_learner.py for the key expressions) --
 
 LEARNER_VERSION = 1
 EPISODE_MAGIC, PARAMS_MAGIC = 0x454C, 0x504C  # "LE", "LP"

@@ -1,16 +1,16 @@
 """`ZenohFr3Env`: a task on an FR3 served by `mori node`, through Zenoh (``--arm zenoh://``).
 
-The same observations, actions and episode ends as :class:`mori.env.Fr3Env`, so a policy, the
-learner and the intervention wrapper cannot tell the two apart; what differs is where things
-run. The 1 kHz controller and ruckig run in the node; this environment turns each delta-pose
-action into an absolute TCP target (:class:`mori.control.trajectory.DeltaPoseTargets`, the
-same clipping as in-process), sends it, and waits one policy period of the node's clock for
-the arm to move. The arm's observation is computed here from the node's measured q, dq and
-tau_ext with our Pinocchio model. The task's object state and success come from the node's
-scene topic: a simulated node serving the task (``mori node --backend sim --task drawer``)
-publishes them from its scene and resets it per episode; on the real arm a perception process
-would publish the same message, and an environment without it refuses to start.
-"""
+The same observations, actions and episode ends as :class:`mori.envs.fr3_env.Fr3Env`, so a
+policy, the learner and the intervention wrapper cannot tell the two apart; what differs is
+where things run. The 1 kHz controller and ruckig run in the node; this environment turns each
+delta-pose action into an absolute TCP target
+(:class:`mori.control.trajectory.DeltaPoseTargets`, the same clipping as in-process), sends it,
+and waits one policy period of the node's clock for the arm to move. The arm's observation is
+computed here from the node's measured q, dq and tau_ext with our Pinocchio model. The task's
+object state and success come from the node's scene topic: a simulated node serving the task
+(``mori node --backend sim --task drawer``) publishes them from its scene and resets it per
+episode; on the real arm a perception process would publish the same message, and an
+environment without it refuses to start."""
 
 from __future__ import annotations
 
@@ -23,19 +23,19 @@ import gymnasium as gym
 import numpy as np
 import pinocchio as pin
 
-from mori.arm_client import ZenohArm
 from mori.control.model import Fr3Model
+from mori.control.rotations import rotation_to_quat_xyzw
 from mori.control.trajectory import ActionScale, DeltaPoseTargets
-from mori.env import (
+from mori.envs.fr3_env import (
     arm_observation,
     gripper_width_command,
     observation_space,
-    rotation_to_quat_xyzw,
     step_outcome,
 )
 from mori.errors import ConfigError, DriverError
 from mori.net.codec import MODES
 from mori.net.zenoh_session import PEER_TIMEOUT_S, open_session
+from mori.node.arm_client import ZenohArm
 from mori.tasks.base import Task
 
 LOOPBACK = ("127.0.0.1", "localhost")

@@ -1,10 +1,10 @@
 """`mori train` configuration: TOML presets in ``configs/``, overridable from the command line.
 
 A preset has the sections ``[run]`` (:class:`RunSection`), ``[learner]``
-(:class:`mori.learner.LearnerConfig` without ``agent``), ``[agent]``
+(:class:`mori.learning.learner.LearnerConfig` without ``agent``), ``[agent]``
 (:class:`mori.policies.agent.MoRIConfig`), ``[human]``
-(:class:`mori.sim_human.SimulatedHumanConfig`) and ``[intervention]``
-(:class:`mori.intervention.InterventionConfig`). An unknown section or key is an error naming
+(:class:`mori.hil.sim_human.SimulatedHumanConfig`) and ``[intervention]``
+(:class:`mori.hil.intervention.InterventionConfig`). An unknown section or key is an error naming
 it. TOML has no null: ``"none"`` stands for Python's None where a field allows it.
 """
 
@@ -22,33 +22,26 @@ from typing import Any
 import tomli_w
 
 from mori.errors import ConfigError
-from mori.intervention import InterventionConfig
-from mori.learner import LearnerConfig
+from mori.hil.intervention import InterventionConfig
+from mori.hil.sim_human import SimulatedHumanConfig
+from mori.learning.learner import LearnerConfig
+from mori.pipeline.algorithms import Algorithm, algorithm
 from mori.policies.agent import MoRIConfig
-from mori.sim_human import SimulatedHumanConfig
-
-ALGOS = ("mori", "bc", "rl", "mori-noreg", "conrft", "mori-dqn")
-GATED_ALGOS = ("mori", "mori-noreg", "mori-dqn")
-"""The algorithms whose policy is MoRI's gated pair of experts."""
-EXPERTS = {"gate": None, "bc": 0, "rl": 1}
-"""`mori eval --expert`: which of a gated run's experts acts (the gate's choice, or one alone)."""
-NOT_BUILT: dict[str, str] = {}
 
 
 @dataclass(frozen=True)
 class RunSection:
     task: str = "drawer"
     algo: str = "mori"
-    """mori (default), bc (the BC expert alone), rl (SAC with the BC regulariser, no gate),
-    mori-noreg (MoRI without the BC regulariser), mori-dqn (the gripper by DQN instead of DBC),
-    conrft (ConRFT: Cal-QL offline, one consistency policy on BC + Q, continuous gripper)."""
+    """One of :data:`mori.pipeline.algorithms.ALGORITHMS` (mori, bc, rl, mori-noreg, conrft,
+    mori-dqn)."""
     seed: int = 0
     arm: str = "sim"
     """sim: the in-process simulation; zenoh://HOST:PORT/NAME: an arm node (`mori node`)."""
     demos: int = 20
     """Scripted demonstrations recorded into D_demo before Stage I."""
     demos_file: str = ""
-    """A :mod:`mori.demos` file to use as D_demo instead of recording scripted ones."""
+    """A :mod:`mori.learning.demos` file to use as D_demo instead of recording scripted ones."""
     demo_noise: float = 0.0
     """Std of noise on the expert's recorded actions (its labels), in action units."""
     demo_execution_noise: float = 0.0
@@ -74,8 +67,7 @@ class RunSection:
     runs_dir: str = "runs"
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ConfigError(f"unknown algo {self.algo!r}; known: {', '.join(ALGOS)}")
+        algorithm(self.algo)  # an unknown name is an error naming the known ones
         if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
             raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
@@ -92,16 +84,14 @@ class TrainConfig:
     human: SimulatedHumanConfig = field(default_factory=SimulatedHumanConfig)
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
 
+    @property
+    def algorithm(self) -> Algorithm:
+        return algorithm(self.run.algo)
+
     def learner_config(self) -> LearnerConfig:
-        agent = self.agent
-        if self.run.algo == "mori-noreg":
-            agent = dataclasses.replace(agent, bc_regularizer=0.0)
-        elif self.run.algo == "mori-dqn":
-            agent = dataclasses.replace(agent, gripper_learner="dqn")
-        learner = self.learner
-        if self.run.algo == "conrft":  # one policy, the gripper a continuous action dimension
-            agent = dataclasses.replace(agent, algorithm="conrft")
-            learner = dataclasses.replace(learner, gripper_index=None)
+        """The learner's configuration as the run's algorithm runs it (its record's changes
+        to the agent and the learner), with the run's seed."""
+        agent, learner = self.algorithm.apply(self.agent, self.learner)
         return dataclasses.replace(learner, agent=agent, seed=self.run.seed)
 
     def scaled(self, budget: float) -> TrainConfig:
@@ -137,7 +127,7 @@ def identity(config: TrainConfig) -> TrainConfig:
     for an algorithm other than conrft, the keys only ConRFT reads (a change to the baseline
     is not a change to the other runs)."""
     agent = config.agent
-    if config.run.algo != "conrft":
+    if config.algorithm.agent != "conrft":
         defaults = MoRIConfig()
         agent = dataclasses.replace(agent, **{k: getattr(defaults, k) for k in CONRFT_ONLY})
     run = dataclasses.replace(config.run, runs_dir="")

@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import fisher_exact
 
-from mori import pipeline, run_config
 from mori.errors import ConfigError
-from mori.plots import pyplot, save_figure
-from mori.run_config import NOT_BUILT, TrainConfig
-from mori.tools.log_tools import analyze_switches
+from mori.pipeline import config as run_config
+from mori.pipeline import train as pipeline
+from mori.pipeline.config import TrainConfig
+from mori.pipeline.plots import pyplot, save_figure
+from mori.pipeline.switches import analyze_switches
 
 TABLES = {
     "MoRI vs ConRFT": ["mori", "conrft"],
@@ -130,7 +131,7 @@ def run(
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
     wanted = algos or sorted({a for t in TABLES.values() for a in t})
     # seed by seed: an experiment cut short still compares the algorithms on the same seeds
-    configs = [planned(base, a, s, out) for s in seeds for a in wanted if a not in NOT_BUILT]
+    configs = [planned(base, a, s, out) for s in seeds for a in wanted]
     if not train:
         configs = [c for c in configs if _finished(c)]
     if jobs > 1:
@@ -238,7 +239,7 @@ def tables(reports: dict[str, list[dict]]) -> dict:
         rows = {}
         for algo in algos:
             if algo not in reports:
-                rows[algo] = NOT_BUILT.get(algo, "not run")
+                rows[algo] = "not run"
                 continue
             rows[algo] = {name: _mean_std([f(r) for r in reports[algo]]) for name, f in COLUMNS}
             rows[algo]["runs"] = len(reports[algo])

@@ -26,11 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mori.arm_node import ControlledBackend
 from mori.control.trajectory import WorkspaceBox
 from mori.description import fr3
 from mori.drivers.gripper import Gripper
 from mori.errors import ConfigError
+from mori.node.arm_node import ControlledBackend
 
 # Collision thresholds (Nm per joint, N/Nm per Cartesian axis): libfranka's examples' values.
 TORQUE_THRESHOLDS = [20.0, 20.0, 18.0, 18.0, 16.0, 14.0, 12.0]

@@ -241,7 +241,7 @@ class InterventionSwitch:
 class InterventionWrapper(gym.Wrapper):
     """Executes the spacemouse's action instead of the policy's while a human intervenes.
 
-    ``human`` is an optional simulated person (:class:`mori.sim_human.SimulatedHuman`) that
+    ``human`` is an optional simulated person (:class:`mori.hil.sim_human.SimulatedHuman`) that
     publishes through the same Zenoh channel before each step; ``clock`` is the environment's
     time (simulated time in simulation; defaults to ``env.unwrapped.clock`` if it has one).
     """

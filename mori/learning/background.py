@@ -21,7 +21,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from mori.learner import MoRILearner
+from mori.learning.learner import MoRILearner
 
 
 class BackgroundUpdates:

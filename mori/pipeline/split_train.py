@@ -1,5 +1,5 @@
 """`mori train --role learner` and `--role actor`: the MoRI procedure split over two
-processes (or machines) joined by :mod:`mori.actor_learner`.
+processes (or machines) joined by :mod:`mori.learning.actor_learner`.
 
 The learner records (or loads) the demonstrations, runs Stage I, then serves Stage II: it
 takes in the actor's episodes, updates as the single process would (``updates_per_step`` per
@@ -16,26 +16,25 @@ import json
 import time
 from pathlib import Path
 
-from mori.actor_learner import ActorClient, LearnerService
-from mori.env import Fr3Env
-from mori.episode_log import EpisodeLog, episode_log_path
+from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
-from mori.learner import MoRILearner
+from mori.learning.actor_learner import ActorClient, LearnerService
+from mori.learning.episode_log import EpisodeLog, episode_log_path
+from mori.learning.learner import MoRILearner, training_episode_seed
 from mori.net.codec import EpisodeMsg
 from mori.net.zenoh_session import open_session
-from mori.pipeline import (
-    FORCE_EXPERT,
+from mori.pipeline.config import TrainConfig
+from mori.pipeline.train import (
     Metrics,
-    _evaluate,
-    _progress,
     check_buildable,
+    evaluate,
     final_report,
     plot_learning_curves,
     prepare_run_dir,
+    progress_bar,
     restore_or_pretrain,
     simulated_setup,
 )
-from mori.run_config import TrainConfig
 from mori.tasks import make_task
 
 UPDATE_CHUNK = 50
@@ -80,7 +79,7 @@ def serve_learner(
         restore_or_pretrain(learner, config, run_dir, metrics, resume=resume)
         service = LearnerService(learner, session, name)
         service.publish()
-        bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
+        bar = progress_bar(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
         pending, last_publish = 0, time.monotonic()
         while learner.counters["env_steps"] < r.env_steps or pending > 0:
             for msg in service.poll():
@@ -140,7 +139,7 @@ def run_actor(
     r = config.run
     run_dir = prepare_run_dir(config, run_dir, False)
     metrics = Metrics(run_dir / "metrics.jsonl")
-    force = FORCE_EXPERT[r.algo]
+    force = config.algorithm.forced_expert
     session = open_session(
         connect=port, config_file=Path(r.zenoh_config) if r.zenoh_config else None
     )
@@ -152,7 +151,7 @@ def run_actor(
                 if not client.wait_for_learner(wait_s):
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
                 client.wait_params(wait_s)
-                bar = _progress(r.env_steps, 0, progress)
+                bar = progress_bar(r.env_steps, 0, progress)
                 steps, episode, train_s = 0, 0, 0.0
                 next_eval = r.eval_every
                 # The learner's total is the one that counts (a resumed learner needs fewer).
@@ -167,7 +166,7 @@ def run_actor(
                         result = learner.run_episode(
                             train=False,
                             deterministic=False,
-                            seed=r.seed * 1_000_003 + episode,
+                            seed=training_episode_seed(r.seed, episode),
                             force_expert=force,
                             log=log,
                             on_step=lambda _: client.poll_params(),
@@ -197,7 +196,7 @@ def run_actor(
                     episode += 1
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))
                     if steps >= next_eval and steps < r.env_steps:
-                        ev = _evaluate(learner, env, r.eval_episodes, force)
+                        ev = evaluate(learner, env, r.eval_episodes, force)
                         metrics.write("eval", env_steps=steps, **ev)
                         next_eval += r.eval_every
                 bar.close()

@@ -19,36 +19,27 @@ from pathlib import Path
 
 import numpy as np
 
-from mori import run_config
-from mori.background import BackgroundUpdates
-from mori.checkpoint import NoCheckpointError
-from mori.env import Fr3Env
-from mori.episode_log import EpisodeLog, episode_log_path
+from mori.envs.fr3_env import Fr3Env
+from mori.envs.zenoh_env import ZenohFr3Env, check_arm_url
 from mori.errors import ConfigError
-from mori.intervention import InterventionWrapper, SpacemouseReceiver
-from mori.learner import EVAL_SEED, MoRILearner
+from mori.hil.intervention import InterventionWrapper, SpacemouseReceiver
+from mori.hil.sim_human import SimulatedHuman
+from mori.learning.background import BackgroundUpdates
+from mori.learning.checkpoint import NoCheckpointError
+from mori.learning.episode_log import EpisodeLog, episode_log_path
+from mori.learning.learner import EVAL_SEED, MoRILearner
 from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
-from mori.plots import pyplot, save_figure
-from mori.run_config import EXPERTS, GATED_ALGOS, NOT_BUILT, TrainConfig
-from mori.sim_human import SimulatedHuman
+from mori.pipeline import config as run_config
+from mori.pipeline.algorithms import ALGORITHMS, EXPERTS
+from mori.pipeline.config import TrainConfig
+from mori.pipeline.plots import pyplot, save_figure
 from mori.tasks import make_task
-from mori.zenoh_env import ZenohFr3Env, check_arm_url
 
-FORCE_EXPERT = {
-    "mori": None,
-    "mori-noreg": None,
-    "mori-dqn": None,
-    "conrft": None,
-    "bc": 0,
-    "rl": 1,
-}
 CONVERGED = 0.95
 """Evaluation success rate at which a run counts as converged (steps-to-converge)."""
 
 
 def check_buildable(config: TrainConfig) -> None:
-    if config.run.algo in NOT_BUILT:
-        raise ConfigError(f"--algo {config.run.algo}: {NOT_BUILT[config.run.algo]}")
     r = config.run
     if r.arm != "sim":
         check_arm_url(r.arm, r.zenoh_config)  # a bad address fails here, before any work
@@ -147,7 +138,7 @@ def new_run_dir(config: TrainConfig) -> Path:
     return path
 
 
-def _evaluate(
+def evaluate(
     learner: MoRILearner,
     env: InterventionWrapper,
     episodes: int,
@@ -183,7 +174,7 @@ def _train_seconds(history: list[dict]) -> float:
     return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
 
 
-def _progress(total: int, initial: int, enabled: bool):
+def progress_bar(total: int, initial: int, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True)
@@ -204,7 +195,7 @@ def train(
     run_dir = prepare_run_dir(config, run_dir, resume)
     metrics = Metrics(run_dir / "metrics.jsonl")
     ckpt_dir = run_dir / "checkpoints"
-    force = FORCE_EXPERT[r.algo]
+    force = config.algorithm.forced_expert
     with simulated_setup(config, human=r.human) as env, ExitStack() as stack:
         learner = MoRILearner(env, config.learner_config())
         history = metrics.read()
@@ -216,7 +207,7 @@ def train(
             stack.enter_context(BackgroundUpdates(learner)) if learner.config.overlap else None
         )
         paused = updates.paused if updates is not None else nullcontext
-        bar = _progress(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
+        bar = progress_bar(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
         # The next evaluation is the one after the last that was recorded: one a kill
         # interrupted is made on resume (its boundary is already passed).
         next_eval = _last_eval_boundary(history, r.eval_every) + r.eval_every
@@ -226,7 +217,7 @@ def train(
             if learner.counters["env_steps"] < next_eval:
                 return
             with paused():  # one set of parameters for the whole evaluation
-                ev = _evaluate(learner, env, r.eval_episodes, force)
+                ev = evaluate(learner, env, r.eval_episodes, force)
             metrics.write("eval", env_steps=learner.counters["env_steps"], boundary=next_eval, **ev)
             bar.write(
                 f"eval at {learner.counters['env_steps']} steps: success "
@@ -352,12 +343,12 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
         src = Path(config.run.demos_file)
         if not src.exists():
             raise ConfigError(f"run.demos_file {src} does not exist")
-        from mori.demos import load_demos
+        from mori.learning.demos import load_demos
 
         load_demos(src)  # a bad file is named as the user gave it, not as the run's copy
         shutil.copyfile(src, out)
         return
-    from mori.tools.env_commands import record_demos
+    from mori.pipeline.demo_recording import record_demos
 
     result = record_demos(
         config.run.task,
@@ -383,10 +374,10 @@ def final_report(
     """Final evaluations and the paper's metrics. ``learner_stats`` (an actor's report):
     counters and buffer ratios as the learner process reported them."""
     r = config.run
-    force = FORCE_EXPERT[r.algo]
+    force = config.algorithm.forced_expert
     stats = learner_stats or {**learner.counters, **learner.buffers.ratios()}
-    det = _evaluate(learner, env, r.final_eval_episodes, force)
-    sto = _evaluate(learner, env, r.final_eval_episodes, force, deterministic=False)
+    det = evaluate(learner, env, r.final_eval_episodes, force)
+    sto = evaluate(learner, env, r.final_eval_episodes, force, deterministic=False)
     history = metrics.read()
     converged = steps_to_success(history, CONVERGED)
     episodes = [m for m in history if m["kind"] == "episode"]
@@ -473,14 +464,13 @@ def evaluate_run(
     EXPERTS) evaluates one of a gated run's experts on its own instead of the run's policy."""
     config = load_run(run_dir)
     check_buildable(config)
-    force = FORCE_EXPERT[config.run.algo]
+    force = config.algorithm.forced_expert
     if expert is not None:
         if expert not in EXPERTS:
             raise ConfigError(f"unknown expert {expert!r}; known: {', '.join(EXPERTS)}")
-        if config.run.algo not in GATED_ALGOS:
-            raise ConfigError(
-                f"--expert needs a gated run ({', '.join(GATED_ALGOS)}), not {config.run.algo}"
-            )
+        if not config.algorithm.gated:
+            gated = ", ".join(a.name for a in ALGORITHMS.values() if a.gated)
+            raise ConfigError(f"--expert needs a gated run ({gated}), not {config.run.algo}")
         force = EXPERTS[expert]
     n = episodes or config.run.final_eval_episodes
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
@@ -488,8 +478,8 @@ def evaluate_run(
         learner = MoRILearner(env, config.learner_config())
         ckpt = learner.restore(Path(run_dir) / "checkpoints")
         train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
-        det = _evaluate(learner, env, n, force)
-        sto = _evaluate(learner, env, n, force, deterministic=False)
+        det = evaluate(learner, env, n, force)
+        sto = evaluate(learner, env, n, force, deterministic=False)
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,
@@ -523,7 +513,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
                 train=False,
                 deterministic=True,
                 seed=EVAL_SEED + i,
-                force_expert=FORCE_EXPERT[config.run.algo],
+                force_expert=config.algorithm.forced_expert,
             )
             would = {k: v - before[k] for k, v in person.reasons.items() if v > before[k]}
             rows.append({"success": bool(r.success), "length": r.length, "would_take_over": would})

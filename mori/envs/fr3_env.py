@@ -30,6 +30,7 @@ import numpy as np
 
 from mori.control import kernels
 from mori.control.controller import CartesianController, ControllerConfig
+from mori.control.rotations import rotation_to_quat_xyzw
 from mori.control.torque_qp import TorqueQpConfig
 from mori.description import fr3
 from mori.drivers.mujoco_driver import MujocoDriver
@@ -74,12 +75,6 @@ REFLEX_WORKSPACE_MARGIN = 0.05
 
 GRIPPER_OPEN_WIDTH = fr3.GRIPPER_MAX_WIDTH
 GRIPPER_CLOSED_WIDTH = 0.0
-
-
-def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(-1))
-    return np.array([q[1], q[2], q[3], q[0]])
 
 
 def observation_space(task: Task, cameras: tuple[str, ...] = (), image_size: int = 128):
@@ -159,7 +154,7 @@ class Fr3Env(gym.Env):
         image_size: int = 128,
         success_classifier: Callable[[dict], bool] | None = None,
     ) -> None:
-        """``success_classifier`` (e.g. a trained :class:`mori.reward.SuccessClassifier`)
+        """``success_classifier`` (e.g. a trained :class:`mori.learning.reward.SuccessClassifier`)
         replaces the task's detector as the reward and the success signal, as on the real arm;
         ``info["detector_success"]`` still reports the detector's verdict in simulation."""
         self.task = task

@@ -13,8 +13,8 @@ Key expressions (``<name>`` defaults to ``fr3``), every payload a :mod:`mori.net
   detector, at ``state_hz`` with the state (a simulated node serving a task; on the real arm a
   perception process publishes it);
 - ``mori/arm/<name>/scene/reset``: a queryable taking a :class:`SceneResetMsg` (seed) from the
-  lease holder: a new episode's scene, drawn as :meth:`mori.env.Fr3Env.reset` draws it, the arm
-  at home, the node stopped (``enable`` to move).
+  lease holder: a new episode's scene, drawn as :meth:`mori.envs.fr3_env.Fr3Env.reset` draws
+  it, the arm at home, the node stopped (``enable`` to move).
 
 Everything Zenoh delivers is polled from FIFO channels inside the loop, a bounded number per
 tick (no Python callbacks on Zenoh threads: pylibfranka's ``readOnce`` holds the GIL while it
@@ -48,11 +48,11 @@ from gymnasium.utils import seeding
 
 from mori.control.controller import CartesianController, ControllerConfig
 from mori.control.model import Fr3Model
+from mori.control.rotations import rotation_to_quat_xyzw
 from mori.control.trajectory import WorkspaceBox
 from mori.description import fr3
 from mori.drivers.mujoco_driver import MujocoDriver
 from mori.drivers.mujoco_scene import build_scene
-from mori.env import rotation_to_quat_xyzw
 from mori.errors import ConfigError
 from mori.net.codec import (
     COMMANDS,
@@ -164,7 +164,7 @@ class ControlledBackend:
 
 class SimBackend(ControlledBackend):
     """The MuJoCo FR3 with our controller, one 1 ms tick per call (the real arm's is
-    :class:`mori.franka_backend.FrankaBackend`); with a ``task``, its scene too."""
+    :class:`mori.node.franka_backend.FrankaBackend`); with a ``task``, its scene too."""
 
     dt = 0.001
     paced = False

@@ -20,15 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mori.buffers import HUMAN, MoRIBuffers, Transition, with_mc_returns
-from mori.checkpoint import (
+from mori.errors import ConfigError
+from mori.learning.buffers import HUMAN, MoRIBuffers, Transition, with_mc_returns
+from mori.learning.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
-from mori.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
-from mori.errors import ConfigError
+from mori.learning.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.policies.agent import Batch, MoRIConfig, MoRIState, shared_agent
 from mori.policies.gripper import HOLD, GripperMap
 
@@ -38,6 +38,12 @@ Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
 
 EVAL_SEED = 10_000
 """Seed of the first evaluation episode; the others follow it (EVAL_SEED + 1, ...)."""
+
+
+def training_episode_seed(run_seed: int, episode: int) -> int:
+    """The scene seed of a run's ``episode``-th training episode (the same in a resumed run,
+    and in the split actor's episodes)."""
+    return run_seed * 1_000_003 + episode
 
 
 @dataclass(frozen=True)
@@ -67,9 +73,9 @@ class LearnerConfig:
     """Environment steps between update calls (updates are scanned in one call)."""
     overlap: bool = False
     """`mori train`'s Stage II runs the updates on a thread beside the environment
-    (:class:`mori.background.BackgroundUpdates`): the policy acts with the newest parameters
-    and the updates keep ``updates_per_step`` on average, but which parameters act at a step
-    depends on timing, so a seed no longer repeats. False (default): between steps, in turn,
+    (:class:`mori.learning.background.BackgroundUpdates`): the policy acts with the newest
+    parameters and the updates keep ``updates_per_step`` on average, but which parameters act at
+    a step depends on timing, so a seed no longer repeats. False (default): between steps, in turn,
     reproducibly."""
     max_update_lag: int = 500
     """With ``overlap``: at an episode's end the environment waits while more than this many
@@ -318,12 +324,12 @@ class MoRILearner:
             self.buffers.add_demonstration(with_mc_returns(episode, self.config.agent.discount))
 
     def add_demonstration_file(self, path: Path) -> int:
-        """Load a :mod:`mori.demos` file into D_demo; returns the number of episodes.
+        """Load a :mod:`mori.learning.demos` file into D_demo; returns the number of episodes.
 
         With execution noise recorded, the critic learns from the executed action (what led to
         the next state) and BC imitates the demonstrator's clean one.
         """
-        from mori.demos import check_demos_fit, load_demos
+        from mori.learning.demos import check_demos_fit, load_demos
 
         def transition(s):
             if s.executed is None:
@@ -434,12 +440,12 @@ class MoRILearner:
     ) -> EpisodeResult:
         """One episode; with ``train`` it goes to the buffers and updates run as it goes
         (``inline_updates`` False: none here, an update thread makes them, see
-        :mod:`mori.background`). With ``log`` every step, expert switch and intervention goes
-        to that MCAP log."""
+        :mod:`mori.learning.background`). With ``log`` every step, expert switch and
+        intervention goes to that MCAP log."""
         cfg = self.config
         if seed is None and train:
             # Seeded per training episode, so a resumed run replays the same scenes.
-            seed = cfg.seed * 1_000_003 + self.counters["episodes"]
+            seed = training_episode_seed(cfg.seed, self.counters["episodes"])
         obs, _ = self.env.reset(seed=seed)
         recorder = None
         telemetry = getattr(self.env.unwrapped, "set_telemetry", None)
@@ -538,7 +544,7 @@ class MoRILearner:
         )
 
     def add_online_episode(self, transitions: list[Transition], success: bool) -> int:
-        """A Stage II episode run elsewhere (an actor process, :mod:`mori.actor_learner`)
+        """A Stage II episode run elsewhere (an actor process, :mod:`mori.learning.actor_learner`)
         into the buffers, counted as ``run_episode(train=True)`` counts its own; returns the
         updates it makes due (``updates_per_step`` per step), for the caller to run."""
         self.buffers.add_online_episode(

@@ -24,9 +24,9 @@ import numpy as np
 import zenoh
 from flax import serialization
 
-from mori.buffers import Transition
 from mori.errors import DriverError
-from mori.learner import EpisodeResult, MoRILearner
+from mori.learning.buffers import Transition
+from mori.learning.learner import EpisodeResult, MoRILearner
 from mori.net.codec import DecodeError, EpisodeMsg, ParamsMsg
 
 EPISODE_RING = 64

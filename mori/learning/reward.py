@@ -2,8 +2,8 @@
 
 A small MLP (state keys) or CNN + MLP (camera keys) on the observation, trained with binary
 cross-entropy on balanced batches: half successes, half failures. Frames come from
-:mod:`mori.demos` files: an observation reached with a positive reward is a success example,
-every observation before it a failure example.
+:mod:`mori.learning.demos` files: an observation reached with a positive reward is a success
+example, every observation before it a failure example.
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ class SuccessClassifier:
 def frames_from_demos(paths: list[Path]) -> tuple[list[dict], np.ndarray]:
     """Labelled frames of demonstration files: next_obs after a positive reward is a success,
     every obs a failure (the state before success)."""
-    from mori.demos import load_demos
+    from mori.learning.demos import load_demos
 
     frames, labels = [], []
     for path in paths:

@@ -1,4 +1,4 @@
-"""`ZenohArm`: a client of the FR3 node (:mod:`mori.arm_node`) over Zenoh."""
+"""`ZenohArm`: a client of the FR3 node (:mod:`mori.node.arm_node`) over Zenoh."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import time
 import numpy as np
 import zenoh
 
-from mori.arm_node import arm_keys
 from mori.errors import DriverError
 from mori.net.codec import (
     COMMANDS,
@@ -23,6 +22,7 @@ from mori.net.codec import (
     StatusMsg,
     TargetMsg,
 )
+from mori.node.arm_node import arm_keys
 
 
 class ZenohArm:

@@ -42,9 +42,10 @@ import numpy as np
 import zenoh
 
 from mori.errors import ConfigError
-from mori.intervention import InterventionConfig
+from mori.hil.intervention import InterventionConfig
 from mori.net.codec import BUTTON_CLOSE, BUTTON_OPEN, SpacemouseMsg, spacemouse_key
 from mori.net.zenoh_session import wait_for_subscriber
+from mori.policies.gripper import command_to_mode
 
 
 @dataclass(frozen=True)
@@ -78,10 +79,6 @@ class SimulatedHumanConfig:
             )
         if self.max_takeover_steps < self.min_takeover_steps:
             raise ConfigError("max_takeover_steps must be >= min_takeover_steps")
-
-
-def _gripper_mode(command: float) -> int:
-    return 1 if command >= 0.5 else -1 if command <= -0.5 else 0
 
 
 class SimulatedHuman:
@@ -188,7 +185,7 @@ class SimulatedHuman:
         expert_action = expert(view)
         if not self.active and (
             getattr(expert, "phase", 0) != getattr(self._expert, "phase", 0)
-            or _gripper_mode(proposal[6]) == _gripper_mode(expert_action[6])
+            or command_to_mode(proposal[6]) == command_to_mode(expert_action[6])
         ):
             # The policy reached the expert's next sub-goal itself, or does with the gripper
             # what the expert would (its timers may run): follow its progress, or the person

@@ -1,0 +1,1 @@
+"""Human in the loop: the spacemouse channel, interventions and the simulated person."""

@@ -1,0 +1,1 @@
+"""The whole job: run configuration, training, evaluation, experiments and their plots."""

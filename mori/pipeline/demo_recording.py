@@ -1,0 +1,47 @@
+"""Recording a task's scripted demonstrations (`mori demos record`, and a run's Stage I)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mori.envs.fr3_env import Fr3Env
+from mori.learning.demos import ExecutionNoise, record, save_demos
+from mori.tasks import make_task
+
+
+def record_demos(
+    task: str,
+    n: int,
+    out: Path,
+    *,
+    seed: int = 0,
+    noise: float = 0.0,
+    execution_noise: float = 0.0,
+) -> dict:
+    """``n`` successful scripted demonstrations; ``noise`` perturbs the expert's labels,
+    ``execution_noise`` only what is executed (DART)."""
+    env = Fr3Env(make_task(task))
+    disturb = None
+    if execution_noise > 0:
+        disturb = ExecutionNoise(execution_noise, dims=env.action_space.shape[0] - 1)
+
+    def make_policy(ep_seed: int):
+        expert = env.task.expert(np.random.default_rng(ep_seed), noise=noise)
+        return lambda e, obs: expert(e.view())
+
+    t0 = time.perf_counter()
+    episodes, attempts = record(
+        env, None, n, seed=seed, make_policy=make_policy, execution_noise=disturb
+    )
+    path = save_demos(out, episodes, env=env, name=f"mori/{task}")
+    env.close()
+    return {
+        "out": str(path),
+        "episodes": len(episodes),
+        "attempts": attempts,
+        "transitions": sum(len(e) for e in episodes),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
