@@ -287,14 +287,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.watch and args.expert is not None:
         raise ConfigError("--watch judges the run's own policy; it takes no --expert")
     if args.watch:
-        report = pipeline.watch_run(args.run, args.episodes or 10, overrides=args.set)
+        episodes = 10 if args.episodes is None else args.episodes
+        report = pipeline.watch_run(args.run, episodes, overrides=args.set)
         if not args.json:
             report.pop("episodes")
         _print_report(report, args.json)
         return 0
     if args.set:
         raise ConfigError("--set goes with --watch (it changes the judge, not the policy)")
-    _print_report(pipeline.evaluate_run(args.run, args.episodes, expert=args.expert), args.json)
+    report = pipeline.evaluate_run(
+        args.run, args.episodes, expert=args.expert, progress=not args.json
+    )
+    _print_report(report, args.json)
     return 0
 
 
@@ -418,6 +422,11 @@ def _cmd_node(args: argparse.Namespace) -> int:
     return 0
 
 
+TASK_NAMES = ("drawer", "sockets", "towel_box", "towel_fold")
+"""The tasks of :data:`mori.tasks.TASKS` (named here: importing them loads MuJoCo)."""
+TASK_HELP = ", ".join(TASK_NAMES)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -427,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--size", type=float, default=0.1, help="side of the square, m")
     demo.add_argument(
-        "--task", default=None, help="run a task's scripted expert instead (drawer, sockets)"
+        "--task", default=None, help=f"run a task's scripted expert instead ({TASK_HELP})"
     )
     demo.add_argument("--episodes", type=int, default=3, help="task: episodes to run")
     demo.add_argument("--seed", type=int, default=0, help="task: seed of the first episode")
@@ -533,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
     tr.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
-    tr.add_argument("--task", default=None, help="task (drawer, sockets)")
+    tr.add_argument("--task", default=None, help=f"task ({TASK_HELP}; default: the preset's)")
     tr.add_argument("--algo", default=None, choices=ALGOS, help="algorithm or baseline")
     tr.add_argument("--seed", type=int, default=None, help="seed of the whole run")
     tr.add_argument("--arm", default=None, help="sim (default) or zenoh://HOST:PORT/NAME")
@@ -568,7 +577,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="success rate and the paper's ratios of a run")
     ev.add_argument("run", type=Path, help="a run folder")
-    ev.add_argument("--episodes", type=int, default=None, help="episodes per mode")
+    ev.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes per mode (default: the run's final_eval_episodes; --watch: 10)",
+    )
     ev.add_argument(
         "--expert",
         choices=list(EXPERTS),
@@ -710,7 +724,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fit.add_argument("--steps", type=int, default=1500, help="training steps")
     fit.set_defaults(func=_cmd_reward_train)
+    _show_defaults(parser)
     return parser
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Adds "(default: X)" to an option's help unless it has no default to show (None, a
+    flag) or its help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not text or "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Every (sub)command's help shows each option's default."""
+    parser.formatter_class = _DefaultsFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _show_defaults(child)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,12 +16,15 @@ __all__ = ["analyze_switches", "plot_episode", "replay", "summarize", "switch_ju
 
 
 def plot_episode(file: Path, out: Path) -> Path:
-    """Q and variance of each expert over one episode, switches and interventions marked."""
+    """Q and sigma (the ensemble spread, eq. 5-6) of each expert over one episode, switches and
+    interventions marked; the title names the episode and its outcome."""
     plt = pyplot()
     log = read_log(file)
     steps = log["/mori/step"]
     if not steps:
         raise ConfigError(f"{file} has no steps")
+    end = next((m for m in log["/mori/episode"] if m.get("kind") == "end"), {})
+    outcome = {True: "success", False: "failure"}.get(end.get("success"), "unfinished")
     k = [s["step"] for s in steps]
     fig, (ax_q, ax_s) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
     ax_q.plot(k, [s["q_bc"] for s in steps], label="Q(s, a_bc)")
@@ -36,8 +39,11 @@ def plot_episode(file: Path, out: Path) -> Path:
             ax.scatter(human, np.full(len(human), ax.get_ylim()[0]), marker="|", c="r", s=30)
         ax.legend(loc="upper right", fontsize=8)
     ax_q.set_ylabel("Q")
-    ax_s.set_ylabel("variance")
+    # sigma_bc (~1e-2) and sigma_rl (~1) differ by orders of magnitude: a log axis shows both.
+    ax_s.set_yscale("log")
+    ax_s.set_ylabel("sigma (log)")
     ax_s.set_xlabel("policy step (dashed: expert switch, red: intervention)")
+    fig.suptitle(f"{Path(file).name}: {outcome}, {len(steps)} steps", fontsize=10)
     return save_figure(fig, out)
 
 

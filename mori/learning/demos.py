@@ -244,6 +244,7 @@ def record(
     make_policy: Callable[[int], Callable] | None = None,
     execution_noise: ExecutionNoise | None = None,
     success_key: str = "is_success",
+    on_episode: Callable[[], object] | None = None,
 ) -> tuple[list[list[RawStep]], int]:
     """Roll out ``n`` episodes (successful ones only, by default); returns (episodes, attempts).
 
@@ -252,6 +253,7 @@ def record(
     the disturbed action is executed and the policy's own action is stored. With
     ``only_successes`` an episode is kept when its last ``info[success_key]`` is true; an
     environment that never reports that key is an error, not a recording that keeps nothing.
+    ``on_episode()`` after each episode kept.
     """
     episodes: list[list[RawStep]] = []
     attempts = 0
@@ -292,4 +294,6 @@ def record(
             )
         if not only_successes or info[success_key]:
             episodes.append(steps)
+            if on_episode is not None:
+                on_episode()
     return episodes, attempts

@@ -41,6 +41,11 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from mori.errors import ConfigError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The first bytes of every MCAP file."""
+
 FORMAT_VERSION = 1
 BASE_FRAME = "fr3_link0"
 
@@ -250,8 +255,16 @@ class EpisodeLog:
 
 
 def iter_log(path: Path) -> Iterator[tuple[str, int, dict]]:
-    """(topic, log_time_ns, message) in file order; stops quietly where a file was cut."""
-    with open(path, "rb") as f:
+    """(topic, log_time_ns, message) in file order; stops quietly where a file was cut. A
+    missing file or one that is not MCAP is a :class:`ConfigError` naming it."""
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise ConfigError(f"cannot read episode log {path}: {exc.strerror or exc}") from exc
+    with f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ConfigError(f"{path} is not an MCAP episode log")
+        f.seek(0)
         reader = NonSeekingReader(f, record_size_limit=None)
         try:
             for _schema, channel, message in reader.iter_messages(log_time_order=False):

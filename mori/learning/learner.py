@@ -366,8 +366,14 @@ class MoRILearner:
 
     # -- Stage I --
 
-    def pretrain(self, iterations: int | None = None, chunk: int = 50) -> dict[str, float]:
-        """Stage I on D_demo: BC, DBC, critic, AWAC actor. Returns the last metrics."""
+    def pretrain(
+        self,
+        iterations: int | None = None,
+        chunk: int = 50,
+        on_progress: Callable[[int], object] | None = None,
+    ) -> dict[str, float]:
+        """Stage I on D_demo: BC, DBC, critic, AWAC actor. Returns the last metrics;
+        ``on_progress(k)`` after each ``k`` iterations."""
         n = self.config.offline_iterations if iterations is None else iterations
         if len(self.buffers.demo) == 0:
             raise ConfigError("Stage I needs demonstrations in D_demo")
@@ -380,6 +386,8 @@ class MoRILearner:
             batch = self._stacked(self.buffers.sample_demo, k)
             self.state, metrics = self.agent.offline_scan(self.state, batch)
             done += k
+            if on_progress is not None:
+                on_progress(k)
         self.counters["offline_updates"] += n
         return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -581,17 +589,24 @@ class MoRILearner:
         deterministic: bool = True,
         seed: int = EVAL_SEED,
         force_expert: int | None = None,
+        on_episode: Callable[[], object] | None = None,
     ) -> dict:
         """Success rate, mean length and RL-expert selection ratio, no learning; ``results``
         holds each episode's own (seed, success, length, return, interventions, rl_steps,
-        policy_steps)."""
+        policy_steps). ``on_episode()`` after each episode."""
         t0 = time.perf_counter()
-        res = [
-            self.run_episode(
-                train=False, deterministic=deterministic, seed=seed + i, force_expert=force_expert
+        res = []
+        for i in range(episodes):
+            res.append(
+                self.run_episode(
+                    train=False,
+                    deterministic=deterministic,
+                    seed=seed + i,
+                    force_expert=force_expert,
+                )
             )
-            for i in range(episodes)
-        ]
+            if on_episode is not None:
+                on_episode()
         policy = sum(r.policy_steps for r in res)
         return {
             "success_rate": float(np.mean([r.success for r in res])),

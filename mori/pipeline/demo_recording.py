@@ -20,6 +20,7 @@ def record_demos(
     seed: int = 0,
     noise: float = 0.0,
     execution_noise: float = 0.0,
+    progress: bool = False,
 ) -> dict:
     """``n`` successful scripted demonstrations; ``noise`` perturbs the expert's labels,
     ``execution_noise`` only what is executed (DART)."""
@@ -33,9 +34,18 @@ def record_demos(
         return lambda e, obs: expert(e.view())
 
     t0 = time.perf_counter()
-    episodes, attempts = record(
-        env, None, n, seed=seed, make_policy=make_policy, execution_noise=disturb
-    )
+    from tqdm import tqdm
+
+    with tqdm(total=n, desc="demonstrations", unit="ep", disable=not progress) as bar:
+        episodes, attempts = record(
+            env,
+            None,
+            n,
+            seed=seed,
+            make_policy=make_policy,
+            execution_noise=disturb,
+            on_episode=lambda: bar.update(1),
+        )
     path = save_demos(out, episodes, env=env, name=f"mori/{task}")
     env.close()
     return {

@@ -76,7 +76,7 @@ def serve_learner(
     service = None
     try:
         learner = MoRILearner(env, config.learner_config())
-        restore_or_pretrain(learner, config, run_dir, metrics, resume=resume)
+        restore_or_pretrain(learner, config, run_dir, metrics, resume=resume, progress=progress)
         service = LearnerService(learner, session, name)
         service.publish()
         bar = progress_bar(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
@@ -202,7 +202,13 @@ def run_actor(
                 bar.close()
                 final = client.wait_params(wait_s, final=True)
                 report = final_report(
-                    learner, env, config, metrics, train_s, learner_stats=final.stats
+                    learner,
+                    env,
+                    config,
+                    metrics,
+                    train_s,
+                    learner_stats=final.stats,
+                    progress=progress,
                 )
             finally:
                 client.close()

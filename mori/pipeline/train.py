@@ -33,7 +33,7 @@ from mori.pipeline import config as run_config
 from mori.pipeline.algorithms import ALGORITHMS, EXPERTS
 from mori.pipeline.config import TrainConfig
 from mori.pipeline.plots import pyplot, save_figure
-from mori.tasks import make_task
+from mori.tasks import TASKS, make_task
 
 CONVERGED = 0.95
 """Evaluation success rate at which a run counts as converged (steps-to-converge)."""
@@ -41,6 +41,8 @@ CONVERGED = 0.95
 
 def check_buildable(config: TrainConfig) -> None:
     r = config.run
+    if r.task not in TASKS:
+        raise ConfigError(f"unknown task {r.task!r}; known: {', '.join(TASKS)}")
     if r.arm != "sim":
         check_arm_url(r.arm, r.zenoh_config)  # a bad address fails here, before any work
         if r.human and r.spacemouse_port == 0 and not r.zenoh_config:
@@ -145,10 +147,18 @@ def evaluate(
     force_expert: int | None,
     *,
     deterministic: bool = True,
+    progress: bool = False,
+    desc: str = "evaluation",
 ) -> dict:
     env.enabled = False  # evaluation is autonomous
     try:
-        return learner.evaluate(episodes, deterministic=deterministic, force_expert=force_expert)
+        with progress_bar(episodes, 0, progress, desc=desc, unit="ep") as bar:
+            return learner.evaluate(
+                episodes,
+                deterministic=deterministic,
+                force_expert=force_expert,
+                on_episode=lambda: bar.update(1),
+            )
     finally:
         env.enabled = True
 
@@ -174,10 +184,14 @@ def _train_seconds(history: list[dict]) -> float:
     return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
 
 
-def progress_bar(total: int, initial: int, enabled: bool):
+def progress_bar(
+    total: int, initial: int, enabled: bool, *, desc: str | None = None, unit: str = "step"
+):
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True)
+    return tqdm(
+        total=total, initial=initial, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True
+    )
 
 
 def train(
@@ -192,15 +206,19 @@ def train(
     ``max_episodes`` stops Stage II early (tests of the resume path)."""
     check_buildable(config)
     r = config.run
-    run_dir = prepare_run_dir(config, run_dir, resume)
-    metrics = Metrics(run_dir / "metrics.jsonl")
-    ckpt_dir = run_dir / "checkpoints"
+    if resume and (run_dir is None or not (run_dir / "config.toml").exists()):
+        raise ConfigError(f"--resume needs a run folder with a config.toml, got {run_dir}")
     force = config.algorithm.forced_expert
     with simulated_setup(config, human=r.human) as env, ExitStack() as stack:
+        # The folder only once the task, the arm and the human are there: a run that cannot
+        # start leaves nothing behind.
+        run_dir = prepare_run_dir(config, run_dir, resume)
+        metrics = Metrics(run_dir / "metrics.jsonl")
+        ckpt_dir = run_dir / "checkpoints"
         learner = MoRILearner(env, config.learner_config())
         history = metrics.read()
         train_s = _train_seconds(history) + restore_or_pretrain(
-            learner, config, run_dir, metrics, resume=resume
+            learner, config, run_dir, metrics, resume=resume, progress=progress
         )
         # Stage II's updates on their own thread, beside the environment (LearnerConfig.overlap).
         updates = (
@@ -286,7 +304,7 @@ def train(
             updates.drain()  # the updates still due, so the ratio holds to the end
             train_s += time.perf_counter() - t0
             updates.close()
-        report = final_report(learner, env, config, metrics, train_s)
+        report = final_report(learner, env, config, metrics, train_s, progress=progress)
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
@@ -305,7 +323,13 @@ def prepare_run_dir(config: TrainConfig, run_dir: Path | None, resume: bool) -> 
 
 
 def restore_or_pretrain(
-    learner: MoRILearner, config: TrainConfig, run_dir: Path, metrics: Metrics, *, resume: bool
+    learner: MoRILearner,
+    config: TrainConfig,
+    run_dir: Path,
+    metrics: Metrics,
+    *,
+    resume: bool,
+    progress: bool = False,
 ) -> float:
     """With ``resume``, the run's last checkpoint; otherwise (or if the run was killed before
     Stage I finished) the demonstrations and Stage I, checkpointed. Returns Stage I's seconds
@@ -319,10 +343,12 @@ def restore_or_pretrain(
             pass  # killed before Stage I's checkpoint: start it again
     demos = run_dir / "demos.npz"
     if not demos.exists():
-        _record_demos(config, demos)
+        _record_demos(config, demos, progress=progress)
     learner.add_demonstration_file(demos)
     t0 = time.perf_counter()
-    stage1 = learner.pretrain()
+    n = learner.config.offline_iterations
+    with progress_bar(n, 0, progress, desc="Stage I", unit="it") as bar:
+        stage1 = learner.pretrain(on_progress=bar.update)
     wall = time.perf_counter() - t0
     learner.save(ckpt_dir)
     metrics.write(
@@ -335,7 +361,7 @@ def restore_or_pretrain(
     return wall
 
 
-def _record_demos(config: TrainConfig, out: Path) -> None:
+def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> None:
     """D_demo for a new run: ``run.demos_file`` if given, else the task's scripted expert in
     the in-process simulation (also for ``--arm zenoh://``: the node simulates the same
     scene; on a real arm, record demonstrations with the spacemouse and give the file)."""
@@ -357,6 +383,7 @@ def _record_demos(config: TrainConfig, out: Path) -> None:
         seed=config.run.seed,
         noise=config.run.demo_noise,
         execution_noise=config.run.demo_execution_noise,
+        progress=progress,
     )
     if result["episodes"] < config.run.demos:
         raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")
@@ -370,14 +397,20 @@ def final_report(
     train_s: float,
     *,
     learner_stats: dict | None = None,
+    progress: bool = False,
 ) -> dict:
     """Final evaluations and the paper's metrics. ``learner_stats`` (an actor's report):
     counters and buffer ratios as the learner process reported them."""
     r = config.run
     force = config.algorithm.forced_expert
     stats = learner_stats or {**learner.counters, **learner.buffers.ratios()}
-    det = evaluate(learner, env, r.final_eval_episodes, force)
-    sto = evaluate(learner, env, r.final_eval_episodes, force, deterministic=False)
+    det = evaluate(
+        learner, env, r.final_eval_episodes, force, progress=progress, desc="final (deterministic)"
+    )
+    sto = evaluate(
+        learner, env, r.final_eval_episodes, force, deterministic=False, progress=progress,
+        desc="final (stochastic)",
+    )  # fmt: skip
     history = metrics.read()
     converged = steps_to_success(history, CONVERGED)
     episodes = [m for m in history if m["kind"] == "episode"]
@@ -406,20 +439,32 @@ def plot_learning_curves(history: list[dict], out: Path) -> Path:
     evals = [m for m in history if m["kind"] == "eval"]
     fig, (a, b) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
     if evals:
-        a.plot([m["env_steps"] for m in evals], [m["success_rate"] for m in evals], "o-")
+        a.plot(
+            [m["env_steps"] for m in evals],
+            [m["success_rate"] for m in evals],
+            "o-",
+            label="evaluations (deterministic)",
+        )
     if episodes:
         steps = [m["env_steps"] for m in episodes]
         wins = np.array([float(m["success"]) for m in episodes])
         running = [wins[max(0, i - 4) : i + 1].mean() for i in range(len(wins))]
         a.plot(steps, running, alpha=0.5, label="training episodes (5-episode mean)")
-        a.legend(fontsize=8)
-        b.plot(steps, [m["interventions"] / m["length"] for m in episodes], label="human steps")
+        b.plot(
+            steps,
+            [m["interventions"] / m["length"] for m in episodes],
+            label="human share of the episode's steps",
+        )
+        # The paper's demo ratio: (demonstration + intervention transitions) / |D_replay|; the
+        # offline demonstrations are not in D_replay, so it can exceed 1 early on.
         b.plot(steps, [m["demo_ratio"] for m in episodes], label="demo ratio")
         b.legend(fontsize=8)
+    if evals or episodes:
+        a.legend(fontsize=8)
     a.set_ylabel("success rate")
     a.set_ylim(-0.05, 1.05)
     b.set_xlabel("environment steps (Stage II)")
-    b.set_ylabel("fraction")
+    b.set_ylabel("share / ratio")
     return save_figure(fig, out)
 
 
@@ -472,19 +517,23 @@ def evaluate_run(
             gated = ", ".join(a.name for a in ALGORITHMS.values() if a.gated)
             raise ConfigError(f"--expert needs a gated run ({gated}), not {config.run.algo}")
         force = EXPERTS[expert]
-    n = episodes or config.run.final_eval_episodes
+    n = config.run.final_eval_episodes if episodes is None else episodes
+    if n < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {n}")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config())
         ckpt = learner.restore(Path(run_dir) / "checkpoints")
         train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
-        det = evaluate(learner, env, n, force)
-        sto = evaluate(learner, env, n, force, deterministic=False)
+        det = evaluate(learner, env, n, force, progress=progress, desc="deterministic")
+        sto = evaluate(
+            learner, env, n, force, deterministic=False, progress=progress, desc="stochastic"
+        )
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,
         "algo": config.run.algo,
-        "expert": expert or "run",
+        "expert": expert or ("gate" if config.algorithm.gated else config.run.algo),
         "env_steps": learner.counters["env_steps"],
         "train_s": train_s,
         "deterministic": det,
@@ -497,6 +546,8 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
     """`mori eval RUN --watch`: the run's deterministic policy acts alone while the simulated
     human only judges it; per episode, the takeovers it would have made and why. ``overrides``
     (``--set`` texts) change the run's config first, e.g. a human threshold to measure."""
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     config = run_config.apply_overrides(load_run(run_dir), overrides)
     check_buildable(config)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
