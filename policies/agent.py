@@ -29,7 +29,9 @@ the action dimensions:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -140,6 +142,33 @@ class MoRIConfig:
     """Noise levels of the consistency policy's (Karras) schedule."""
 
     def __post_init__(self) -> None:
+        numbers = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), float)
+        }
+        bad = [k for k, v in numbers.items() if not math.isfinite(v)]
+        if bad:
+            raise ConfigError(f"agent: {', '.join(bad)} must be finite")
+        positive = ("lr", "lr_temperature", "grad_clip", "init_temperature", "awac_lambda",
+                    "awac_max_weight")  # fmt: skip
+        bad = [k for k in positive if not getattr(self, k) > 0]
+        if bad:
+            raise ConfigError(f"agent: {', '.join(bad)} must be > 0")
+        not_negative = (
+            "bc_regularizer", "gate_specialization", "gate_load_balance", "gate_entropy",
+            "conrft_bc_weight_offline", "conrft_q_weight_offline", "conrft_bc_weight_online",
+            "conrft_q_weight_online", "calql_alpha",
+        )  # fmt: skip
+        bad = [k for k in not_negative if getattr(self, k) < 0]
+        if bad:
+            raise ConfigError(f"agent: {', '.join(bad)} must be >= 0")
+        if not 0 < self.polyak <= 1:
+            raise ConfigError("agent: polyak must be in (0, 1]")
+        if not (self.hidden and self.gate_hidden) or min(*self.hidden, *self.gate_hidden) < 1:
+            raise ConfigError("agent: hidden and gate_hidden need at least one layer, each >= 1")
+        if self.cameras < 0 or self.image_size < 8 or self.image_shift < 0:
+            raise ConfigError("agent: cameras >= 0, image_size >= 8 and image_shift >= 0")
         if self.critic_ensemble < 2:
             raise ConfigError("critic_ensemble must be >= 2 for clipped double-Q")
         if self.bc_heads < 2:

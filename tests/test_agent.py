@@ -264,3 +264,26 @@ def test_the_predictive_bc_variance_learns_where_the_demonstrations_disagree():
     assert "bc_var" not in plain.init(jax.random.PRNGKey(21)).params
     with pytest.raises(ConfigError, match="bc_variance"):
         MoRIConfig(bc_variance="dropout")
+
+
+def test_the_configs_refuse_values_no_run_could_use():
+    from mori.errors import ConfigError
+    from mori.learning.learner import LearnerConfig
+
+    for bad in (
+        {"awac_lambda": 0.0},
+        {"polyak": 0.0},
+        {"polyak": 1.5},
+        {"lr": -1e-4},
+        {"lr_temperature": 0.0},
+        {"gate_specialization": -0.1},
+        {"gate_load_balance": float("nan")},
+        {"bc_regularizer": float("inf")},
+        {"hidden": ()},
+        {"discount": 1.0},
+    ):
+        with pytest.raises(ConfigError):
+            MoRIConfig(**bad)
+    with pytest.raises(ConfigError, match="must divide"):
+        LearnerConfig(batch_size=256, agent=MoRIConfig(utd=3))
+    LearnerConfig(batch_size=256, agent=MoRIConfig(utd=4))  # 4 minibatches of 64

@@ -93,8 +93,13 @@ class LearnerConfig:
             raise ConfigError("control_log_every must be >= 0")
         if self.batch_size < 2 or self.offline_iterations < 0 or self.update_every < 1:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
-        if self.updates_per_step < 0:
-            raise ConfigError("updates_per_step must be >= 0")
+        if not 0 <= self.updates_per_step < float("inf"):
+            raise ConfigError("updates_per_step must be finite and >= 0")
+        if self.batch_size % self.agent.utd:
+            raise ConfigError(
+                f"agent.utd ({self.agent.utd}) must divide learner.batch_size ({self.batch_size}):"
+                " the D_rl batch is split into utd minibatches"
+            )
         if self.max_update_lag < 1:
             raise ConfigError("max_update_lag must be >= 1")
         if not self.obs_std_floor > 0:
