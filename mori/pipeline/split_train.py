@@ -85,14 +85,13 @@ def serve_learner(
             for msg in service.poll():
                 pending += service.ingest(msg)
                 learner.save(ckpt_dir)
-                metrics.write(
-                    "episode",
+                metrics.write_episode(
                     episode=learner.counters["episodes"] - 1,
                     env_steps=learner.counters["env_steps"],
-                    actor=msg.actor,
                     updates=learner.counters["updates"],
                     **_episode_metrics(msg),
                     **learner.buffers.ratios(),
+                    actor=msg.actor,
                     learner=learner.last_update,
                 )
                 bar.update(min(len(msg.reward), max(0, r.env_steps - bar.n)))
@@ -178,8 +177,7 @@ def run_actor(
                     wall = time.perf_counter() - t0
                     train_s += wall
                     steps += result.length
-                    metrics.write(
-                        "episode",
+                    metrics.write_episode(
                         episode=episode,
                         env_steps=steps,
                         success=result.success,
@@ -188,10 +186,10 @@ def run_actor(
                         rl_steps=result.rl_steps,
                         policy_steps=result.policy_steps,
                         updates=client.params.updates,
-                        wall_s=wall,
                         # the learner's buffers, as of the parameters acted with
                         demo_ratio=client.params.stats.get("demo_ratio", 0.0),
                         auto_success_ratio=client.params.stats.get("auto_success_ratio", 0.0),
+                        wall_s=wall,
                     )
                     episode += 1
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))

@@ -128,6 +128,39 @@ class Metrics:
                 continue
         return out
 
+    def write_episode(
+        self,
+        *,
+        episode: int,
+        env_steps: int,
+        success: bool,
+        length: int,
+        interventions: int,
+        rl_steps: int,
+        policy_steps: int,
+        updates: int,
+        demo_ratio: float | None,
+        auto_success_ratio: float | None,
+        **extra,
+    ) -> dict:
+        """One Stage II episode's record, the same fields whichever process ran it (the single
+        process, the split actor or the split learner); ``extra`` adds what only that process
+        knows (wall time, update rate, the learner's losses, takeovers by reason)."""
+        return self.write(
+            "episode",
+            episode=episode,
+            env_steps=env_steps,
+            success=bool(success),
+            length=length,
+            interventions=interventions,
+            rl_steps=rl_steps,
+            policy_steps=policy_steps,
+            updates=updates,
+            demo_ratio=demo_ratio,
+            auto_success_ratio=auto_success_ratio,
+            **extra,
+        )
+
 
 def new_run_dir(config: TrainConfig) -> Path:
     r = config.run
@@ -274,8 +307,7 @@ def train(
             recent.append(result.success)
             ratios = learner.buffers.ratios()
             ups = (learner.counters["updates"] - updates0) / wall
-            metrics.write(
-                "episode",
+            metrics.write_episode(
                 episode=ep,
                 env_steps=learner.counters["env_steps"],
                 success=result.success,
@@ -284,9 +316,9 @@ def train(
                 rl_steps=result.rl_steps,
                 policy_steps=result.policy_steps,
                 updates=learner.counters["updates"],
+                **ratios,
                 updates_per_s=ups,
                 wall_s=wall,
-                **ratios,
                 learner=learner.last_update,
                 # Why the simulated human took over in this episode, by reason.
                 takeovers={k: v - reasons0[k] for k, v in person.reasons.items()} if person else {},
