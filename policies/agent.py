@@ -234,6 +234,16 @@ class Batch:
 
 
 @flax.struct.dataclass
+class BCStep:
+    """What a BC step gives besides the new state."""
+
+    metrics: dict[str, jax.Array]
+    sigma_bc: jax.Array
+    """(B,) the gate's sigma_bc(s) of the batch, from the step's own forward passes (before
+    the step's update): the gate's step reuses it instead of running the heads again."""
+
+
+@flax.struct.dataclass
 class MoRIState:
     params: dict[str, Any]
     target_critic: Any
@@ -512,7 +522,7 @@ class MoRIAgent:
         images = self._augment(rng, batch.images)
         return jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs, images))
 
-    def _bc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
+    def _bc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, BCStep]:
         cfg = self.config
         if batch.uid is None:
             raise ConfigError("the BC step needs the batch's transition ids (Batch.uid)")
@@ -539,8 +549,7 @@ class MoRIAgent:
             state = self._apply(state, "bc_var", v_grads)
             metrics["bc_var_loss"] = v_loss
         # sigma_bc before this step, from the forward passes above, for the gate to reuse.
-        metrics["_sigma_bc"] = self._sigma_bc(heads, log_var)
-        return state, metrics
+        return state, BCStep(metrics, self._sigma_bc(heads, log_var))
 
     def _dbc_step(self, state: MoRIState, batch: Batch, feat) -> tuple[MoRIState, dict]:
         weight = None
@@ -668,8 +677,8 @@ class MoRIAgent:
         demo = self._normalized_batch(state, demo)
         state, m_c = self._critic_step(state, demo, k_c)
         feat = self._detached_features(state, demo, k_f)
-        state, m_bc = self._bc_step(state, demo, feat)
-        m_bc.pop("_sigma_bc")
+        state, bc = self._bc_step(state, demo, feat)
+        m_bc = bc.metrics
         if self.config.gripper_learner == "dqn":
             state, m_g = self._dqn_step(state, demo, feat, k_g)
         else:
@@ -705,13 +714,13 @@ class MoRIAgent:
         feat_rl = self._detached_features(state, rl_batch, k_f)
         state, m_a = self._sac_step(state, rl_batch, feat_rl, k_sac)
         feat_bc = self._detached_features(state, bc_batch, k_fb)
-        state, m_bc = self._bc_step(state, bc_batch, feat_bc)
+        state, bc = self._bc_step(state, bc_batch, feat_bc)
         if cfg.gripper_learner == "dqn":  # TD on D_rl, where the rewards are
             state, m_g = self._dqn_step(state, rl_batch, feat_rl, k_g)
         else:
             state, m_g = self._dbc_step(state, bc_batch, feat_bc)
-        state, m_gate = self._gate_step(state, feat_bc, m_bc.pop("_sigma_bc"))
-        return state, {**m_c, **m_a, **m_bc, **m_g, **m_gate}
+        state, m_gate = self._gate_step(state, feat_bc, bc.sigma_bc)
+        return state, {**m_c, **m_a, **bc.metrics, **m_g, **m_gate}
 
     @staticmethod
     def _scan(update: Callable) -> Callable:
