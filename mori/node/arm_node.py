@@ -234,8 +234,8 @@ class ArmNode:
     PERIOD_WINDOW = 600_000
     """Loop periods kept for ``run``'s percentiles: the last 10 minutes."""
     INPUTS: ClassVar[dict[str, tuple[int, int]]] = {
-        "target": (256, 32), "gripper": (64, 8), "cmd": (32, 4), "reset": (8, 1),
-        "lease": (256, 16),
+        "target": (256, 8), "gripper": (64, 4), "cmd": (32, 2), "reset": (8, 1),
+        "lease": (256, 8),
     }  # fmt: skip
     """Per input: its FIFO's depth and the most messages one tick handles. A full FIFO makes
     Zenoh wait (backpressure to the senders) rather than drop: every message that reaches the
