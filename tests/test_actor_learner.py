@@ -29,7 +29,6 @@ def _episode(steps=4) -> EpisodeResult:
             done=i == steps - 1,
             intervened=i == 1,
             expert=HUMAN if i in (1, 2) else i % 2,
-            policy_action=rng.uniform(-1, 1, ACT).astype(np.float32) if i == 1 else None,
         )
         for i in range(steps)
     ]
@@ -39,8 +38,8 @@ def _episode(steps=4) -> EpisodeResult:
 def test_an_episode_crosses_the_wire_intact_and_bad_ones_are_refused():
     result = _episode()
     data = episode_message(7, 3, result).encode()
-    # head 20 bytes; 4 steps of (2 x 5 + 2 x 3 + 1) f32 and 4 x 4 flag bytes
-    assert len(data) == 20 + 4 * 4 * 17 + 16
+    # head 20 bytes; 4 steps of (2 x 5 + 3 + 1) f32 and 4 x 3 flag bytes
+    assert len(data) == 20 + 4 * 4 * 14 + 12
     msg = EpisodeMsg.decode(data, OBS, ACT)
     assert (msg.actor, msg.seq, msg.success) == (7, 3, True)
     for a, b in zip(episode_transitions(msg), result.transitions, strict=True):
@@ -49,10 +48,6 @@ def test_an_episode_crosses_the_wire_intact_and_bad_ones_are_refused():
         np.testing.assert_array_equal(a.action, b.action)
         fields = ("reward", "done", "intervened", "expert")
         assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
-        if b.policy_action is None:
-            assert a.policy_action is None
-        else:
-            np.testing.assert_array_equal(a.policy_action, b.policy_action)
     bad_action = episode_message(7, 3, result)
     bad_action.action[0, 0] = 1.5
     nan = episode_message(7, 3, result)

@@ -137,7 +137,6 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
                     terminated,
                     intervened=info["human_input"],
                     expert=HUMAN if info["intervened"] else 0,
-                    policy_action=info["policy_action"] if info["intervened"] else None,
                 )
             )
             if info["intervention_event"]:
@@ -159,8 +158,6 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
         assert len(held) >= human.takeovers
         assert all(not np.any(t.action) for t in held)
         assert all(np.any(t.action) for t in marked)
-        for t in marked:
-            np.testing.assert_array_equal(t.policy_action, idle)  # the proposal is kept
         buffers.add_online_episode(episode, success=True)
         assert len(buffers.demo) == len(marked) == buffers.intervention_transitions
         np.testing.assert_array_equal(

@@ -39,7 +39,6 @@ def learner_keys(name: str = "mori") -> dict[str, str]:
 
 def episode_message(actor: int, seq: int, result: EpisodeResult) -> EpisodeMsg:
     ts = result.transitions
-    act_dim = ts[0].action.shape[0]
     return EpisodeMsg(
         actor,
         seq,
@@ -47,13 +46,9 @@ def episode_message(actor: int, seq: int, result: EpisodeResult) -> EpisodeMsg:
         obs=np.stack([t.obs for t in ts]),
         next_obs=np.stack([t.next_obs for t in ts]),
         action=np.stack([t.action for t in ts]),
-        policy_action=np.stack(
-            [np.zeros(act_dim) if t.policy_action is None else t.policy_action for t in ts]
-        ),
         reward=np.array([t.reward for t in ts]),
         done=np.array([t.done for t in ts]),
         intervened=np.array([t.intervened for t in ts]),
-        has_policy_action=np.array([t.policy_action is not None for t in ts]),
         expert=np.array([t.expert for t in ts], np.int8),
     )
 
@@ -68,7 +63,6 @@ def episode_transitions(msg: EpisodeMsg) -> list[Transition]:
             done=bool(msg.done[i]),
             intervened=bool(msg.intervened[i]),
             expert=int(msg.expert[i]),
-            policy_action=msg.policy_action[i] if msg.has_policy_action[i] else None,
         )
         for i in range(len(msg.reward))
     ]

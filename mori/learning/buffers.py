@@ -40,8 +40,6 @@ class Transition:
     ``expert == HUMAN`` and ``intervened`` False: D_replay only."""
     expert: int = HUMAN
     """Who chose the action: -1 the human or demonstrator, 0 the BC expert, 1 the RL expert."""
-    policy_action: np.ndarray | None = None
-    """What the policy proposed (when a human overrode it), else None."""
     images: np.ndarray | None = None
     """(cameras, H, W, 3) uint8, or None."""
     next_images: np.ndarray | None = None

@@ -305,7 +305,6 @@ class MoRILearner:
         *,
         intervened: bool = False,
         expert: int = HUMAN,
-        policy_action: np.ndarray | None = None,
         label: np.ndarray | None = None,
     ) -> Transition:
         """``env_action`` is what was executed; ``label``, where given, what BC imitates."""
@@ -318,7 +317,6 @@ class MoRILearner:
             done=bool(terminated),
             intervened=intervened,
             expert=expert,
-            policy_action=None if policy_action is None else sp.normalize(policy_action),
             images=sp.images(obs),
             next_images=sp.images(next_obs),
             label=None if label is None else sp.normalize(label),
@@ -505,7 +503,6 @@ class MoRILearner:
                     terminated,
                     intervened=correction,
                     expert=HUMAN if human is not None else expert,
-                    policy_action=None if human is None else proposed,
                 )
             )
             if on_step is not None:

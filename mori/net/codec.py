@@ -434,7 +434,8 @@ class SceneResetMsg:
 
 # -- actor <-> learner (see mori/learning/actor_learner.py for the key expressions) --
 
-LEARNER_VERSION = 1
+LEARNER_VERSION = 2
+"""2: an episode no longer carries the policy's proposals (no learner reads them)."""
 EPISODE_MAGIC, PARAMS_MAGIC = 0x454C, 0x504C  # "LE", "LP"
 _EPISODE_HEAD = struct.Struct("<HBBIIIHH")
 _PARAMS_HEAD = struct.Struct("<HBBQQI")
@@ -447,8 +448,7 @@ class EpisodeMsg:
 
     Layout: a head (magic, version, success, actor id, seq, steps T, obs_dim O, action_dim A)
     then, little-endian and in this order: obs (T, O) f32, next_obs (T, O) f32, action (T, A)
-    f32, policy_action (T, A) f32 (zeros where the policy's own action was executed), reward
-    (T,) f32, done (T,) u8, intervened (T,) u8, has_policy_action (T,) u8, expert (T,) i8.
+    f32, reward (T,) f32, done (T,) u8, intervened (T,) u8, expert (T,) i8.
     """
 
     actor: int
@@ -457,20 +457,13 @@ class EpisodeMsg:
     obs: np.ndarray
     next_obs: np.ndarray
     action: np.ndarray
-    policy_action: np.ndarray
     reward: np.ndarray
     done: np.ndarray
     intervened: np.ndarray
-    has_policy_action: np.ndarray
     expert: np.ndarray
 
-    _FLOATS = ("obs", "next_obs", "action", "policy_action", "reward")
-    _BYTES = (
-        ("done", "<u1"),
-        ("intervened", "<u1"),
-        ("has_policy_action", "<u1"),
-        ("expert", "<i1"),
-    )
+    _FLOATS = ("obs", "next_obs", "action", "reward")
+    _BYTES = (("done", "<u1"), ("intervened", "<u1"), ("expert", "<i1"))
 
     def encode(self) -> bytes:
         t, o = self.obs.shape
@@ -497,8 +490,8 @@ class EpisodeMsg:
             raise DecodeError(
                 "malformed", f"episode: {t} steps of ({o}, {a}), expected ({obs_dim}, {action_dim})"
             )
-        shapes = {"obs": (t, o), "next_obs": (t, o), "action": (t, a), "policy_action": (t, a)}
-        size = _EPISODE_HEAD.size + 4 * t * (2 * o + 2 * a + 1) + 4 * t
+        shapes = {"obs": (t, o), "next_obs": (t, o), "action": (t, a)}
+        size = _EPISODE_HEAD.size + 4 * t * (2 * o + a + 1) + len(EpisodeMsg._BYTES) * t
         if len(data) != size:
             raise DecodeError("malformed", f"episode: {len(data)} bytes, expected {size}")
         fields, off = {}, _EPISODE_HEAD.size
@@ -516,7 +509,7 @@ class EpisodeMsg:
             np.isin(fields["expert"], (-1, 0, 1))
         ):
             raise DecodeError("range", "episode: an action outside [-1, 1] or an unknown expert")
-        for k in ("done", "intervened", "has_policy_action"):
+        for k in ("done", "intervened"):
             fields[k] = fields[k].astype(bool)
         fields["expert"] = fields["expert"].astype(np.int8)
         return EpisodeMsg(actor, seq, bool(success), **fields)
