@@ -8,6 +8,7 @@ arm action the BC and RL experts produce. Actions are stored normalised to [-1, 
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -47,8 +48,10 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
 
 
 @dataclass(frozen=True)
-class LearnerConfig:
-    agent: MoRIConfig = field(default_factory=MoRIConfig)
+class LearnerSettings:
+    """How the learner runs the agent on an environment (a preset's ``[learner]`` section);
+    :class:`LearnerConfig` adds the agent's configuration and the seed."""
+
     gripper_index: int | None = -1
     """Action dimension that is the gripper command; None for an arm-only action."""
     gripper_threshold: float = 0.5
@@ -80,7 +83,6 @@ class LearnerConfig:
     max_update_lag: int = 500
     """With ``overlap``: at an episode's end the environment waits while more than this many
     updates are due (the learner slower than the environment), so the ratio holds."""
-    seed: int = 0
     control_log_every: int = 0
     """Episode logs get the 1 kHz controller's telemetry every this many ticks (0: none)."""
     normalize_obs: bool = True
@@ -95,11 +97,6 @@ class LearnerConfig:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
         if not 0 <= self.updates_per_step < float("inf"):
             raise ConfigError("updates_per_step must be finite and >= 0")
-        if self.batch_size % self.agent.utd:
-            raise ConfigError(
-                f"agent.utd ({self.agent.utd}) must divide learner.batch_size ({self.batch_size}):"
-                " the D_rl batch is split into utd minibatches"
-            )
         if self.max_update_lag < 1:
             raise ConfigError("max_update_lag must be >= 1")
         if not self.obs_std_floor > 0:
@@ -112,6 +109,28 @@ class LearnerConfig:
             raise ConfigError("gripper_commands must be three numbers: open, hold, close")
         if not self.success_key:
             raise ConfigError("success_key must name an info key")
+
+
+@dataclass(frozen=True)
+class LearnerConfig(LearnerSettings):
+    """Everything :class:`MoRILearner` needs: the settings, the agent's configuration and the
+    seed of the whole learner (networks, sampling, bootstrap salt, episode seeds)."""
+
+    agent: MoRIConfig = field(default_factory=MoRIConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.batch_size % self.agent.utd:
+            raise ConfigError(
+                f"agent.utd ({self.agent.utd}) must divide learner.batch_size ({self.batch_size}):"
+                " the D_rl batch is split into utd minibatches"
+            )
+
+    @classmethod
+    def of(cls, settings: LearnerSettings, agent: MoRIConfig, seed: int) -> LearnerConfig:
+        values = {f.name: getattr(settings, f.name) for f in dataclasses.fields(LearnerSettings)}
+        return cls(**values, agent=agent, seed=seed)
 
 
 class SpaceAdapter:

@@ -1,7 +1,7 @@
 """`mori train` configuration: TOML presets in ``configs/``, overridable from the command line.
 
 A preset has the sections ``[run]`` (:class:`RunSection`), ``[learner]``
-(:class:`mori.learning.learner.LearnerConfig` without ``agent``), ``[agent]``
+(:class:`mori.learning.learner.LearnerSettings`), ``[agent]``
 (:class:`mori.policies.agent.MoRIConfig`), ``[human]``
 (:class:`mori.hil.sim_human.SimulatedHumanConfig`) and ``[intervention]``
 (:class:`mori.hil.intervention.InterventionConfig`). An unknown section or key is an error naming
@@ -24,7 +24,7 @@ import tomli_w
 from mori.errors import ConfigError
 from mori.hil.intervention import InterventionConfig
 from mori.hil.sim_human import SimulatedHumanConfig
-from mori.learning.learner import LearnerConfig
+from mori.learning.learner import LearnerConfig, LearnerSettings
 from mori.pipeline.algorithms import Algorithm, algorithm
 from mori.policies.agent import MoRIConfig
 
@@ -79,7 +79,7 @@ class RunSection:
 @dataclass(frozen=True)
 class TrainConfig:
     run: RunSection = field(default_factory=RunSection)
-    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    learner: LearnerSettings = field(default_factory=LearnerSettings)
     agent: MoRIConfig = field(default_factory=MoRIConfig)
     human: SimulatedHumanConfig = field(default_factory=SimulatedHumanConfig)
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
@@ -92,7 +92,7 @@ class TrainConfig:
         """The learner's configuration as the run's algorithm runs it (its record's changes
         to the agent and the learner), with the run's seed."""
         agent, learner = self.algorithm.apply(self.agent, self.learner)
-        return dataclasses.replace(learner, agent=agent, seed=self.run.seed)
+        return LearnerConfig.of(learner, agent, self.run.seed)
 
     def scaled(self, budget: float) -> TrainConfig:
         """The same run at ``budget`` (0, 1] of its data and compute, for a quick look."""
@@ -135,13 +135,12 @@ def identity(config: TrainConfig) -> TrainConfig:
 
 
 SECTIONS = {f.name: f for f in dataclasses.fields(TrainConfig)}
-_SKIP = {"learner": {"agent", "seed"}}
 
 
 def _section_type(name: str) -> type:
     return {
         "run": RunSection,
-        "learner": LearnerConfig,
+        "learner": LearnerSettings,
         "agent": MoRIConfig,
         "human": SimulatedHumanConfig,
         "intervention": InterventionConfig,
@@ -183,7 +182,7 @@ def apply(config: TrainConfig, data: dict[str, Any], where: str = "config") -> T
         if not isinstance(values, dict):
             raise ConfigError(f"[{section}] in {where} must be a table")
         cls = _section_type(section)
-        known = {f.name for f in dataclasses.fields(cls)} - _SKIP.get(section, set())
+        known = {f.name for f in dataclasses.fields(cls)}
         for key in values:
             if key not in known:
                 raise ConfigError(
@@ -243,11 +242,9 @@ def to_dict(config: TrainConfig) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for section in SECTIONS:
         value = getattr(config, section)
-        skip = _SKIP.get(section, set())
         out[section] = {
             f.name: "none" if getattr(value, f.name) is None else _toml(getattr(value, f.name))
             for f in dataclasses.fields(value)
-            if f.name not in skip
         }
     return out
 
