@@ -1,4 +1,5 @@
-"""The MoRI action in plain NumPy, for the process that drives the arm.
+"""The MoRI action without JAX, for a process that must not start JAX (none of mori's does yet:
+the actor acts through :meth:`MoRIAgent.act`; ``mori bench learner`` times this one).
 
 A batch-1 forward pass through jit costs ~50 us median with a long tail and starts JAX's thread
 pools in the control process; the same MLPs in NumPy cost a few tens of microseconds. This
