@@ -108,6 +108,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
             *TINY,
             "--set",
             "learner.overlap=true",  # killed with the update thread running
+            "--set",
+            "run.env_steps=150",  # three episodes: a late look still finds one running
             "--runs-dir",
             str(runs),
             "--json",
@@ -120,12 +122,14 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         deadline = time.monotonic() + 300
         metrics = None
         while time.monotonic() < deadline and proc.poll() is None:
-            found = list(runs.glob("*/metrics.jsonl"))
-            if found and '"episode"' in found[0].read_text():
-                metrics = found[0]
+            # The second episode has begun: its log exists (opened right after the first
+            # episode's record, with no evaluation between them).
+            found = list(runs.glob("*/logs/episode-00001.mcap"))
+            if found:
+                metrics = found[0].parent.parent / "metrics.jsonl"
                 break
-            time.sleep(0.2)
-        assert metrics is not None, "the first episode never finished"
+            time.sleep(0.05)
+        assert metrics is not None, "the second episode never began"
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)  # mid-way through the second episode
