@@ -38,19 +38,15 @@ def random_wins(env, seeds, rng_seed: int) -> int:
 
 
 def start_sim_node(*args: str, port: int | None = None):
-    """A ``mori node --backend sim`` process on loopback (``sleep`` pacing); returns
-    (process, its first stdout line). ``args`` are more command-line options."""
+    """A ``mori node --backend sim`` process on loopback (``sleep`` pacing, stderr dropped);
+    returns (process, its first stdout line). ``args`` are more command-line options."""
     import subprocess
-    import sys
 
     from mori.net.zenoh_session import free_port
+    from mori.tools.bench_node import spawn_node
 
-    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--pacing", "sleep"]
-    cmd += ["--port", str(port if port is not None else free_port()), *args]
-    # -P: the checkout's mori/ folder in the working directory must not shadow the installed
-    # package (it maps folders such as tools/ into mori.*).
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    return proc, proc.stdout.readline()
+    port = port if port is not None else free_port()
+    return spawn_node(port, *args, stderr=subprocess.DEVNULL)
 
 
 def wait_until(pred, timeout: float = 5.0) -> None:
@@ -60,16 +56,6 @@ def wait_until(pred, timeout: float = 5.0) -> None:
     while not pred():
         assert time.monotonic() < deadline, "condition not reached"
         time.sleep(0.01)
-
-
-def fresh_status(arm):
-    """A status the arm node published after this call (it publishes at 10 Hz)."""
-    arm.poll()
-    seq = -1 if arm.status is None else arm.status.seq
-    wait_until(
-        lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1
-    )
-    return arm.status
 
 
 def query_reply(session, key: str, payload: bytes):

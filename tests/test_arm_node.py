@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
+from helpers import node_publisher, query_reply, start_sim_node, wait_until
 from mori.errors import DriverError
 from mori.net.codec import (
     COMMANDS,
@@ -137,7 +137,7 @@ def test_a_client_tracks_a_target_line_and_a_second_client_cannot_command(node):
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        before = fresh_status(arm)
+        before = arm.wait_status()
         for k in range(50):  # 5 cm along x in 1 s at 50 Hz
             arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
             time.sleep(0.02)
@@ -169,7 +169,7 @@ def test_malformed_replayed_and_unsafe_targets_are_refused_and_counted(node):
     try:
         assert arm.acquire().ok and arm.command("enable").ok
         p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-        before = fresh_status(arm)
+        before = arm.wait_status()
         key = arm._key  # the holder's own messages, signed, built by hand
         pub = node_publisher(session, arm.keys["target"])
         pub.put(b"\x00" * 11)  # malformed

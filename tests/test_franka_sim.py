@@ -193,9 +193,7 @@ def _cpu_seconds(pid: int) -> float:
 
 def _lost_cycles(arm) -> int:
     """The node's count of missed robot cycles, from a status sent after this call."""
-    seq = arm.status.seq if arm.status is not None else -1
-    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq)
-    return arm.status.counter("lost_cycles")
+    return arm.wait_status().counter("lost_cycles")
 
 
 @dataclass(frozen=True)

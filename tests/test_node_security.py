@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from helpers import fresh_status, node_publisher, query_reply, start_sim_node, wait_until
+from helpers import node_publisher, query_reply, start_sim_node, wait_until
 from mori.net.codec import (
     COMMANDS,
     STATUS_COUNTERS,
@@ -57,8 +57,8 @@ def attacker(node):
 
 def _settled(arm, more_than: int):
     """The first status whose ``received`` exceeds ``more_than``, then one more (all counted)."""
-    wait_until(lambda: fresh_status(arm).counter("received") > more_than)
-    return fresh_status(arm)
+    wait_until(lambda: arm.wait_status().counter("received") > more_than)
+    return arm.wait_status()
 
 
 def _counted(before, after):
@@ -78,7 +78,7 @@ def test_a_peer_that_copies_the_holders_id_cannot_move_command_or_take_the_arm(h
     arm = holder
     p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
     width0 = arm.state.gripper_width
-    before = fresh_status(arm)
+    before = arm.wait_status()
     victim = arm.state.holder  # published in every state message
     assert victim == arm.client
     keys = arm.keys
@@ -120,7 +120,7 @@ def test_a_peer_that_copies_the_holders_id_cannot_move_command_or_take_the_arm(h
     time.sleep(0.3)
     arm.poll()
     assert arm.tcp_pos[0] - p0[0] == pytest.approx(0.01, abs=2e-3)
-    assert _counted(before, fresh_status(arm))["replayed"] == 0
+    assert _counted(before, arm.wait_status())["replayed"] == 0
 
 
 def test_client_id_zero_commands_nothing_when_no_one_holds_the_lease(node, attacker):
@@ -128,7 +128,7 @@ def test_client_id_zero_commands_nothing_when_no_one_holds_the_lease(node, attac
     watcher.wait_state(10)
     p0, width0 = watcher.tcp_pos.copy(), watcher.state.gripper_width
     assert watcher.state.holder == 0
-    before = fresh_status(watcher)
+    before = watcher.wait_status()
     keys = watcher.keys
     replies = [
         query_reply(
@@ -167,7 +167,7 @@ def test_sniffed_gripper_and_target_messages_replayed_are_refused(holder, attack
     for k, sub in sniff.items():
         while (sample := sub.try_recv()) is not None:
             captured[k].append(sample.payload.to_bytes())
-    before = fresh_status(arm)
+    before = arm.wait_status()
     grippers, targets = (
         node_publisher(attacker, arm.keys["gripper"]),
         node_publisher(attacker, arm.keys["target"]),
@@ -176,7 +176,7 @@ def test_sniffed_gripper_and_target_messages_replayed_are_refused(holder, attack
     grippers.put(captured["gripper"][0])  # "close to 2 cm", replayed
     targets.put(captured["target"][0])  # the first target, at p0 + 1 cm
     _hold(arm, p0, q0, 1.0)  # the holder moves back to p0 meanwhile
-    delta = _counted(before, fresh_status(arm))
+    delta = _counted(before, arm.wait_status())
     assert delta["replayed"] == 2, {k: v for k, v in delta.items() if v}
     assert arm.state.gripper_width > 0.07  # never closed again
     assert np.linalg.norm(arm.tcp_pos - p0) < 2e-3, {k: v for k, v in delta.items() if v}
@@ -188,7 +188,7 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
     arm = holder
     p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
     assert arm.command("enable").ok
-    before = fresh_status(arm)
+    before = arm.wait_status()
     # The holder's own target, signed, with seq 2**64 - 1 and outside the workspace.
     arm.seq = 2**64 - 2
     arm.send_target(p0 + [0, 0, -0.6], q0)
@@ -197,7 +197,7 @@ def test_a_refused_message_does_not_advance_the_sequence_and_worst_values_never_
         arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
         time.sleep(0.02)
     _hold(arm, p0 + [0.01, 0, 0], q0, 0.3)
-    delta = _counted(before, fresh_status(arm))
+    delta = _counted(before, arm.wait_status())
     assert delta["range"] == 1 and delta["replayed"] == 0
     assert arm.tcp_pos[0] - p0[0] == pytest.approx(0.01, abs=2e-3)
     # The worst value in every field of every message, signed by the holder (so the node's
@@ -255,7 +255,7 @@ def test_a_fuzzed_flood_is_counted_whole_and_executes_nothing(holder, attacker):
     messages = fuzz_messages(np.random.default_rng(3), "fr3", arm.client, sniffed, 2500)
     fuzzer = Fuzzer(attacker, "fr3")
     assert arm.command("enable").ok  # (the set-up may outlast stop_after_ms)
-    before = fresh_status(arm)
+    before = arm.wait_status()
     holder_targets, t_hold = 0, 0.0
     for msg in messages:
         fuzzer.send(msg)

@@ -2,12 +2,11 @@
 Zenoh, against the in-process environment as the reference."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import start_sim_node
 from mori.envs.fr3_env import Fr3Env
 from mori.envs.zenoh_env import ZenohFr3Env, parse_arm_url
 from mori.errors import ConfigError, DriverError
@@ -26,14 +25,8 @@ pytestmark = pytest.mark.xdist_group("franka-sim")
 def drawer_node():
     """`mori node --backend sim --task drawer` on a fresh loopback port; yields the URL."""
     port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--task", "drawer",
-         "--port", str(port), "--pacing", "sleep"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )  # fmt: skip
-    assert "serving" in proc.stdout.readline()
+    proc, line = start_sim_node("--task", "drawer", port=port)
+    assert "serving" in line
     yield f"zenoh://127.0.0.1:{port}/fr3"
     proc.terminate()
     proc.wait(timeout=10)

@@ -11,7 +11,7 @@ import pytest
 
 from helpers import start_sim_node
 from mori.errors import ConfigError, DriverError
-from mori.net.codec import COMMANDS, CommandMsg, StatusMsg
+from mori.net.codec import COMMANDS, CommandMsg
 from mori.net.zenoh_session import free_port, loopback_config, open_session
 from mori.node.arm_client import ZenohArm
 from mori.node.arm_node import arm_keys
@@ -56,11 +56,6 @@ def _wait(pred, timeout=5.0):
         time.sleep(0.01)
 
 
-def _status_after(arm: ZenohArm, seq: int) -> StatusMsg:
-    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq + 1)
-    return arm.status
-
-
 def test_anonymous_and_wrong_password_sessions_are_told_they_were_refused(secured_node):
     port, tmp = secured_node
     for user, password in ((None, ""), ("mori-operator", "guessed"), ("mallory", "x")):
@@ -85,7 +80,7 @@ def test_an_operator_commands_the_arm_and_a_viewer_can_only_watch(secured_node):
         # The viewer watches: state, status and scene state reach it.
         viewer.wait_state(10)
         operator.wait_state(10)
-        _status_after(viewer, -1)
+        viewer.wait_status()
         # Every command and the scene reset: no reply to the viewer (its queries are denied).
         for name in COMMANDS:
             with pytest.raises(DriverError, match="access control"):
@@ -95,7 +90,7 @@ def test_an_operator_commands_the_arm_and_a_viewer_can_only_watch(secured_node):
                     name,
                     0.5,
                 )
-        before = _status_after(operator, -1)
+        before = operator.wait_status()
         for key in (keys["target"], keys["gripper"], keys["state"], keys["status"]):
             viewer_session.put(key, b"\x00" * 96)  # denied at the node: never received
         viewer_token = viewer_session.liveliness().declare_token(f"{keys['lease']}/12345")
@@ -110,7 +105,7 @@ def test_an_operator_commands_the_arm_and_a_viewer_can_only_watch(secured_node):
             time.sleep(0.02)
         operator.move_gripper(0.05)
         time.sleep(0.3)
-        after = _status_after(operator, before.seq)
+        after = operator.wait_status(before.seq + 1)
         received = after.counter("received") - before.counter("received")
         assert received == 2 + 20 + 1  # acquire, enable, targets, gripper: nothing from viewer
         assert after.counter("accepted") - before.counter("accepted") == received

@@ -15,8 +15,22 @@ import time
 
 import numpy as np
 
+from mori.net.codec import REFUSALS
 from mori.net.zenoh_session import free_port, open_session
 from mori.node.arm_client import ZenohArm
+
+
+def spawn_node(
+    port: int, *args: str, pacing: str = "sleep", stderr=None
+) -> tuple[subprocess.Popen, str]:
+    """``mori node`` in its own process listening on ``tcp/127.0.0.1:port`` (the simulated arm
+    unless ``args`` say otherwise); returns the process and the first line it printed (it
+    prints "serving ..." once it listens)."""
+    # -P: a mori/ folder in the working directory (a checkout) must not shadow the package.
+    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
+    cmd += ["--pacing", pacing, *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
+    return proc, proc.stdout.readline()
 
 
 def run(trials: int = 10, pacing: str = "spin", robot_ip: str | None = None) -> dict:
@@ -24,13 +38,8 @@ def run(trials: int = 10, pacing: str = "spin", robot_ip: str | None = None) -> 
     simulator such as franka-sim) instead of the simulated arm."""
     duration_s = 8.0 + 0.8 * trials
     port = free_port()
-    # -P: a mori/ folder in the working directory (a checkout) must not shadow the package.
-    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
-    cmd += ["--pacing", pacing, "--duration", str(duration_s)]
-    if robot_ip is not None:
-        cmd += ["--backend", "franka", "--robot-ip", robot_ip]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
-    proc.stdout.readline()
+    backend = () if robot_ip is None else ("--backend", "franka", "--robot-ip", robot_ip)
+    proc, _ = spawn_node(port, "--duration", str(duration_s), *backend, pacing=pacing)
     session = open_session(connect=port)
     arm = ZenohArm(session)
     latencies, states = [], 0
@@ -71,6 +80,7 @@ def run(trials: int = 10, pacing: str = "spin", robot_ip: str | None = None) -> 
         "target_to_motion_ms_p50": round(float(np.percentile(lat, 50)), 1),
         "target_to_motion_ms_max": round(float(lat.max()), 1),
         "accepted": node["counters"]["accepted"],
-        "refused": {k: v for k, v in node["counters"].items() if v and k != "accepted"},
+        "received": node["counters"]["received"],
+        "refused": {k: v for k, v in node["counters"].items() if v and k in REFUSALS},
         "mode_at_end": node["mode"],
     }

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import struct
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 
@@ -33,15 +31,16 @@ from mori.net.codec import (
     COMMANDS,
     GRIPPER_MAGIC,
     MAC_SIZE,
+    REFUSALS,
     RESET_MAGIC,
     STATUS_COUNTERS,
     TARGET_MAGIC,
-    StatusMsg,
     sign,
 )
 from mori.net.zenoh_session import free_port, open_session, wait_for_subscriber
 from mori.node.arm_client import ZenohArm
 from mori.node.arm_node import arm_keys
+from mori.tools.bench_node import spawn_node
 
 EXTREME_FLOATS = (0.0, -0.0, 1.0, -1.0, 0.4, 1e308, -1e308, 5e-324, np.inf, -np.inf, np.nan)
 EXTREME_INTS = (0, 1, 2, 2**31, 2**32 - 1, 2**63, 2**64 - 2, 2**64 - 1)
@@ -199,23 +198,14 @@ class Fuzzer:
             pub.undeclare()
 
 
-def expected_received(messages: list[FuzzMessage], holder: int) -> int:
+def expected_received(messages: list[FuzzMessage], holder: int, name: str = "fr3") -> int:
     """What the node should count as received: one per put and query, two per lease token
     (its appearance and its end), none for a token under the holder's id (Zenoh reports a
     key's liveliness once, however many sessions declare it)."""
-    lease = arm_keys("fr3")["lease"]
+    lease = arm_keys(name)["lease"]
     return sum(
         (0 if m.key == f"{lease}/{holder}" else 2) if m.input == "lease" else 1 for m in messages
     )
-
-
-def _status(arm: ZenohArm, after_seq: int, timeout_s: float = 5.0) -> StatusMsg:
-    deadline = time.monotonic() + timeout_s
-    while arm.poll() is None or arm.status is None or arm.status.seq <= after_seq:
-        if time.monotonic() > deadline:
-            raise RuntimeError("no status from the node")
-        time.sleep(0.005)
-    return arm.status
 
 
 def _flood(arm: ZenohArm, attacker: zenoh.Session, seconds: float) -> dict:
@@ -227,7 +217,7 @@ def _flood(arm: ZenohArm, attacker: zenoh.Session, seconds: float) -> dict:
     pub = attacker.declare_publisher(arm.keys["target"])
     wait_for_subscriber(pub)
     p, q = arm.tcp_pos.copy(), arm.state.tcp_quat
-    before = _status(arm, _status(arm, -1).seq + 1)
+    before = arm.wait_status()
     stop, puts = threading.Event(), [0]
 
     def attack() -> None:
@@ -248,7 +238,7 @@ def _flood(arm: ZenohArm, attacker: zenoh.Session, seconds: float) -> dict:
     thread.join()
     pub.undeclare()
     time.sleep(0.5)
-    after = _status(arm, _status(arm, -1).seq + 1)
+    after = arm.wait_status()
     received = after.counter("received") - before.counter("received") - sent
     return {
         "flood_s": seconds,
@@ -262,9 +252,7 @@ def _flood(arm: ZenohArm, attacker: zenoh.Session, seconds: float) -> dict:
 
 def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep", flood_s: float = 0.0) -> dict:
     port = free_port()
-    cmd = [sys.executable, "-P", "-m", "mori.tools.cli", "node", "--port", str(port)]
-    proc = subprocess.Popen([*cmd, "--pacing", pacing], stdout=subprocess.PIPE, text=True)
-    proc.stdout.readline()
+    proc, _ = spawn_node(port, pacing=pacing)
     holder_session = open_session(connect=port, require_peer_s=10)
     attacker = open_session(connect=port, require_peer_s=10)
     arm = ZenohArm(holder_session)
@@ -295,7 +283,7 @@ def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep", flood_s: float = 
         fuzzer = Fuzzer(attacker, "fr3")
         if not arm.command("enable").ok:  # the quiet while sniffing may have stopped it
             raise RuntimeError("the holder could not enable the arm again")
-        before = _status(arm, _status(arm, -1).seq + 1)  # one published after the enable
+        before = arm.wait_status()  # one published after the enable
         holder_targets, tau_before = 0, float(np.max(np.abs(arm.state.tau)))
         motion, tau_max, t_hold = 0.0, 0.0, 0.0
         t0 = time.monotonic()
@@ -313,17 +301,13 @@ def run(n: int = 10_000, seed: int = 0, pacing: str = "sleep", flood_s: float = 
         elapsed = time.monotonic() - t0
         want = before.counter("received") + expected_received(messages, arm.client) + holder_targets
         deadline = time.monotonic() + 30
-        after = _status(arm, before.seq)
+        after = arm.wait_status(before.seq)
         while after.counter("received") < want and time.monotonic() < deadline:
-            after = _status(arm, after.seq)
+            after = arm.wait_status(after.seq)
             motion = max(motion, float(np.linalg.norm(arm.tcp_pos - p_hold)))
-        after = _status(arm, after.seq)  # the pending holder target applied
+        after = arm.wait_status(after.seq)  # the pending holder target applied
         delta = {k: after.counter(k) - before.counter(k) for k in STATUS_COUNTERS}
-        refused = {
-            k: v
-            for k, v in delta.items()
-            if v and k not in ("received", "accepted", "tokens", "dropped", "lost_cycles")
-        }
+        refused = {k: v for k, v in delta.items() if v and k in REFUSALS}
         received = delta["received"] - holder_targets
         sent = expected_received(messages, arm.client)
         result = {

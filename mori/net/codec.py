@@ -139,6 +139,9 @@ refused. ``forged``: a message under the holder's id whose MAC is wrong. ``dropp
 sequence numbers the holder skipped (lost on the way). ``errors``: a message whose handling
 raised (the node goes on). Every counter saturates at 2**64 - 1."""
 COUNTER_MAX = 2**64 - 1
+NOT_REFUSALS = ("received", "accepted", "tokens", "dropped", "lost_cycles")
+REFUSALS = tuple(k for k in STATUS_COUNTERS if k not in NOT_REFUSALS)
+"""The counters of messages refused, one per reason."""
 
 LEASE_KEY_SIZE = 16
 """Bytes of the lease key the node draws per ``acquire`` (``secrets.token_bytes``)."""

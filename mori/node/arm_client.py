@@ -169,6 +169,22 @@ class ZenohArm:
             time.sleep(0.005)
         return self.state
 
+    def wait_status(self, after_seq: int | None = None, timeout_s: float = 5.0) -> StatusMsg:
+        """The first status with a sequence number above ``after_seq``; by default one the
+        node published after this call (two past the newest received: the next may already
+        have been on its way)."""
+        if after_seq is None:
+            self.poll()
+            after_seq = (-1 if self.status is None else self.status.seq) + 1
+        deadline = time.monotonic() + timeout_s
+        while self.poll() is None or self.status is None or self.status.seq <= after_seq:
+            if time.monotonic() > deadline:
+                raise DriverError(
+                    f"no status from the arm node on {self.keys['status']} within {timeout_s} s"
+                )
+            time.sleep(0.005)
+        return self.status
+
     @property
     def mode(self) -> str | None:
         return None if self.state is None else MODES[self.state.mode]

@@ -56,7 +56,6 @@ from mori.drivers.mujoco_scene import build_scene
 from mori.errors import ConfigError
 from mori.net.codec import (
     COMMANDS,
-    COUNTER_MAX,
     LEASE_KEY_SIZE,
     MODES,
     STATUS_COUNTERS,
@@ -286,8 +285,8 @@ class ArmNode:
 
     def step(self, now: float) -> None:
         self._drain("lease", self._leases, self._lease_sample)
-        self._drain("cmd", self._commands, lambda q: self._answer(q, self._command_query, now))
-        self._drain("reset", self._resets, lambda q: self._answer(q, self._reset_query, now))
+        self._drain("cmd", self._commands, self._answer, self._command_query, now)
+        self._drain("reset", self._resets, self._answer, self._reset_query, now)
         self._drain("target", self._targets, self._target_sample)
         self._apply_pending(now)
         self._drain("gripper", self._gripper, self._gripper_sample)
@@ -345,18 +344,22 @@ class ArmNode:
     # -- inputs: each message received is counted once, as accepted or by why it was not --
 
     def _count(self, name: str, n: int = 1) -> None:
-        self.counters[name] = min(self.counters[name] + n, COUNTER_MAX)
+        self.counters[name] += n  # the status saturates them on the wire (StatusMsg.encode)
 
-    def _drain(self, name: str, channel, handle) -> None:
-        """Handle up to the input's per-tick budget of waiting messages; no input may end the
-        node (a handler that raises is counted as ``errors``, reported and survived)."""
+    def _count_refused(self, exc: DecodeError) -> None:
+        self._count(exc.reason if exc.reason in self.counters else "malformed")
+
+    def _drain(self, name: str, channel, handle, *args) -> None:
+        """``handle(message, *args)`` for up to the input's per-tick budget of waiting
+        messages; no input may end the node (a handler that raises is counted as ``errors``,
+        reported and survived)."""
         for _ in range(self.INPUTS[name][1]):
             item = channel.try_recv()
             if item is None:
                 return
             self._count("received")
             try:
-                handle(item)
+                handle(item, *args)
             except Exception as exc:
                 self._count("errors")
                 if time.monotonic() - self._last_error_print > 1.0:
@@ -431,7 +434,7 @@ class ArmNode:
             try:
                 reply = handle(data, str(query.key_expr), now)
             except DecodeError as exc:
-                self._count(exc.reason if exc.reason in self.counters else "malformed")
+                self._count_refused(exc)
                 reply = CommandReply(False, self.mode, str(exc))
             query.reply(query.key_expr, reply.encode())
         finally:
@@ -540,7 +543,7 @@ class ArmNode:
         try:
             msg = TargetMsg.decode(data)
         except DecodeError as exc:
-            self._count(exc.reason if exc.reason in self.counters else "malformed")
+            self._count_refused(exc)
             return None
         if not self._authentic("target", msg.client, msg.seq, data):
             return None
@@ -577,7 +580,7 @@ class ArmNode:
         try:
             msg = GripperTargetMsg.decode(data)
         except DecodeError as exc:
-            self._count(exc.reason if exc.reason in self.counters else "malformed")
+            self._count_refused(exc)
             return
         if not self._authentic("gripper", msg.client, msg.seq, data):
             return
@@ -629,7 +632,7 @@ class ArmNode:
             )
 
     def _publish_status(self, now: float) -> None:
-        self.counters["lost_cycles"] = min(self.backend.lost_cycles, COUNTER_MAX)
+        self.counters["lost_cycles"] = self.backend.lost_cycles
         self._status_seq += 1
         msg = StatusMsg(
             self.mode,
