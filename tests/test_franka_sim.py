@@ -192,8 +192,11 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _lost_cycles(arm) -> int:
-    """The node's count of missed robot cycles, from a status sent after this call."""
-    return arm.wait_status().counter("lost_cycles")
+    """The node's count of missed robot cycles, from the next status received (waiting no
+    longer than that: the node holds after 200 ms without a target)."""
+    seq = arm.status.seq if arm.status is not None else -1
+    _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq)
+    return arm.status.counter("lost_cycles")
 
 
 @dataclass(frozen=True)
