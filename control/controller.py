@@ -72,13 +72,14 @@ class CartesianController:
         self.targets = DeltaPoseTargets(cfg.action_scale, cfg.workspace)
         self.counters = ControllerCounters()
         self.tau = np.zeros(ARM_DOF)
-        self.tau_imp = np.zeros(ARM_DOF)
+        self.tau_imp = self.law.tau
+        """The impedance torque of the last tick (after the scaling into the limits), Nm."""
         self._brake = np.zeros(ARM_DOF)
         self._last_target_time = 0.0
         self._time = 0.0
         self._holding = False
         self.qp_time_s = 0.0
-        """Wall time of the last QP solve, s."""
+        """Wall time of the last OSQP solve, s (0 where the box projection was the optimum)."""
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -165,15 +166,36 @@ class CartesianController:
             self._holding = True
         sm = self.smoother
         sm.step()
-        self.tau_imp[:] = self.law.compute(model, dq, q, sm.p_ref, sm.R_ref, sm.v_ref)
-        if self.config.scale_to_torque_limits:
+        # The law, the scaling and the QP's data in one compiled call; OSQP only if needed.
+        law = self.law
+        flags = kernels.control_law(
+            model.p_tcp,
+            model.R_tcp,
+            model.J,
+            model.Minv,
+            model.coriolis,
+            q,
+            dq,
+            sm.p_ref,
+            sm.R_ref,
+            sm.v_ref,
+            self.config.scale_to_torque_limits,
+            self.tau,
+            *law.kernel_args,
+            *self.qp.kernel_args,
+        )
+        law.ok = bool(flags & kernels.LAW_OK)
+        if flags & kernels.SATURATED:
             # Clipping each joint separately (in the QP) would turn the wrench: a saturated
             # wrist yields, the hand twists, jams, and springs loose. One common factor keeps
             # the wrench's direction and only softens it.
-            if kernels.scale_into_limits(self.tau_imp, self.qp.tau_max) > 1.0:
-                self.counters.saturated_ticks += 1
-        t0 = time.perf_counter()
-        tau = self.qp.solve(self.tau_imp, self.tau, model.Minv, model.coriolis, q, dq)
-        self.qp_time_s = time.perf_counter() - t0
-        self.tau[:] = tau
+            self.counters.saturated_ticks += 1
+        if flags & kernels.BOX_OPTIMAL:
+            self.qp.finish(flags, law.tau)
+            self.qp_time_s = 0.0
+        else:
+            t0 = time.perf_counter()
+            self.qp.finish(flags, law.tau)
+            self.qp_time_s = time.perf_counter() - t0
+        self.tau[:] = self.qp.tau
         return self.tau

@@ -72,19 +72,32 @@ class ImpedanceLaw:
 
     def __post_init__(self) -> None:
         g = self.gains
-        self.K = np.asarray(g.stiffness, dtype=float)
-        self.D = 2.0 * g.damping_ratio * np.sqrt(self.K)
-        self.clip = np.asarray(g.error_clip, dtype=float)
+        # One (4, 6) array holds K, 2 zeta sqrt(K), the error clip and D, so that the tick's
+        # kernel takes them as one argument; the names are views into it.
+        self.kernel_gains = np.zeros((4, 6))
+        self.K, self._two_zeta_sqrtK, self.clip, self.D = self.kernel_gains
+        self.K[:] = np.asarray(g.stiffness, dtype=float)
+        self._two_zeta_sqrtK[:] = 2.0 * g.damping_ratio * np.sqrt(self.K)
+        self.D[:] = self._two_zeta_sqrtK
+        self.clip[:] = np.asarray(g.error_clip, dtype=float)
         self.k_n = g.nullspace_stiffness
         self.d_n = 2.0 * np.sqrt(g.nullspace_stiffness)
         self.q_n = np.asarray(g.nullspace_posture, dtype=float)
         self.inertia_aware = bool(g.inertia_aware_damping)
-        self._two_zeta_sqrtK = 2.0 * g.damping_ratio * np.sqrt(self.K)
         # Outputs and scratch: the law allocates nothing per call.
         self.error = np.zeros(6)
         self.tau = np.zeros(ARM_DOF)
         self.ok = True
         self._work = np.zeros(kernels.WORK_SIZE)
+        self.kernel_args = (
+            self.kernel_gains,
+            self.q_n,
+            np.array([self.k_n, self.d_n, g.pinv_damping, float(self.inertia_aware)]),
+            self._work,
+            self.tau,
+            self.error,
+        )
+        """What :func:`kernels.control_law` takes of the law, in its order."""
         kernels.warm_up()
 
     def compute(

@@ -17,6 +17,16 @@ _PI = math.pi
 WORK_SIZE = 196
 """Length of the scratch array :func:`impedance` needs."""
 
+# Flags returned by :func:`qp_prepare` and :func:`control_law`.
+LAW_OK = 1
+"""The impedance law's 6x6 systems were positive definite."""
+SATURATED = 2
+"""The impedance torque exceeded a joint's limit and was scaled down as a whole."""
+BOX_OPTIMAL = 4
+"""The box projection of the impedance torque is the QP's optimum: the torque is final."""
+NON_FINITE_INPUT = 8
+"""The impedance torque or M^-1 was not finite: the torque is the previous one, boxed."""
+
 
 @numba.njit(cache=True)
 def log3(R: np.ndarray, out: np.ndarray) -> None:
@@ -52,6 +62,77 @@ def log3(R: np.ndarray, out: np.ndarray) -> None:
     n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
     for j in range(3):
         out[j] = theta * a[j] / n
+
+
+@numba.njit(cache=True)
+def _exp3_entries(x: float, y: float, z: float):
+    """The 9 entries (row-major) of the rotation matrix of rotation vector (x, y, z):
+    Rodrigues' formula, its coefficients by their series near 0."""
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0  # sin(t) / t
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0  # (1 - cos t) / t^2
+        c = 1.0 - 0.5 * t2 + t2 * t2 / 24.0  # cos t
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        c = math.cos(t)
+        b = (1.0 - c) / t2
+    return (
+        c + b * x * x, b * x * y - a * z, b * x * z + a * y,
+        b * x * y + a * z, c + b * y * y, b * y * z - a * x,
+        b * x * z - a * y, b * y * z + a * x, c + b * z * z,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def exp3(r: np.ndarray, out: np.ndarray) -> None:
+    """The rotation matrix of rotation vector r into ``out`` (3, 3)."""
+    e = _exp3_entries(r[0], r[1], r[2])
+    for k in range(9):
+        out[k // 3, k % 3] = e[k]
+
+
+@numba.njit(cache=True)
+def cartesian_reference(
+    sample: np.ndarray, R_anchor: np.ndarray, p: np.ndarray, R: np.ndarray, v: np.ndarray
+) -> None:
+    """The reference pose and twist from ruckig's sample [p, r, dp, dr] about an anchor:
+    p, R = R_anchor exp(r), v = [dp; R_anchor dr] (world frame)."""
+    e = _exp3_entries(sample[3], sample[4], sample[5])
+    for i in range(3):
+        a0, a1, a2 = R_anchor[i, 0], R_anchor[i, 1], R_anchor[i, 2]
+        p[i] = sample[i]
+        v[i] = sample[6 + i]
+        v[3 + i] = a0 * sample[9] + a1 * sample[10] + a2 * sample[11]
+        for j in range(3):
+            R[i, j] = a0 * e[j] + a1 * e[3 + j] + a2 * e[6 + j]
+
+
+@numba.njit(cache=True)
+def arm_terms(
+    J_world: np.ndarray,
+    p: np.ndarray,
+    Minv_in: np.ndarray,
+    nle: np.ndarray,
+    g: np.ndarray,
+    J: np.ndarray,
+    Minv: np.ndarray,
+    coriolis: np.ndarray,
+) -> None:
+    """The controller's terms from Pinocchio's: the (6, 7) Jacobian of the point p in the
+    world-aligned frame (linear rows v_p = v_O + w x p of the world-frame Jacobian), M^-1 and
+    C(q, dq) dq = nle - g."""
+    for j in range(J_world.shape[1]):
+        wx, wy, wz = J_world[3, j], J_world[4, j], J_world[5, j]
+        J[0, j] = J_world[0, j] + (wy * p[2] - wz * p[1])
+        J[1, j] = J_world[1, j] + (wz * p[0] - wx * p[2])
+        J[2, j] = J_world[2, j] + (wx * p[1] - wy * p[0])
+        J[3, j], J[4, j], J[5, j] = wx, wy, wz
+        coriolis[j] = nle[j] - g[j]
+    for i in range(Minv.shape[0]):
+        for j in range(Minv.shape[1]):
+            Minv[i, j] = Minv_in[i, j]
 
 
 @numba.njit(cache=True)
@@ -250,6 +331,98 @@ def qp_data(
 
 
 @numba.njit(cache=True)
+def qp_prepare(
+    tau_imp: np.ndarray,
+    tau_prev: np.ndarray,
+    Minv: np.ndarray,
+    coriolis: np.ndarray,
+    q: np.ndarray,
+    dq: np.ndarray,
+    limits: np.ndarray,
+    scalars: np.ndarray,
+    tau_lo: np.ndarray,
+    tau_hi: np.ndarray,
+    qvec: np.ndarray,
+    lvec: np.ndarray,
+    uvec: np.ndarray,
+    Ax: np.ndarray,
+    tau: np.ndarray,
+) -> int:
+    """One tick's torque QP up to the solver: the torque box, then (for finite inputs) the
+    problem's data and the box projection, flagged BOX_OPTIMAL where it is the optimum.
+
+    ``limits`` rows: tau_max, the shrinking-limit a_hi, a_lo, c, k, v_max, stop_hi, stop_lo;
+    ``scalars``: dtau per tick, 2 brake, 1 / horizon, torque weight, always_solve (0 or 1).
+    Non-finite input: ``tau`` is the previous torque (NaN as 0) within the box.
+    """
+    torque_box(tau_prev, limits[0], scalars[0], tau_lo, tau_hi)
+    if not (all_finite(tau_imp) and all_finite(Minv)):
+        for j in range(tau.shape[0]):
+            v = tau_prev[j]
+            tau[j] = min(tau_hi[j], max(tau_lo[j], 0.0 if math.isnan(v) else v))
+        return NON_FINITE_INPUT
+    qp_data(
+        q, dq, Minv, coriolis, tau_imp, tau_lo, tau_hi, limits[1], limits[2], limits[3],
+        limits[4], limits[5], limits[6], limits[7], scalars[1], scalars[2], scalars[3],
+        qvec, lvec, uvec, Ax,
+    )  # fmt: skip
+    # The box projection is written either way: the bounded-solver fallbacks start from it.
+    optimal = box_optimum_if_feasible(tau_imp, tau_lo, tau_hi, Minv, lvec, uvec, tau)
+    return BOX_OPTIMAL if optimal and scalars[4] == 0.0 else 0
+
+
+@numba.njit(cache=True)
+def control_law(
+    p: np.ndarray,
+    R: np.ndarray,
+    J: np.ndarray,
+    Minv: np.ndarray,
+    coriolis: np.ndarray,
+    q: np.ndarray,
+    dq: np.ndarray,
+    p_ref: np.ndarray,
+    R_ref: np.ndarray,
+    v_ref: np.ndarray,
+    scale_into_tau_max: bool,
+    tau_prev: np.ndarray,
+    gains: np.ndarray,
+    q_n: np.ndarray,
+    law_scalars: np.ndarray,
+    work: np.ndarray,
+    tau_imp: np.ndarray,
+    error: np.ndarray,
+    limits: np.ndarray,
+    qp_scalars: np.ndarray,
+    tau_lo: np.ndarray,
+    tau_hi: np.ndarray,
+    qvec: np.ndarray,
+    lvec: np.ndarray,
+    uvec: np.ndarray,
+    Ax: np.ndarray,
+    tau: np.ndarray,
+) -> int:
+    """A controller tick from the model's terms to the QP's data in one call: the impedance
+    law (:func:`impedance`), the common scaling into the torque limits, :func:`qp_prepare`.
+
+    ``gains`` rows: K, 2 zeta sqrt(K), error clip, D (written); ``law_scalars``: k_n, d_n,
+    the pseudo-inverse damping, inertia-aware damping (0 or 1). Returns the flags.
+    """
+    flags = 0
+    if impedance(
+        p, R, J, Minv, coriolis, q, dq, p_ref, R_ref, v_ref, gains[0], gains[3], gains[1],
+        law_scalars[3] != 0.0, gains[2], law_scalars[0], law_scalars[1], q_n, law_scalars[2],
+        work, tau_imp, error,
+    ):  # fmt: skip
+        flags |= LAW_OK
+    if scale_into_tau_max and scale_into_limits(tau_imp, limits[0]) > 1.0:
+        flags |= SATURATED
+    return flags | qp_prepare(
+        tau_imp, tau_prev, Minv, coriolis, q, dq, limits, qp_scalars, tau_lo, tau_hi, qvec,
+        lvec, uvec, Ax, tau,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
 def torque_box(tau_prev: np.ndarray, tau_max: np.ndarray, d: float, lo: np.ndarray, hi: np.ndarray):
     for j in range(tau_prev.shape[0]):
         lo[j] = max(-tau_max[j], tau_prev[j] - d)
@@ -309,6 +482,9 @@ def warm_up() -> None:
     z3, z6, z7, z14 = np.zeros(3), np.zeros(6), np.zeros(7), np.zeros(14)
     eye3, J, M = np.eye(3), np.zeros((6, 7)), np.eye(7)
     log3(eye3, z3)
+    exp3(z3, np.zeros((3, 3)))
+    cartesian_reference(np.zeros(12), eye3, np.zeros(3), np.zeros((3, 3)), np.zeros(6))
+    arm_terms(J, z3, M, z7, z7, np.zeros((6, 7)), np.eye(7), np.zeros(7))
     impedance(
         z3, eye3, J, M, z7, z7, z7, z3, eye3, z6, z6, np.zeros(6), z6, True, z6, 1.0, 1.0,
         z7, 1e-4, np.zeros(WORK_SIZE), np.zeros(7), np.zeros(6),
@@ -323,6 +499,14 @@ def warm_up() -> None:
     reflex_code(z7, np.ones(7), z3, z3, np.ones(3))
     all_finite(z14)
     box_optimum_if_feasible(z7, z7, z7, M, z14, z14, np.zeros(7))
+    limits, qp_scalars = np.ones((8, 7)), np.zeros(5)
+    qp_args = (np.zeros(7), np.zeros(7), np.zeros(14), np.zeros(14), np.zeros(14), np.zeros(70))
+    qp_prepare(z7, z7, M, z7, z7, z7, limits, qp_scalars, *qp_args, np.zeros(7))
+    control_law(
+        z3, eye3, J, M, z7, z7, z7, z3, eye3, z6, True, z7, np.ones((4, 6)), z7, np.ones(4),
+        np.zeros(WORK_SIZE), np.zeros(7), np.zeros(6), limits, qp_scalars, *qp_args,
+        np.zeros(7),
+    )  # fmt: skip
     _warm = True
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from mori.control import kernels
 from mori.description import fr3, fr3_urdf
 
 ARM_DOF = 7
@@ -71,18 +72,33 @@ class Fr3Model:
         self.M = data.M
         self.gravity = data.g
         self._nle = data.nle
+        self._joint_jacobians = data.J
+        """(6, 7) world-frame Jacobian of the chain, filled by computeAllTerms."""
         self.J = np.zeros((6, ARM_DOF))
         self.Minv = np.eye(ARM_DOF)
         self.coriolis = np.zeros(ARM_DOF)
+        kernels.warm_up()
 
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
-        """Recompute every attribute at (q, dq)."""
+        """Recompute every attribute at (q, dq).
+
+        Three Pinocchio calls and one kernel: the TCP Jacobian shifted from the chain's
+        world-frame Jacobian (as ``getFrameJacobian`` does, without allocating), M^-1 and
+        C(q, dq) dq = nle - g.
+        """
         model, data = self.model, self.data
         pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacement(model, data, self.tcp_frame_id)
-        self.J[:] = pin.getFrameJacobian(model, data, self.tcp_frame_id, pin.LOCAL_WORLD_ALIGNED)
-        self.Minv[:] = pin.computeMinverse(model, data, q)
-        np.subtract(self._nle, self.gravity, out=self.coriolis)
+        kernels.arm_terms(
+            self._joint_jacobians,
+            self.p_tcp,
+            pin.computeMinverse(model, data, q),
+            self._nle,
+            self.gravity,
+            self.J,
+            self.Minv,
+            self.coriolis,
+        )
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP (position, rotation) at q, computed on a separate data (the cache is untouched)."""

@@ -169,12 +169,41 @@ class TorqueQp:
         self.ddq_hi = np.zeros(N)
         self.solution_slack = np.zeros(N)
         """Slacks of the joint-limit rows at the last solution, rad/s^2."""
-        self._inv_h = 1.0 / cfg.velocity_horizon_s
-        self._a_hi = fr3.DQ_LIMIT_A_UPPER.copy()
-        self._a_lo = fr3.DQ_LIMIT_A_LOWER.copy()
-        self._v_max = cfg.velocity_scale * fr3.DQ_MAX
-        self._stop_hi = fr3.Q_MAX - cfg.position_margin
-        self._stop_lo = fr3.Q_MIN + cfg.position_margin
+        # The limits as one (8, 7) array and the scalars as one vector: the kernel's arguments.
+        self.kernel_limits = np.stack(
+            [
+                self.tau_max,
+                fr3.DQ_LIMIT_A_UPPER,
+                fr3.DQ_LIMIT_A_LOWER,
+                fr3.DQ_LIMIT_C,
+                fr3.DQ_LIMIT_K,
+                cfg.velocity_scale * fr3.DQ_MAX,
+                fr3.Q_MAX - cfg.position_margin,
+                fr3.Q_MIN + cfg.position_margin,
+            ]
+        ).astype(float)
+        self.kernel_scalars = np.array(
+            [
+                cfg.dtau_max_per_tick,
+                2.0 * cfg.brake_acceleration,
+                1.0 / cfg.velocity_horizon_s,
+                cfg.torque_weight,
+                float(cfg.always_solve),
+            ]
+        )
+        self.kernel_args = (
+            self.kernel_limits,
+            self.kernel_scalars,
+            self.tau_lo,
+            self.tau_hi,
+            self.q,
+            self.l,
+            self.u,
+            self.Ax,
+            self.tau,
+        )
+        """What :func:`kernels.qp_prepare` and :func:`kernels.control_law` take of the QP, in
+        their order."""
         kernels.warm_up()
 
     def _setup(self) -> None:
@@ -228,40 +257,19 @@ class TorqueQp:
         ``tau_prev`` must lie inside the torque limits (the previous output always does).
         The returned array is owned by the QP and overwritten on the next call.
         """
-        cfg = self.config
+        flags = kernels.qp_prepare(tau_imp, tau_prev, Minv, coriolis, q, dq, *self.kernel_args)
+        return self.finish(flags, tau_imp)
+
+    def finish(self, flags: int, tau_imp: np.ndarray) -> np.ndarray:
+        """The torque from a problem :func:`kernels.qp_prepare` (or :func:`kernels.control_law`)
+        has set up and flagged: the box projection where it is the optimum, else OSQP's."""
         stats = self.stats
         stats.solves += 1
-        lo, hi = self.torque_box(tau_prev)
-        if not (kernels.all_finite(tau_imp) and kernels.all_finite(Minv)):
+        if flags & kernels.NON_FINITE_INPUT:
             stats.count_fallback("non_finite_input")
-            kernels.clip_into(np.nan_to_num(tau_prev), lo, hi, self.tau)
-            return self.tau
-        kernels.qp_data(
-            q,
-            dq,
-            Minv,
-            coriolis,
-            tau_imp,
-            lo,
-            hi,
-            self._a_hi,
-            self._a_lo,
-            fr3.DQ_LIMIT_C,
-            fr3.DQ_LIMIT_K,
-            self._v_max,
-            self._stop_hi,
-            self._stop_lo,
-            2.0 * cfg.brake_acceleration,
-            self._inv_h,
-            cfg.torque_weight,
-            self.q,
-            self.l,
-            self.u,
-            self.Ax,
-        )
-        if not cfg.always_solve and kernels.box_optimum_if_feasible(
-            tau_imp, lo, hi, Minv, self.l, self.u, self.tau
-        ):
+            return self.tau  # the previous torque within the box, written by the kernel
+        lo, hi = self.tau_lo, self.tau_hi
+        if flags & kernels.BOX_OPTIMAL:
             stats.box_optimal += 1
             self.solution_slack[:] = 0.0
             return self.tau

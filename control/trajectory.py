@@ -17,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 import ruckig
 
+from mori.control import kernels
 from mori.errors import ConfigError
 
 FR3_CARTESIAN_LIMITS = {
@@ -169,8 +170,9 @@ class CartesianSmoother:
         self.v_ref = np.zeros(6)
         """Reference twist [v; omega], world frame."""
         self.errors = 0
-        self._r = np.zeros(3)
-        self._w = np.zeros(3)
+        self._sample = np.zeros(12)
+        """ruckig's latest output: [position (3), rotation vector (3), their rates (6)]."""
+        kernels.warm_up()
 
     def close(self) -> None:
         """Release ruckig's objects (nanobind warns about leaks at interpreter exit otherwise)."""
@@ -227,15 +229,10 @@ class CartesianSmoother:
             self.errors += 1
             return False
         out = self._out
-        pos = out.new_position
-        vel = out.new_velocity
-        p, v, r, w = self.p_ref, self.v_ref, self._r, self._w
-        p[0], p[1], p[2] = pos[0], pos[1], pos[2]
-        v[0], v[1], v[2] = vel[0], vel[1], vel[2]
-        r[0], r[1], r[2] = pos[3], pos[4], pos[5]
-        w[0], w[1], w[2] = vel[3], vel[4], vel[5]
-        np.dot(self.R_anchor, pin.exp3(r), out=self.R_ref)
-        np.dot(self.R_anchor, w, out=v[3:])
+        sample = self._sample
+        sample[:6] = out.new_position
+        sample[6:] = out.new_velocity
+        kernels.cartesian_reference(sample, self.R_anchor, self.p_ref, self.R_ref, self.v_ref)
         out.pass_to_input(self._inp)
         return True
 

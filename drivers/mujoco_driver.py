@@ -8,13 +8,13 @@ block the loop.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import mujoco
 import numpy as np
 
 from mori.description import fr3
+from mori.drivers import sim_kernels
 from mori.drivers.base import Driver, RobotState
 from mori.drivers.mujoco_scene import SceneAddition, build_scene
 from mori.errors import DriverError
@@ -30,13 +30,6 @@ if sorted(int(t) for t in _CONTACT_TYPES) != list(
     range(_FIRST_CONTACT_TYPE, _FIRST_CONTACT_TYPE + 3)
 ):
     raise ImportError("unexpected mjtConstraint numbering in this MuJoCo version")
-
-
-def _as_slice(indices: list[int]) -> slice | np.ndarray:
-    """A slice where the indices are contiguous (cheaper to index with), else an index array."""
-    if indices == list(range(indices[0], indices[0] + len(indices))):
-        return slice(indices[0], indices[0] + len(indices))
-    return np.array(indices)
 
 
 class MujocoDriver(Driver):
@@ -72,8 +65,8 @@ class MujocoDriver(Driver):
         arm = [joint(n) for n in fr3.JOINT_NAMES]
         self._arm_joint_ids = frozenset(arm)
         fingers = [joint(n) for n in fr3.FINGER_JOINT_NAMES]
-        self._qadr = _as_slice([int(m.jnt_qposadr[j]) for j in arm])
-        self._vadr = _as_slice([int(m.jnt_dofadr[j]) for j in arm])
+        self._qadr = np.array([m.jnt_qposadr[j] for j in arm])
+        self._vadr = np.array([m.jnt_dofadr[j] for j in arm])
         self._finger_qadr = np.array([m.jnt_qposadr[j] for j in fingers])
         self._finger_vadr = np.array([m.jnt_dofadr[j] for j in fingers])
         self._arm_act = np.array([actuator(n) for n in fr3.JOINT_NAMES])
@@ -81,7 +74,6 @@ class MujocoDriver(Driver):
         if not np.array_equal(self._arm_act, np.arange(self._arm_act[0], self._arm_act[0] + 7)):
             raise DriverError("arm actuators must be contiguous")
         self._arm_ctrl = slice(int(self._arm_act[0]), int(self._arm_act[0]) + 7)
-        self._finger_act_list = [int(a) for a in self._finger_act]
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, fr3.TCP_FRAME)
         self._state = RobotState()
         self._finger_target = 0.5 * gripper_width0
@@ -89,6 +81,7 @@ class MujocoDriver(Driver):
         self._qfrc_contact = np.zeros(m.nv)
         self._tau_ext_stale = True
         self._bind_views()
+        sim_kernels.warm_up()
         self.refused_torques = 0
         self._closed = False
         self.reset(q0 if q0 is not None else fr3.Q_HOME, gripper_width0)
@@ -120,16 +113,23 @@ class MujocoDriver(Driver):
     def write(self, tau: np.ndarray) -> None:
         if self._closed:
             raise DriverError("driver is closed")
-        d = self.data
-        if tau.shape != (7,) or not math.isfinite(float(np.dot(tau, tau))):
-            # The last line of defence: a bad torque is never applied, the arm floats instead.
+        if not isinstance(tau, np.ndarray) or tau.dtype != np.float64:
+            tau = np.asarray(tau, dtype=np.float64)
+        # The last line of defence: a bad torque is never applied, the arm floats instead.
+        if tau.shape != (7,):
             self.refused_torques += 1
             self._arm_ctrl_view[:] = 0.0
-        else:
-            self._arm_ctrl_view[:] = tau
+        elif not sim_kernels.write_torque(tau, self._arm_ctrl_view):
+            self.refused_torques += 1
+        m, d = self.model, self.data
         for _ in range(self.substeps):
-            self._slew_fingers()
-            mujoco.mj_step(self.model, d)
+            sim_kernels.slew_fingers(
+                self._ctrl,
+                self._finger_act,
+                self._finger_speed * self._timestep,
+                self._finger_target,
+            )
+            mujoco.mj_step(m, d)
         self._update_state()
 
     def move_gripper(self, width: float, speed: float = fr3.GRIPPER_MAX_SPEED) -> None:
@@ -168,33 +168,25 @@ class MujocoDriver(Driver):
         self._ctrl = d.ctrl
         self._arm_ctrl_view = d.ctrl[self._arm_ctrl]
         self._qpos = d.qpos
-        contiguous = isinstance(self._qadr, slice) and isinstance(self._vadr, slice)
-        self._q_view = d.qpos[self._qadr] if contiguous else None
-        self._dq_view = d.qvel[self._vadr] if contiguous else None
-        self._grav_view = d.qfrc_gravcomp[self._vadr] if contiguous else None
+        self._qvel = d.qvel
+        self._gravcomp = d.qfrc_gravcomp
         self._timestep = float(self.model.opt.timestep)
-
-    def _slew_fingers(self) -> None:
-        ctrl = self._ctrl
-        step = self._finger_speed * self._timestep
-        target = self._finger_target
-        for a in self._finger_act_list:
-            c = float(ctrl[a])
-            ctrl[a] = c + min(step, max(-step, target - c))
 
     def _update_state(self) -> None:
         d, s = self.data, self._state
         s.time = float(d.time)
-        if self._q_view is not None:
-            s.q[:] = self._q_view
-            s.dq[:] = self._dq_view
-            np.add(self._arm_ctrl_view, self._grav_view, out=s.tau_J)
-        else:
-            s.q[:] = d.qpos[self._qadr]
-            s.dq[:] = d.qvel[self._vadr]
-            np.add(d.ctrl[self._arm_ctrl], d.qfrc_gravcomp[self._vadr], out=s.tau_J)
-        qpos = self._qpos
-        s.gripper_width = float(qpos[self._finger_qadr[0]]) + float(qpos[self._finger_qadr[1]])
+        s.gripper_width = sim_kernels.read_arm(
+            self._qpos,
+            self._qvel,
+            self._arm_ctrl_view,
+            self._gravcomp,
+            self._qadr,
+            self._vadr,
+            self._finger_qadr,
+            s.q,
+            s.dq,
+            s.tau_J,
+        )
         self._tau_ext_stale = True  # computed when read() asks for it
 
     def _update_tau_ext(self) -> None:

@@ -64,3 +64,13 @@ def test_log3_matches_pinocchio_including_near_pi(rng):
         kernels.log3(R, out)
         np.testing.assert_allclose(pin.exp3(out), R, atol=1e-9)
         np.testing.assert_allclose(np.linalg.norm(out), angle, atol=1e-7)
+
+
+def test_exp3_matches_pinocchio_from_zero_to_pi(rng):
+    out = np.zeros((3, 3))
+    angles = np.r_[0.0, np.logspace(-12, -3, 30), rng.uniform(0, np.pi, 300)]
+    for angle in angles:
+        axis = rng.normal(size=3)
+        r = angle * axis / np.linalg.norm(axis)
+        kernels.exp3(r, out)
+        np.testing.assert_allclose(out, pin.exp3(r), rtol=0, atol=1e-15)
