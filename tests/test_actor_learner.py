@@ -78,7 +78,9 @@ TINY = [
     "--set", "run.final_eval_episodes=1",
     "--set", "learner.offline_iterations=20",
     "--set", "learner.batch_size=32",
+    "--set", "learner.max_update_lag=5",
 ]  # fmt: skip
+LAG = 5
 
 
 def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_path, capsys):
@@ -113,6 +115,10 @@ def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_p
     # Every step the actor ran reached the learner, and was learned from at 1 update a step.
     assert sent >= 60 and learned["env_steps"] == sent == learned["replay"]
     assert learned["updates"] == sent and learned["episodes"] == len(episodes)
+    # The actor never ran ahead of the ratio by more than the lag: after each episode it
+    # waited for parameters carrying at least (its steps - lag) updates.
+    for m in episodes:
+        assert m["updates"] >= m["env_steps"] - LAG
     assert learned["refused"] == {"malformed": 0, "version": 0, "nonfinite": 0, "range": 0}
     # The human's corrections joined D_demo on the learner's side.
     interventions = sum(m["interventions"] for m in episodes)

@@ -424,3 +424,17 @@ def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
     assert again["boundary"] == 20 and again["env_steps"] == first["env_steps"]
     assert stopped["env_steps"] == first["env_steps"]  # no episode ran before it
     assert again["success_rate"] == first["success_rate"]  # the same checkpoint, same seeds
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mori.pipeline.train import new_run_dir
+
+    config = run_config.load(run_config.preset_path("drawer"))
+    config = dataclasses.replace(
+        config, run=dataclasses.replace(config.run, runs_dir=str(tmp_path))
+    )
+    with ThreadPoolExecutor(4) as pool:
+        folders = list(pool.map(lambda _: new_run_dir(config), range(8)))
+    assert len(set(folders)) == 8 and all(f.is_dir() for f in folders)

@@ -136,7 +136,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from mori.tools import bench_train
 
         result = bench_train.run(
-            task=args.task, steps=args.stage2_steps, overlap=args.overlap, seed=args.seed
+            task=args.task,
+            steps=args.stage2_steps,
+            overlap=args.overlap,
+            split=args.split,
+            seed=args.seed,
         )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
@@ -496,6 +500,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--overlap",
         action="store_true",
         help="train: the updates on their own thread (learner.overlap), not between steps",
+    )
+    bench.add_argument(
+        "--split",
+        action="store_true",
+        help="train: learner and actor in two processes, one core each (--role learner|actor)",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
     bench.add_argument(

@@ -190,6 +190,20 @@ class ActorClient:
         self.seq += 1
         self._episodes.put(episode_message(self.actor, self.seq, result).encode())
 
+    def wait_for_updates(self, due: float, timeout_s: float, poll_s: float = 0.005) -> float:
+        """Block until the learner's parameters carry at least ``due`` updates (a learner
+        slower than the actor: the update ratio then holds in time, not only at the end), or
+        until final parameters arrive; returns the seconds waited."""
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        self.poll_params()
+        while self.params is not None and not self.params.final and self.params.updates < due:
+            if time.monotonic() > deadline:
+                raise DriverError(f"the learner made no {due:.0f} updates within {timeout_s} s")
+            time.sleep(poll_s)
+            self.poll_params()
+        return time.monotonic() - t0
+
     def wait_for_learner(self, timeout_s: float = 10.0) -> bool:
         from mori.net.zenoh_session import wait_for_subscriber
 

@@ -149,9 +149,10 @@ def run_actor(
             try:
                 if not client.wait_for_learner(wait_s):
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
-                client.wait_params(wait_s)
+                first = client.wait_params(wait_s)
                 bar = progress_bar(r.env_steps, 0, progress)
-                steps, episode, train_s = 0, 0, 0.0
+                steps, episode, train_s, waited_s = 0, 0, 0.0, 0.0
+                lcfg = config.learner_config()
                 next_eval = r.eval_every
                 # The learner's total is the one that counts (a resumed learner needs fewer).
                 while steps < r.env_steps and not client.params.final:
@@ -174,9 +175,13 @@ def run_actor(
                         if log is not None:
                             log.close()
                     client.send(result)
+                    steps += result.length
+                    # At most max_update_lag updates behind the ratio: a slower learner slows
+                    # the actor down instead of training on parameters ever further behind.
+                    due = first.updates + (steps * lcfg.updates_per_step) - lcfg.max_update_lag
+                    waited_s += client.wait_for_updates(due, wait_s)
                     wall = time.perf_counter() - t0
                     train_s += wall
-                    steps += result.length
                     metrics.write_episode(
                         episode=episode,
                         env_steps=steps,
@@ -190,6 +195,7 @@ def run_actor(
                         demo_ratio=client.params.stats.get("demo_ratio", 0.0),
                         auto_success_ratio=client.params.stats.get("auto_success_ratio", 0.0),
                         wall_s=wall,
+                        waited_s=waited_s,
                     )
                     episode += 1
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))

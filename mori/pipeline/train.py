@@ -166,11 +166,14 @@ def new_run_dir(config: TrainConfig) -> Path:
     r = config.run
     stamp = time.strftime("%Y%m%d-%H%M%S")
     base = Path(r.runs_dir) / f"{stamp}-{r.task}-{r.algo}-s{r.seed}"
+    base.parent.mkdir(parents=True, exist_ok=True)
     path, k = base, 1
-    while path.exists():
-        path, k = Path(f"{base}-{k}"), k + 1
-    path.mkdir(parents=True)
-    return path
+    while True:
+        try:
+            path.mkdir()  # atomic: two runs started in the same second get two folders
+            return path
+        except FileExistsError:
+            path, k = Path(f"{base}-{k}"), k + 1
 
 
 def evaluate(
