@@ -71,9 +71,11 @@ def test_bench_learner_reports_its_keys(capsys):
 
 
 def test_bench_env_record_and_reward(capsys, tmp_path):
-    assert main(["bench", "env", "--json", "--steps", "5", "--random-episodes", "1"]) == 0
+    argv = ["bench", "env", "--json", "--steps", "5", "--repeats", "2", "--random-episodes", "1"]
+    assert main(argv) == 0
     bench = _json(capsys)
-    assert bench["env_steps_per_s"] > 0 and bench["random_success_rate"] == 0.0
+    assert bench["env_steps_per_s_best"] >= bench["env_steps_per_s"] > 0
+    assert bench["repeats"] == 2 and bench["random_success_rate"] == 0.0
     out = tmp_path / "demos.npz"
     assert main(["demos", "record", "--task", "drawer", "--n", "1", "--out", str(out)]) == 0
     assert _json(capsys)["episodes"] == 1

@@ -124,6 +124,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = env_commands.bench_env(
             args.task,
             steps=args.steps,
+            repeats=args.repeats,
             seed=args.seed,
             random_episodes=args.random_episodes,
             expert_episodes=args.expert_episodes,
@@ -480,7 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--scan", type=int, default=10, help="learner: updates per jitted call")
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.add_argument("--task", default="drawer", help="env: the task")
-    bench.add_argument("--steps", type=int, default=300, help="env: policy steps timed")
+    bench.add_argument("--steps", type=int, default=300, help="env: policy steps per timed run")
+    bench.add_argument("--repeats", type=int, default=3, help="env: timed runs (median, best)")
     bench.add_argument(
         "--random-episodes",
         type=int,

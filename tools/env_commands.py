@@ -26,25 +26,33 @@ def bench_env(
     task: str,
     *,
     steps: int = 300,
+    repeats: int = 3,
     seed: int = 0,
     random_episodes: int = 0,
     expert_episodes: int = 0,
 ) -> dict:
-    """Policy steps per second under a uniform random policy (one core), one offscreen frame's
-    cost, and the success rates of the random policy and the scripted expert over seeded
-    episodes (seeds ``seed``, ``seed + 1``, ...)."""
+    """Policy steps per second under a uniform random policy (one core): the median and the
+    best of ``repeats`` runs of ``steps`` steps (on a shared machine the best is the one least
+    disturbed); one offscreen frame's cost; and the success rates of the random policy and the
+    scripted expert over seeded episodes (seeds ``seed``, ``seed + 1``, ...)."""
     env = Fr3Env(make_task(task))
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    t0 = time.perf_counter()
-    done = 0
-    for _ in range(steps):
-        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
-        done += 1
-        if term or trunc:
-            env.reset()
-    rate = done / (time.perf_counter() - t0)
-    result = {"task": task, "env_steps_per_s": round(rate, 1), "render_ms": _render_ms(task)}
+    rates = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+            if term or trunc:
+                env.reset()
+        rates.append(steps / (time.perf_counter() - t0))
+    result = {
+        "task": task,
+        "env_steps_per_s": round(float(np.median(rates)), 1),
+        "env_steps_per_s_best": round(max(rates), 1),
+        "repeats": len(rates),
+        "render_ms": _render_ms(task),
+    }
     if random_episodes > 0:
         wins = sum(
             _episode_success(env, lambda o: rng.uniform(-1, 1, 7).astype(np.float32), seed + k)
