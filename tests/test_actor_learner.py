@@ -4,6 +4,8 @@ parameters, and `mori train --role learner` / `--role actor` end to end."""
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +132,55 @@ def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_p
     assert (actor_dir / "report.json").exists() and list((actor_dir / "logs").glob("*.mcap"))
     learner_dir = next((tmp_path / "learner").iterdir())
     assert (learner_dir / "learner.json").exists() and list((learner_dir / "checkpoints").iterdir())
+
+
+def test_a_split_run_is_one_command_one_folder_and_resumes(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    argv = ["train", "--role", "split", "--runs-dir", str(runs), "--json", *TINY]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    run = Path(report["run"])
+    learner_dir = run / "learner"
+    learned = json.loads((learner_dir / "learner.json").read_text())
+    episodes = [
+        json.loads(line)
+        for line in (run / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "episode"
+    ]
+    # One folder: the actor's report, logs and metrics; the learner's checkpoints inside it.
+    assert (run / "report.json").exists() and list((run / "logs").glob("*.mcap"))
+    assert list((learner_dir / "checkpoints").iterdir())
+    assert learned["env_steps"] == sum(m["length"] for m in episodes) == report["env_steps"]
+    assert learned["updates"] == learned["env_steps"] == report["updates"]
+    # Resumed to a longer budget: the learner goes on from its checkpoint, the fresh actor
+    # from the learner's episode count (new scenes, new log files).
+    config = (run / "config.toml").read_text().replace("env_steps = 60", "env_steps = 120")
+    (run / "config.toml").write_text(config)
+    (learner_dir / "config.toml").write_text(config)
+    assert main(["train", "--role", "split", "--resume", str(run), "--json"]) == 0
+    learned = json.loads((learner_dir / "learner.json").read_text())
+    episodes = [
+        json.loads(line)
+        for line in (run / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "episode"
+    ]
+    numbers = [m["episode"] for m in episodes]
+    assert numbers == sorted(set(numbers)) and learned["env_steps"] >= 120
+    assert learned["episodes"] == len(episodes)
+
+
+def test_an_actor_whose_learner_died_stops_at_once(tmp_path):
+    from mori.errors import DriverError
+    from mori.pipeline import config as run_config
+    from mori.pipeline import split_train
+
+    config = run_config.apply_overrides(
+        run_config.load(run_config.preset_path("drawer")), TINY[1::2]
+    )
+    port = free_port()
+    t0 = time.monotonic()
+    with pytest.raises(DriverError, match="stopped"):
+        split_train.run_actor(
+            config, port, tmp_path / "actor", progress=False, learner_alive=lambda: False
+        )
+    assert time.monotonic() - t0 < 30

@@ -252,7 +252,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.extend is not None and args.resume is not None:
         raise ConfigError("--extend copies a run and --resume continues one: give one of them")
-    if args.role != "both":
+    if args.role == "split":
+        from mori.pipeline import split_train
+
+        if args.extend is not None:
+            raise ConfigError("--extend runs in one process (--role both)")
+        resumed = args.resume is not None
+        config = pipeline.load_run(args.resume) if resumed else resolve_train_config(args)
+        report = split_train.train_split(
+            config, args.resume, resume=resumed, progress=not args.json
+        )
+    elif args.role != "both":
         from mori.pipeline import split_train
 
         if args.extend is not None:
@@ -570,9 +580,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--arm", default=None, help="sim (default) or zenoh://HOST:PORT/NAME")
     tr.add_argument(
         "--role",
-        choices=["both", "learner", "actor"],
+        choices=["both", "split", "learner", "actor"],
         default="both",
-        help="both: one process (default); learner / actor: the two halves over Zenoh",
+        help="both: one process (default); split: learner and actor side by side in two "
+        "processes, one core each, one run folder; learner / actor: the two halves over Zenoh",
     )
     tr.add_argument(
         "--learner-port",

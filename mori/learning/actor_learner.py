@@ -19,6 +19,7 @@ poll ring channels.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -151,6 +152,12 @@ class ActorClient:
         self.seq = 0
         self.params: ParamsMsg | None = None
         self.refused = 0
+        self.learner_alive: Callable[[], bool] = lambda: True
+        """Asked while waiting: False (a learner process that exited) ends any wait at once."""
+
+    def _check_alive(self) -> None:
+        if not self.learner_alive():
+            raise DriverError("the learner has stopped")
 
     def poll_params(self) -> bool:
         """Apply the newest parameters received since the last call; True if there were."""
@@ -184,6 +191,7 @@ class ActorClient:
             if time.monotonic() > deadline:
                 what = "final parameters" if final else "parameters"
                 raise DriverError(f"no {what} from the learner within {timeout_s} s")
+            self._check_alive()
             time.sleep(0.01)
 
     def send(self, result: EpisodeResult) -> None:
@@ -200,14 +208,22 @@ class ActorClient:
         while self.params is not None and not self.params.final and self.params.updates < due:
             if time.monotonic() > deadline:
                 raise DriverError(f"the learner made no {due:.0f} updates within {timeout_s} s")
+            self._check_alive()
             time.sleep(poll_s)
             self.poll_params()
         return time.monotonic() - t0
 
     def wait_for_learner(self, timeout_s: float = 10.0) -> bool:
+        """True once the learner listens for episodes (after its Stage I), False at the
+        timeout."""
         from mori.net.zenoh_session import wait_for_subscriber
 
-        return wait_for_subscriber(self._episodes, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while not wait_for_subscriber(self._episodes, min(1.0, timeout_s)):
+            self._check_alive()
+            if time.monotonic() > deadline:
+                return False
+        return True
 
     def close(self) -> None:
         self._params.undeclare()

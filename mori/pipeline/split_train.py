@@ -12,8 +12,13 @@ metrics, the report and the plots. Both read the same configuration (preset and 
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from mori.envs.fr3_env import Fr3Env
@@ -22,13 +27,15 @@ from mori.learning.actor_learner import ActorClient, LearnerService
 from mori.learning.episode_log import EpisodeLog, episode_log_path
 from mori.learning.learner import MoRILearner, training_episode_seed
 from mori.net.codec import EpisodeMsg
-from mori.net.zenoh_session import open_session
+from mori.net.zenoh_session import free_port, open_session
+from mori.pipeline import config as run_config
 from mori.pipeline.config import TrainConfig
 from mori.pipeline.train import (
     Metrics,
     check_buildable,
     evaluate,
     final_report,
+    new_run_dir,
     plot_learning_curves,
     prepare_run_dir,
     progress_bar,
@@ -129,14 +136,17 @@ def run_actor(
     progress: bool = True,
     name: str = "mori",
     wait_s: float = 3600.0,
+    learner_alive: Callable[[], bool] | None = None,
 ) -> dict:
     """The actor process: Stage II episodes with the human, sent to the learner at
     tcp/127.0.0.1:``port``; periodic and final evaluation with the learner's parameters.
     ``wait_s`` bounds the wait for the learner's first (after its Stage I) and final
-    parameters."""
+    parameters; ``learner_alive`` (a learner process this one started) ends every wait as
+    soon as it says False. Episodes are seeded on from the learner's count (a resumed learner
+    gets the scenes it has not seen)."""
     check_buildable(config)
     r = config.run
-    run_dir = prepare_run_dir(config, run_dir, False)
+    run_dir = prepare_run_dir(config, run_dir, run_dir is not None and run_dir.exists())
     metrics = Metrics(run_dir / "metrics.jsonl")
     force = config.algorithm.forced_expert
     session = open_session(
@@ -146,16 +156,19 @@ def run_actor(
         with simulated_setup(config, human=r.human) as env:
             learner = MoRILearner(env, config.learner_config())
             client = ActorClient(learner, session, name)
+            if learner_alive is not None:
+                client.learner_alive = learner_alive
             try:
                 if not client.wait_for_learner(wait_s):
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
                 first = client.wait_params(wait_s)
                 bar = progress_bar(r.env_steps, 0, progress)
-                steps, episode, train_s, waited_s = 0, 0, 0.0, 0.0
+                steps, train_s, waited_s = 0, 0.0, 0.0
+                episode = int(first.stats.get("episodes", 0))
                 lcfg = config.learner_config()
                 next_eval = r.eval_every
                 # The learner's total is the one that counts (a resumed learner needs fewer).
-                while steps < r.env_steps and not client.params.final:
+                while first.env_steps + steps < r.env_steps and not client.params.final:
                     t0 = time.perf_counter()
                     log = (
                         EpisodeLog(episode_log_path(run_dir / "logs", episode))
@@ -222,3 +235,88 @@ def run_actor(
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
+
+
+LEARNER_FOLDER = "learner"
+"""The learner's run folder inside a split run's folder (checkpoints, demos, its metrics)."""
+
+
+def _pin(core: int | None) -> None:
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+
+
+def train_split(
+    config: TrainConfig,
+    run_dir: Path | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict:
+    """`mori train --role split`: Stage II's environment and updates side by side in two
+    processes of this machine, one core each where there are two, in one run folder.
+
+    This process is the actor (the environment, the human, evaluation, the report and the MCAP
+    logs in ``run_dir``); it starts the learner (Stage I, the updates, the checkpoints in
+    ``run_dir/learner``) as a child on a free loopback port and waits for it at the end. The
+    actor runs at most ``max_update_lag`` updates ahead of the ratio. A killed run resumes
+    (``--resume RUN --role split``) from the learner's last checkpoint, with a fresh actor
+    that goes on from the learner's episode count; a learner that fails ends the actor.
+    """
+    if resume:
+        if run_dir is None or not (run_dir / LEARNER_FOLDER / "config.toml").exists():
+            raise ConfigError(f"{run_dir} is not a split run (no {LEARNER_FOLDER}/config.toml)")
+    else:
+        run_dir = run_dir or new_run_dir(config)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        run_config.save(config, run_dir / "config.toml")
+    port = free_port()
+    cores = sorted(os.sched_getaffinity(0))
+    learner_core, actor_core = (cores[-1], cores[0]) if len(cores) >= 2 else (None, None)
+    cmd = [sys.executable, "-m", "mori.pipeline.split_train", str(run_dir / "config.toml")]
+    cmd += [str(run_dir / LEARNER_FOLDER), str(port)] + (["--resume"] if resume else [])
+    if learner_core is not None:
+        cmd += ["--core", str(learner_core)]  # the child pins itself: no fork-time hook
+    learner_log = open(run_dir / "learner.log", "ab")
+    child = subprocess.Popen(cmd, stdout=learner_log, stderr=subprocess.STDOUT)
+    before = os.sched_getaffinity(0)
+    try:
+        _pin(actor_core)
+        report = run_actor(
+            config, port, run_dir, progress=progress, learner_alive=lambda: child.poll() is None
+        )
+        code = child.wait(timeout=120)
+        if code != 0:
+            raise ConfigError(f"the learner exited with {code}; see {run_dir / 'learner.log'}")
+        return report
+    except BaseException:
+        if child.poll() is None:
+            child.terminate()  # it saves a checkpoint after every episode: resumable
+            try:
+                child.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        raise
+    finally:
+        learner_log.close()
+        os.sched_setaffinity(0, before)
+
+
+def _learner_main(argv: list[str] | None = None) -> int:
+    """The learner child of :func:`train_split` (not a user command)."""
+    parser = argparse.ArgumentParser(prog="python -m mori.pipeline.split_train")
+    parser.add_argument("config", type=Path)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("port", type=int)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--core", type=int, default=None)
+    args = parser.parse_args(argv)
+    _pin(args.core)
+    config = run_config.load(args.config)
+    serve_learner(config, args.port, args.run_dir, resume=args.resume, progress=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_learner_main())
