@@ -7,7 +7,11 @@
   other SAC implementations on the same machine;
 - act_us_p50/p99: the deterministic MoRI action at batch 1, warm, as the control process calls
   it (NumPy: gate, the selected expert, the gripper expert); jax_act_us_*: the same through jit;
-- jit_s: compile time of the scanned Stage II update.
+- jit_s: compile time of the scanned Stage II update;
+- update_gflop: XLA's count of the floating-point work in one full update, and
+  matmul_gflop_per_s: what this process's cores do of dense 256 x 256 float32 matmuls, so that
+  update_gflop x updates_per_s / matmul_gflop_per_s says how near the update runs to the
+  machine's own ceiling (the networks, the batch and the ratio fixed).
 """
 
 from __future__ import annotations
@@ -36,6 +40,25 @@ def _batches(n: int, seed: int):
         done=jnp.asarray(r.uniform(size=(n, BATCH)) < 0.05, f),
         uid=jnp.asarray(r.integers(0, 2**32, (n, BATCH)), jnp.uint32),
     )
+
+
+def _matmul_gflop_per_s(n: int = 256, chain: int = 200, calls: int = 10) -> float:
+    """Throughput of a jitted chain of dense n x n float32 matmuls (each through a tanh)."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.ones((n, n), jnp.float32)
+    w = jnp.full((n, n), 1.0 / n, jnp.float32)
+
+    @jax.jit
+    def chained(x, w):
+        return jax.lax.scan(lambda c, _: (jnp.tanh(c @ w), None), x, None, length=chain)[0]
+
+    chained(x, w).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        chained(x, w).block_until_ready()
+    return calls * chain * 2 * n**3 / (time.perf_counter() - t0) / 1e9
 
 
 def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int = 0) -> dict:
@@ -91,6 +114,9 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
         agent.act(state.params, obs_j, key).action.block_until_ready()
         jax_times[i] = time.perf_counter() - t
     us, jus = times * 1e6, jax_times * 1e6
+    one = jax.tree.map(lambda x: x[0], bc), jax.tree.map(lambda x: x[0], rl)
+    cost = jax.jit(agent._online_update).lower(state, *one).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
     return {
         "updates_per_s": round(updates_per_s, 1),
         "sac_updates_per_s": round(sac_per_s, 1),
@@ -100,6 +126,8 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
         "jax_act_us_p50": round(float(np.percentile(jus, 50)), 1),
         "jax_act_us_p99": round(float(np.percentile(jus, 99)), 1),
         "jit_s": round(jit_s, 2),
+        "update_gflop": round(float(cost.get("flops", float("nan"))) / 1e9, 3),
+        "matmul_gflop_per_s": round(_matmul_gflop_per_s(), 1),
         "batch": BATCH,
         "obs_dim": OBS_DIM,
         "critic_ensemble": agent.config.critic_ensemble,
