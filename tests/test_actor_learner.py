@@ -184,3 +184,23 @@ def test_an_actor_whose_learner_died_stops_at_once(tmp_path):
             config, port, tmp_path / "actor", progress=False, learner_alive=lambda: False
         )
     assert time.monotonic() - t0 < 30
+
+
+def test_a_split_run_whose_learner_fails_says_where_its_output_is(tmp_path, monkeypatch):
+    from mori.errors import DriverError
+    from mori.pipeline import config as run_config
+    from mori.pipeline import split_train
+
+    config = run_config.apply_overrides(
+        run_config.load(run_config.preset_path("drawer")), TINY[1::2]
+    )
+    # The child gets a module that does not exist: it exits at once with an error.
+    real_popen = split_train.subprocess.Popen
+
+    def broken(cmd, **kw):
+        return real_popen([cmd[0], "-P", "-m", "mori.no_such_module"], **kw)
+
+    monkeypatch.setattr(split_train.subprocess, "Popen", broken)
+    with pytest.raises(DriverError, match=r"learner\.log"):
+        split_train.train_split(config, tmp_path / "run", progress=False)
+    assert "No module named" in (tmp_path / "run" / "learner.log").read_text()

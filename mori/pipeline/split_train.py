@@ -22,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mori.envs.fr3_env import Fr3Env
-from mori.errors import ConfigError
+from mori.errors import ConfigError, DriverError
 from mori.learning.actor_learner import ActorClient, LearnerService
 from mori.learning.episode_log import EpisodeLog, episode_log_path
 from mori.learning.learner import MoRILearner, training_episode_seed
@@ -273,7 +273,8 @@ def train_split(
     port = free_port()
     cores = sorted(os.sched_getaffinity(0))
     learner_core, actor_core = (cores[-1], cores[0]) if len(cores) >= 2 else (None, None)
-    cmd = [sys.executable, "-m", "mori.pipeline.split_train", str(run_dir / "config.toml")]
+    # -P: the working directory must not shadow the installed package (a checkout's mori/).
+    cmd = [sys.executable, "-P", "-m", "mori.pipeline.split_train", str(run_dir / "config.toml")]
     cmd += [str(run_dir / LEARNER_FOLDER), str(port)] + (["--resume"] if resume else [])
     if learner_core is not None:
         cmd += ["--core", str(learner_core)]  # the child pins itself: no fork-time hook
@@ -289,14 +290,19 @@ def train_split(
         if code != 0:
             raise ConfigError(f"the learner exited with {code}; see {run_dir / 'learner.log'}")
         return report
-    except BaseException:
-        if child.poll() is None:
+    except BaseException as exc:
+        code = child.poll()
+        if code is None:
             child.terminate()  # it saves a checkpoint after every episode: resumable
             try:
                 child.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 child.kill()
                 child.wait()
+        elif code != 0 and isinstance(exc, DriverError):
+            raise DriverError(
+                f"the learner exited with {code}; its output is in {run_dir / 'learner.log'}"
+            ) from exc
         raise
     finally:
         learner_log.close()
