@@ -204,3 +204,18 @@ def test_a_split_run_whose_learner_fails_says_where_its_output_is(tmp_path, monk
     with pytest.raises(DriverError, match=r"learner\.log"):
         split_train.train_split(config, tmp_path / "run", progress=False)
     assert "No module named" in (tmp_path / "run" / "learner.log").read_text()
+
+
+def test_a_learner_told_to_stop_saves_and_returns_without_an_actor(tmp_path):
+    from mori.learning.checkpoint import latest_checkpoint
+    from mori.pipeline import config as run_config
+    from mori.pipeline import split_train
+
+    config = run_config.apply_overrides(
+        run_config.load(run_config.preset_path("drawer")), TINY[1::2]
+    )
+    summary = split_train.serve_learner(
+        config, free_port(), tmp_path / "learner", progress=False, stop_when=lambda: True
+    )
+    assert summary["env_steps"] == 0 and summary["offline_updates"] == 20
+    assert latest_checkpoint(tmp_path / "learner" / "checkpoints") is not None

@@ -67,9 +67,11 @@ def serve_learner(
     resume: bool = False,
     progress: bool = True,
     name: str = "mori",
+    stop_when: Callable[[], bool] | None = None,
 ) -> dict:
     """The learner process: Stage I, then Stage II on the episodes actors send; listens on
-    tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine)."""
+    tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine). ``stop_when``, asked
+    while no update is due, ends Stage II early (checkpoint saved, final parameters sent)."""
     check_buildable(config)
     r = config.run
     run_dir = prepare_run_dir(config, run_dir, resume)
@@ -109,6 +111,8 @@ def serve_learner(
                 service.publish()
                 last_publish = time.monotonic()
             else:
+                if stop_when is not None and stop_when():
+                    break
                 if time.monotonic() - last_publish > 1.0:
                     service.publish()  # an actor that joins late gets parameters too
                     last_publish = time.monotonic()
@@ -320,7 +324,16 @@ def _learner_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _pin(args.core)
     config = run_config.load(args.config)
-    serve_learner(config, args.port, args.run_dir, resume=args.resume, progress=False)
+    parent = os.getppid()
+    # An actor killed outright leaves no one to send episodes: stop with a checkpoint.
+    serve_learner(
+        config,
+        args.port,
+        args.run_dir,
+        resume=args.resume,
+        progress=False,
+        stop_when=lambda: os.getppid() != parent,
+    )
     return 0
 
 
