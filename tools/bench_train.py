@@ -9,6 +9,24 @@ import time
 from pathlib import Path
 
 
+def _bench_config(task: str, steps: int, seed: int):
+    """The task's preset to ``steps`` Stage II steps, no periodic evaluation, one final
+    episode."""
+    from mori.pipeline import config as run_config
+
+    config = run_config.load(run_config.preset_path(task))
+    return dataclasses.replace(
+        config,
+        run=dataclasses.replace(
+            config.run,
+            env_steps=steps,
+            eval_every=10 * steps + 1,
+            final_eval_episodes=1,
+            seed=seed,
+        ),
+    )
+
+
 def run(
     *,
     task: str = "drawer",
@@ -22,20 +40,11 @@ def run(
     wall time, and the measured update-to-data ratio."""
     if split:
         return run_split(task=task, steps=steps, seed=seed)
-    from mori.pipeline import config as run_config
     from mori.pipeline.train import train
 
-    config = run_config.load(run_config.preset_path(task))
+    config = _bench_config(task, steps, seed)
     config = dataclasses.replace(
-        config,
-        run=dataclasses.replace(
-            config.run,
-            env_steps=steps,
-            eval_every=10 * steps + 1,
-            final_eval_episodes=1,
-            seed=seed,
-        ),
-        learner=dataclasses.replace(config.learner, overlap=overlap),
+        config, learner=dataclasses.replace(config.learner, overlap=overlap)
     )
     with tempfile.TemporaryDirectory(prefix="mori-bench-train-") as tmp:
         run_dir = Path(tmp) / "run"
@@ -64,22 +73,11 @@ def run_split(*, task: str = "drawer", steps: int = 2000, seed: int = 0) -> dict
     (``mori train --role split``): the actor's steps per second of its episodes' wall time
     (its waits for a slower learner included) and the update ratio it acted under (the
     learner's updates in the newest parameters it had at each episode's end, per step)."""
-    from mori.pipeline import config as run_config
     from mori.pipeline.split_train import train_split
 
-    config = run_config.load(run_config.preset_path(task))
     with tempfile.TemporaryDirectory(prefix="mori-bench-split-") as tmp:
-        config = dataclasses.replace(
-            config,
-            run=dataclasses.replace(
-                config.run,
-                env_steps=steps,
-                eval_every=10 * steps + 1,
-                final_eval_episodes=1,
-                seed=seed,
-                runs_dir=tmp,
-            ),
-        )
+        config = _bench_config(task, steps, seed)
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, runs_dir=tmp))
         t0 = time.perf_counter()
         report = train_split(config, progress=False)
         total_s = time.perf_counter() - t0
