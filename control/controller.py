@@ -190,12 +190,9 @@ class CartesianController:
             # wrist yields, the hand twists, jams, and springs loose. One common factor keeps
             # the wrench's direction and only softens it.
             self.counters.saturated_ticks += 1
-        if flags & kernels.BOX_OPTIMAL:
-            self.qp.finish(flags, law.tau)
-            self.qp_time_s = 0.0
-        else:
-            t0 = time.perf_counter()
-            self.qp.finish(flags, law.tau)
-            self.qp_time_s = time.perf_counter() - t0
+        solver = not flags & kernels.BOX_OPTIMAL  # OSQP runs in finish(): time only that
+        t0 = time.perf_counter() if solver else 0.0
+        self.qp.finish(flags, law.tau)
+        self.qp_time_s = time.perf_counter() - t0 if solver else 0.0
         self.tau[:] = self.qp.tau
         return self.tau

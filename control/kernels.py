@@ -86,14 +86,6 @@ def _exp3_entries(x: float, y: float, z: float):
 
 
 @numba.njit(cache=True)
-def exp3(r: np.ndarray, out: np.ndarray) -> None:
-    """The rotation matrix of rotation vector r into ``out`` (3, 3)."""
-    e = _exp3_entries(r[0], r[1], r[2])
-    for k in range(9):
-        out[k // 3, k % 3] = e[k]
-
-
-@numba.njit(cache=True)
 def cartesian_reference(
     sample: np.ndarray, R_anchor: np.ndarray, p: np.ndarray, R: np.ndarray, v: np.ndarray
 ) -> None:
@@ -482,7 +474,6 @@ def warm_up() -> None:
     z3, z6, z7, z14 = np.zeros(3), np.zeros(6), np.zeros(7), np.zeros(14)
     eye3, J, M = np.eye(3), np.zeros((6, 7)), np.eye(7)
     log3(eye3, z3)
-    exp3(z3, np.zeros((3, 3)))
     cartesian_reference(np.zeros(12), eye3, np.zeros(3), np.zeros((3, 3)), np.zeros(6))
     arm_terms(J, z3, M, z7, z7, np.zeros((6, 7)), np.eye(7), np.zeros(7))
     impedance(

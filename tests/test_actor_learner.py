@@ -180,8 +180,9 @@ def test_an_actor_whose_learner_died_stops_at_once(tmp_path):
     port = free_port()
     t0 = time.monotonic()
     with pytest.raises(DriverError, match="stopped"):
+        # wait_s bounds the test: an actor ignoring learner_alive fails it, not hangs it.
         split_train.run_actor(
-            config, port, tmp_path / "actor", progress=False, learner_alive=lambda: False
+            config, port, tmp_path / "actor", progress=False, wait_s=20, learner_alive=lambda: False
         )
     assert time.monotonic() - t0 < 30
 

@@ -68,9 +68,11 @@ def test_bench_learner_reports_its_keys(capsys):
     assert out["updates_per_s"] > 0 and out["act_us_p99"] > 0 and out["jit_s"] > 0
     assert out["sac_updates_per_s"] > 0 and out["cores"] >= 1
     assert out["last_metrics_finite"] and out["matmul_gflop_per_s"] > 0
-    # Floor: the 5 BC heads' forward and backward alone, 3 x 5 x 2 x 256 x (40 x 256 +
-    # 256 x 256 + 256 x 6) multiply-adds = 0.59 GFLOP; every other head adds to it.
-    assert 0.59 < out["update_gflop"] < 3.0
+    # Floor: the 5 BC heads alone, 2 flops per multiply-add: per sample the forward and the
+    # weight gradients each 40 x 256 + 256 x 256 + 256 x 6 = 77,312 multiply-adds, the input
+    # gradients of layers 2 and 3 67,072 (the features are detached), so 2 x 5 x 256 x 221,696
+    # = 0.5675 GFLOP; every other head adds to it.
+    assert 0.5675 < out["update_gflop"] < 3.0
 
 
 def test_bench_env_record_and_reward(capsys, tmp_path):

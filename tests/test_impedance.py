@@ -66,11 +66,17 @@ def test_log3_matches_pinocchio_including_near_pi(rng):
         np.testing.assert_allclose(np.linalg.norm(out), angle, atol=1e-7)
 
 
-def test_exp3_matches_pinocchio_from_zero_to_pi(rng):
-    out = np.zeros((3, 3))
+def test_the_reference_is_the_anchor_turned_by_exp_r_from_zero_to_pi(rng):
+    # ruckig's sample [p, r, dp, dr] about an anchor: R = R_anchor exp(r), v = [dp; R_anchor dr].
+    p, R, v = np.zeros(3), np.zeros((3, 3)), np.zeros(6)
     angles = np.r_[0.0, np.logspace(-12, -3, 30), rng.uniform(0, np.pi, 300)]
     for angle in angles:
         axis = rng.normal(size=3)
         r = angle * axis / np.linalg.norm(axis)
-        kernels.exp3(r, out)
-        np.testing.assert_allclose(out, pin.exp3(r), rtol=0, atol=1e-15)
+        anchor = pin.exp3(rng.normal(size=3))
+        sample = np.r_[rng.normal(size=3), r, rng.normal(size=6)]
+        kernels.cartesian_reference(sample, anchor, p, R, v)
+        np.testing.assert_allclose(R, anchor @ pin.exp3(r), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(p, sample[:3])
+        np.testing.assert_array_equal(v[:3], sample[6:9])
+        np.testing.assert_allclose(v[3:], anchor @ sample[9:], rtol=0, atol=1e-14)

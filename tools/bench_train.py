@@ -96,7 +96,7 @@ def run_split(*, task: str = "drawer", steps: int = 2000, seed: int = 0) -> dict
         "updates_per_s": round(acted / stage2_s, 1),
         "utd": round(acted / max(1, report["env_steps"]), 3),
         "updates_total": learned["updates"],
-        "actor_waited_s": round(episodes[-1].get("waited_s", 0.0), 1) if episodes else 0.0,
+        "actor_waited_s": round(sum(m.get("waited_s", 0.0) for m in episodes), 1),
         "episodes": report["episodes"],
         "total_s": round(total_s, 1),
     }

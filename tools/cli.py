@@ -252,11 +252,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.extend is not None and args.resume is not None:
         raise ConfigError("--extend copies a run and --resume continues one: give one of them")
+    if args.role != "both" and args.extend is not None:
+        raise ConfigError("--extend runs in one process (--role both)")
     if args.role == "split":
         from mori.pipeline import split_train
 
-        if args.extend is not None:
-            raise ConfigError("--extend runs in one process (--role both)")
         resumed = args.resume is not None
         config = pipeline.load_run(args.resume) if resumed else resolve_train_config(args)
         report = split_train.train_split(
@@ -265,8 +265,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     elif args.role != "both":
         from mori.pipeline import split_train
 
-        if args.extend is not None:
-            raise ConfigError("--extend runs in one process (--role both)")
         if args.resume is not None and args.role == "actor":
             raise ConfigError("--resume continues a learner; an actor starts afresh")
         resumed = args.resume is not None

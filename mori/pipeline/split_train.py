@@ -167,7 +167,7 @@ def run_actor(
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
                 first = client.wait_params(wait_s)
                 bar = progress_bar(r.env_steps, 0, progress)
-                steps, train_s, waited_s = 0, 0.0, 0.0
+                steps, train_s = 0, 0.0
                 episode = int(first.stats.get("episodes", 0))
                 lcfg = config.learner_config()
                 next_eval = r.eval_every
@@ -196,7 +196,7 @@ def run_actor(
                     # At most max_update_lag updates behind the ratio: a slower learner slows
                     # the actor down instead of training on parameters ever further behind.
                     due = first.updates + (steps * lcfg.updates_per_step) - lcfg.max_update_lag
-                    waited_s += client.wait_for_updates(due, wait_s)
+                    waited_s = client.wait_for_updates(due, wait_s)
                     wall = time.perf_counter() - t0
                     train_s += wall
                     metrics.write_episode(
@@ -290,9 +290,8 @@ def train_split(
         report = run_actor(
             config, port, run_dir, progress=progress, learner_alive=lambda: child.poll() is None
         )
-        code = child.wait(timeout=120)
-        if code != 0:
-            raise ConfigError(f"the learner exited with {code}; see {run_dir / 'learner.log'}")
+        if child.wait(timeout=120) != 0:
+            raise DriverError("the learner has stopped")
         return report
     except BaseException as exc:
         code = child.poll()
