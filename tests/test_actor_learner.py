@@ -39,11 +39,11 @@ def _episode(steps=4) -> EpisodeResult:
 
 def test_an_episode_crosses_the_wire_intact_and_bad_ones_are_refused():
     result = _episode()
-    data = episode_message(7, 3, result).encode()
-    # head 20 bytes; 4 steps of (2 x 5 + 3 + 1) f32 and 4 x 3 flag bytes
-    assert len(data) == 20 + 4 * 4 * 14 + 12
+    data = episode_message(7, 3, result, incarnation=2**64 - 5).encode()
+    # head 28 bytes; 4 steps of (2 x 5 + 3 + 1) f32 and 4 x 3 flag bytes
+    assert len(data) == 28 + 4 * 4 * 14 + 12
     msg = EpisodeMsg.decode(data, OBS, ACT)
-    assert (msg.actor, msg.seq, msg.success) == (7, 3, True)
+    assert (msg.actor, msg.incarnation, msg.seq, msg.success) == (7, 2**64 - 5, 3, True)
     for a, b in zip(episode_transitions(msg), result.transitions, strict=True):
         np.testing.assert_array_equal(a.obs, b.obs)
         np.testing.assert_array_equal(a.next_obs, b.next_obs)
@@ -117,9 +117,10 @@ def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_p
     # Every step the actor ran reached the learner, and was learned from at 1 update a step.
     assert sent >= 60 and learned["env_steps"] == sent == learned["replay"]
     assert learned["updates"] == sent and learned["episodes"] == len(episodes)
-    # The actor never ran ahead of the ratio by more than the lag: after each episode it
-    # waited for parameters carrying at least (its steps - lag) updates.
-    for m in episodes:
+    # The actor never ran ahead of the ratio by more than the lag: after each episode but the
+    # last (after which it acts no more) it waited for parameters carrying at least (its
+    # steps - lag) updates.
+    for m in episodes[:-1]:
         assert m["updates"] >= m["env_steps"] - LAG
     assert learned["refused"] == {"malformed": 0, "version": 0, "nonfinite": 0, "range": 0}
     # The human's corrections joined D_demo on the learner's side.

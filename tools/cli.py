@@ -254,6 +254,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("--extend copies a run and --resume continues one: give one of them")
     if args.role != "both" and args.extend is not None:
         raise ConfigError("--extend runs in one process (--role both)")
+    if args.actor_id != 1 and args.role != "actor":
+        raise ConfigError("--actor-id names an actor (--role actor)")
     if args.role == "split":
         from mori.pipeline import split_train
 
@@ -278,7 +280,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 progress=not args.json,
             )
         else:
-            report = split_train.run_actor(config, args.learner_port, progress=not args.json)
+            report = split_train.run_actor(
+                config, args.learner_port, progress=not args.json, actor_id=args.actor_id
+            )
     elif args.resume is not None:
         config = pipeline.load_run(args.resume)
         report = pipeline.train(config, args.resume, resume=True, progress=not args.json)
@@ -588,6 +592,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=7450,
         help="learner / actor: the learner listens on tcp/127.0.0.1:PORT",
+    )
+    tr.add_argument(
+        "--actor-id",
+        type=int,
+        default=1,
+        help="actor: this actor's id among the learner's actors (1, the default, evaluates "
+        "and writes the run's report; the others only act)",
     )
     tr.add_argument("--env-steps", type=int, default=None, help="Stage II environment steps")
     tr.add_argument(

@@ -437,10 +437,11 @@ class SceneResetMsg:
 
 # -- actor <-> learner (see mori/learning/actor_learner.py for the key expressions) --
 
-LEARNER_VERSION = 2
-"""2: an episode no longer carries the policy's proposals (no learner reads them)."""
+LEARNER_VERSION = 3
+"""2: an episode no longer carries the policy's proposals (no learner reads them); 3: an
+episode names its actor's incarnation (a restarted actor numbers its episodes from 1 again)."""
 EPISODE_MAGIC, PARAMS_MAGIC = 0x454C, 0x504C  # "LE", "LP"
-_EPISODE_HEAD = struct.Struct("<HBBIIIHH")
+_EPISODE_HEAD = struct.Struct("<HBBIQIIHH")
 _PARAMS_HEAD = struct.Struct("<HBBQQI")
 PARAMS_FINAL = 0x01
 
@@ -449,13 +450,15 @@ PARAMS_FINAL = 0x01
 class EpisodeMsg:
     """Actor -> learner: one finished episode, every step as the learner stores it.
 
-    Layout: a head (magic, version, success, actor id, seq, steps T, obs_dim O, action_dim A)
+    Layout: a head (magic, version, success, actor id u32, incarnation u64, seq u32, steps T,
+    obs_dim O, action_dim A)
     then, little-endian and in this order: obs (T, O) f32, next_obs (T, O) f32, action (T, A)
     f32, reward (T,) f32, done (T,) u8, intervened (T,) u8, expert (T,) i8.
     """
 
     actor: int
     seq: int
+    """Numbers an incarnation's episodes from 1: (actor, incarnation, seq) is unique."""
     success: bool
     obs: np.ndarray
     next_obs: np.ndarray
@@ -464,6 +467,9 @@ class EpisodeMsg:
     done: np.ndarray
     intervened: np.ndarray
     expert: np.ndarray
+    incarnation: int = 0
+    """A random id of the actor process's life: a restarted actor's episodes are new ones,
+    not replays of the episodes it sent before."""
 
     _FLOATS = ("obs", "next_obs", "action", "reward")
     _BYTES = (("done", "<u1"), ("intervened", "<u1"), ("expert", "<i1"))
@@ -472,7 +478,15 @@ class EpisodeMsg:
         t, o = self.obs.shape
         a = self.action.shape[1]
         head = _EPISODE_HEAD.pack(
-            EPISODE_MAGIC, LEARNER_VERSION, int(self.success), self.actor, self.seq, t, o, a
+            EPISODE_MAGIC,
+            LEARNER_VERSION,
+            int(self.success),
+            self.actor,
+            self.incarnation,
+            self.seq,
+            t,
+            o,
+            a,
         )
         parts = [np.ascontiguousarray(getattr(self, k), "<f4").tobytes() for k in self._FLOATS]
         parts += [np.ascontiguousarray(getattr(self, k), dt).tobytes() for k, dt in self._BYTES]
@@ -484,7 +498,7 @@ class EpisodeMsg:
         expert codes other than -1 (human), 0 (BC) and 1 (RL)."""
         if len(data) < _EPISODE_HEAD.size:
             raise DecodeError("malformed", f"episode: {len(data)} bytes")
-        magic, version, success, actor, seq, t, o, a = _EPISODE_HEAD.unpack_from(data)
+        magic, version, success, actor, incarnation, seq, t, o, a = _EPISODE_HEAD.unpack_from(data)
         if magic != EPISODE_MAGIC or success > 1:
             raise DecodeError("malformed", f"episode: magic {magic:#06x}")
         if version != LEARNER_VERSION:
@@ -515,7 +529,7 @@ class EpisodeMsg:
         for k in ("done", "intervened"):
             fields[k] = fields[k].astype(bool)
         fields["expert"] = fields["expert"].astype(np.int8)
-        return EpisodeMsg(actor, seq, bool(success), **fields)
+        return EpisodeMsg(actor, seq, bool(success), **fields, incarnation=incarnation)
 
 
 @dataclass(frozen=True)

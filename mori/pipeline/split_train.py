@@ -21,9 +21,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError, DriverError
-from mori.learning.actor_learner import ActorClient, LearnerService
+from mori.learning.actor_learner import ActorClient, LearnerService, source_name
 from mori.learning.episode_log import EpisodeLog, episode_log_path
 from mori.learning.learner import MoRILearner, training_episode_seed
 from mori.net.codec import EpisodeMsg
@@ -68,10 +70,13 @@ def serve_learner(
     progress: bool = True,
     name: str = "mori",
     stop_when: Callable[[], bool] | None = None,
+    drain_s: float = 600.0,
 ) -> dict:
-    """The learner process: Stage I, then Stage II on the episodes actors send; listens on
-    tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine). ``stop_when``, asked
-    while no update is due, ends Stage II early (checkpoint saved, final parameters sent)."""
+    """The learner process: Stage I, then Stage II on the episodes any number of actors send;
+    listens on tcp/127.0.0.1:``port`` (``run.zenoh_config`` for another machine). Once the
+    budget is reached it waits (at most ``drain_s``) for the live actors' last episodes, then
+    sends its final parameters. ``stop_when``, asked while no update is due, ends Stage II
+    early (checkpoint saved, final parameters sent)."""
     check_buildable(config)
     r = config.run
     run_dir = prepare_run_dir(config, run_dir, resume)
@@ -89,10 +94,12 @@ def serve_learner(
         service = LearnerService(learner, session, name)
         service.publish()
         bar = progress_bar(r.env_steps, min(r.env_steps, learner.counters["env_steps"]), progress)
-        pending, last_publish = 0, time.monotonic()
-        while learner.counters["env_steps"] < r.env_steps or pending > 0:
-            for msg in service.poll():
-                pending += service.ingest(msg)
+        last_publish = time.monotonic()
+        drain_deadline = None
+        while True:
+            received = service.poll()
+            for msg in received:
+                service.ingest(msg)
                 learner.save(ckpt_dir)
                 metrics.write_episode(
                     episode=learner.counters["episodes"] - 1,
@@ -101,26 +108,37 @@ def serve_learner(
                     **_episode_metrics(msg),
                     **learner.buffers.ratios(),
                     actor=msg.actor,
+                    source=source_name(msg.actor, msg.incarnation),
+                    seq=msg.seq,
                     learner=learner.last_update,
                 )
                 bar.update(min(len(msg.reward), max(0, r.env_steps - bar.n)))
-            if pending > 0:
-                n = min(pending, UPDATE_CHUNK)
-                learner.update(n)
-                pending -= n
+            if service.pending > 0:
+                service.update(min(service.pending, UPDATE_CHUNK))
                 service.publish()
                 last_publish = time.monotonic()
-            else:
-                if stop_when is not None and stop_when():
+                continue
+            if received:  # nothing due for them (a ratio below 1): say they were taken in
+                service.publish()
+                last_publish = time.monotonic()
+            if learner.counters["env_steps"] >= r.env_steps:
+                # The budget is spent: end once every live actor has sent its last episode
+                # and left (a killed one's token goes with it), or after drain_s.
+                now = time.monotonic()
+                drain_deadline = drain_deadline or now + drain_s
+                if not service.live or now > drain_deadline:
                     break
-                if time.monotonic() - last_publish > 1.0:
-                    service.publish()  # an actor that joins late gets parameters too
-                    last_publish = time.monotonic()
-                time.sleep(0.005)
+            if stop_when is not None and stop_when():
+                break
+            if time.monotonic() - last_publish > 1.0:
+                service.publish()  # an actor that joins late gets parameters too
+                last_publish = time.monotonic()
+            time.sleep(0.005)
         bar.close()
         learner.save(ckpt_dir)
         service.publish(final=True)
         summary = {"run": str(run_dir), **service.stats(), "replayed": service.replayed}
+        summary.pop("sources")
         (run_dir / "learner.json").write_text(json.dumps(summary, indent=2))
         # The final parameters must reach the actor before this session closes.
         time.sleep(1.0)
@@ -132,6 +150,14 @@ def serve_learner(
         env.close()
 
 
+def fleet_episode_seed(run_seed: int, actor: int, episode: int) -> int:
+    """The scene seed of actor ``actor``'s ``episode``-th training episode: actor 1's are the
+    single process's (:func:`training_episode_seed`), every other actor's its own."""
+    if actor == 1:
+        return training_episode_seed(run_seed, episode)
+    return int(np.random.SeedSequence([run_seed, actor, episode]).generate_state(1)[0])
+
+
 def run_actor(
     config: TrainConfig,
     port: int,
@@ -141,15 +167,20 @@ def run_actor(
     name: str = "mori",
     wait_s: float = 3600.0,
     learner_alive: Callable[[], bool] | None = None,
+    actor_id: int = 1,
+    evaluate_policy: bool | None = None,
 ) -> dict:
-    """The actor process: Stage II episodes with the human, sent to the learner at
-    tcp/127.0.0.1:``port``; periodic and final evaluation with the learner's parameters.
-    ``wait_s`` bounds the wait for the learner's first (after its Stage I) and final
-    parameters; ``learner_alive`` (a learner process this one started) ends every wait as
-    soon as it says False. Episodes are seeded on from the learner's count (a resumed learner
-    gets the scenes it has not seen)."""
+    """An actor process: Stage II episodes with the human, sent to the learner at
+    tcp/127.0.0.1:``port`` until the learner's budget is spent; beside any number of other
+    actors (``actor_id`` names this one). The evaluating actor (``evaluate_policy``; by
+    default actor 1) runs the periodic and final evaluations with the learner's parameters
+    and writes the run's report; the others report their own episodes. ``wait_s`` bounds the
+    wait for the learner's first (after its Stage I) and final parameters; ``learner_alive``
+    (a learner process this one started) ends every wait as soon as it says False. Episodes
+    are numbered on from the learner's count (a restarted actor gets scenes it has not run)."""
     check_buildable(config)
     r = config.run
+    evaluating = actor_id == 1 if evaluate_policy is None else evaluate_policy
     run_dir = prepare_run_dir(config, run_dir, run_dir is not None and run_dir.exists())
     metrics = Metrics(run_dir / "metrics.jsonl")
     force = config.algorithm.forced_expert
@@ -159,20 +190,21 @@ def run_actor(
     try:
         with simulated_setup(config, human=r.human) as env:
             learner = MoRILearner(env, config.learner_config())
-            client = ActorClient(learner, session, name)
+            client = ActorClient(learner, session, name, actor=actor_id)
             if learner_alive is not None:
                 client.learner_alive = learner_alive
             try:
                 if not client.wait_for_learner(wait_s):
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
                 first = client.wait_params(wait_s)
-                bar = progress_bar(r.env_steps, 0, progress)
-                steps, train_s = 0, 0.0
+                bar = progress_bar(r.env_steps, min(r.env_steps, first.env_steps), progress)
+                steps, train_s, successes = 0, 0.0, 0
                 episode = int(first.stats.get("episodes", 0))
                 lcfg = config.learner_config()
-                next_eval = r.eval_every
-                # The learner's total is the one that counts (a resumed learner needs fewer).
-                while first.env_steps + steps < r.env_steps and not client.params.final:
+                # Evaluations at the learner's step counts (all actors' steps, a resumed
+                # learner's included), as the single process's are.
+                next_eval = (first.env_steps // r.eval_every + 1) * r.eval_every
+                while client.learner_env_steps() < r.env_steps and not client.params.final:
                     t0 = time.perf_counter()
                     log = (
                         EpisodeLog(episode_log_path(run_dir / "logs", episode))
@@ -183,7 +215,7 @@ def run_actor(
                         result = learner.run_episode(
                             train=False,
                             deterministic=False,
-                            seed=training_episode_seed(r.seed, episode),
+                            seed=fleet_episode_seed(r.seed, actor_id, episode),
                             force_expert=force,
                             log=log,
                             on_step=lambda _: client.poll_params(),
@@ -193,15 +225,21 @@ def run_actor(
                             log.close()
                     client.send(result)
                     steps += result.length
-                    # At most max_update_lag updates behind the ratio: a slower learner slows
-                    # the actor down instead of training on parameters ever further behind.
-                    due = first.updates + (steps * lcfg.updates_per_step) - lcfg.max_update_lag
-                    waited_s = client.wait_for_updates(due, wait_s)
+                    successes += int(result.success)
+                    waited_s = 0.0
+                    learned = client.learner_env_steps()
+                    if learned >= r.env_steps:
+                        client.leave()  # the budget is spent: the learner need not wait
+                    else:
+                        # At most max_update_lag updates behind the ratio: a slower learner
+                        # slows its actors down instead of training on ever older parameters.
+                        waited_s = client.wait_for_learner_to_catch_up(lcfg.max_update_lag, wait_s)
                     wall = time.perf_counter() - t0
                     train_s += wall
                     metrics.write_episode(
                         episode=episode,
-                        env_steps=steps,
+                        env_steps=learned,
+                        actor_steps=steps,
                         success=result.success,
                         length=result.length,
                         interventions=result.interventions,
@@ -213,31 +251,55 @@ def run_actor(
                         auto_success_ratio=client.params.stats.get("auto_success_ratio", 0.0),
                         wall_s=wall,
                         waited_s=waited_s,
+                        actor=actor_id,
+                        source=client.source,
+                        seq=client.seq,
                     )
                     episode += 1
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))
-                    if steps >= next_eval and steps < r.env_steps:
+                    if evaluating and next_eval <= learned < r.env_steps:
                         ev = evaluate(learner, env, r.eval_episodes, force)
-                        metrics.write("eval", env_steps=steps, **ev)
-                        next_eval += r.eval_every
+                        metrics.write("eval", env_steps=learned, **ev)
+                        next_eval = (learned // r.eval_every + 1) * r.eval_every
+                client.leave()
                 bar.close()
                 final = client.wait_params(wait_s, final=True)
-                report = final_report(
-                    learner,
-                    env,
-                    config,
-                    metrics,
-                    train_s,
-                    learner_stats=final.stats,
-                    progress=progress,
-                )
+                if evaluating:
+                    report = final_report(
+                        learner,
+                        env,
+                        config,
+                        metrics,
+                        train_s,
+                        learner_stats=final.stats,
+                        progress=progress,
+                    )
+                else:
+                    report = {
+                        "task": r.task,
+                        "algo": r.algo,
+                        "seed": r.seed,
+                        "env_steps": final.stats["env_steps"],
+                        "episodes": final.stats["episodes"],
+                        "updates": final.stats["updates"],
+                        "train_s": train_s,
+                    }
+                report["actor"] = {
+                    "id": actor_id,
+                    "source": client.source,
+                    "episodes": client.seq,
+                    "env_steps": steps,
+                    "successes": successes,
+                }
+                report["actors"] = final.stats.get("actors", {})
             finally:
                 client.close()
     finally:
         session.close()
     report["params_refused"] = client.refused
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
-    plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
+    if evaluating:
+        plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
 
 
