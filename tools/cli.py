@@ -143,6 +143,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             split=args.split,
             seed=args.seed,
         )
+    elif args.what == "fleet":
+        from mori.tools import bench_fleet
+
+        result = bench_fleet.run(
+            actors=tuple(args.actors), task=args.task, steps=args.stage2_steps, seed=args.seed
+        )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
 
@@ -474,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure a part of the stack")
     bench.add_argument(
         "what",
-        choices=["control", "learner", "env", "train", "intervention", "node"],
+        choices=["control", "learner", "env", "train", "fleet", "intervention", "node"],
         help="which part to measure",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -508,7 +514,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="env: also run this many seeded episodes of the task's scripted expert",
     )
     bench.add_argument(
-        "--stage2-steps", type=int, default=2000, help="train: Stage II steps of the preset"
+        "--stage2-steps",
+        type=int,
+        default=2000,
+        help="train, fleet: Stage II steps of the preset",
+    )
+    bench.add_argument(
+        "--actors",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3],
+        help="fleet: the actor counts to measure, one learner each",
     )
     bench.add_argument(
         "--overlap",
