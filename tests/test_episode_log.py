@@ -92,10 +92,12 @@ def test_what_is_logged_is_what_is_read_back_on_every_topic(tmp_path):
 
 
 def test_the_golden_file_pins_the_format(tmp_path):
-    """The committed file was written by this code at format v1; it must read the same."""
+    """The committed file was written by this code at format v1; it must read the same. (Topics
+    added since, /mori/arm and the cameras', are not in it: an addition, not a change.)"""
     write_episode(tmp_path / "new.mcap")
     golden, new = read_log(GOLDEN), read_log(tmp_path / "new.mcap")
-    for topic in SCHEMAS:
+    old_topics = [t for t in SCHEMAS if t != "/mori/arm"]
+    for topic in old_topics:
         a, b = golden[topic], new[topic]
         if topic == "/mori/tcp":  # wall-clock stamps differ
             a = [m["pose"] for m in a]
@@ -106,7 +108,7 @@ def test_the_golden_file_pins_the_format(tmp_path):
     with open(GOLDEN, "rb") as f:
         summary = make_reader(f).get_summary()
     names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-    assert names == {t: s[0] for t, s in SCHEMAS.items()}
+    assert names == {t: SCHEMAS[t][0] for t in old_topics}
 
 
 WRITER = textwrap.dedent(

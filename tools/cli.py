@@ -461,6 +461,12 @@ TASK_NAMES = ("drawer", "sockets", "towel_box", "towel_fold")
 TASK_HELP = ", ".join(TASK_NAMES)
 
 
+LIVE_HELP = (
+    "serve a live Foxglove view of every episode on ws://127.0.0.1:PORT (0: a free port; "
+    "docs/logs.md)"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mori", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -621,6 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget", type=float, default=None, help="scale demos, iterations and steps, (0, 1]"
     )
     tr.add_argument("--no-human", action="store_true", help="no simulated interventions")
+    tr.add_argument("--live", type=int, default=None, metavar="PORT", help=LIVE_HELP)
     tr.add_argument("--runs-dir", type=Path, default=None, help="where run folders go")
     tr.add_argument("--resume", type=Path, default=None, help="continue this run folder")
     tr.add_argument(
@@ -635,6 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="success rate and the paper's ratios of a run")
     ev.add_argument("run", type=Path, help="a run folder")
+    ev.add_argument("--live", type=int, default=None, metavar="PORT", help=LIVE_HELP)
     ev.add_argument(
         "--episodes",
         type=int,
@@ -818,7 +826,15 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        from mori.net import live_view
+
+        with live_view.serving(getattr(args, "live", None)) as view:
+            if view is not None:
+                print(
+                    f"live view: ws://127.0.0.1:{view.port} (Foxglove: Open connection)",
+                    file=sys.stderr,
+                )
+            return int(args.func(args) or 0)
     except MoriError as exc:  # a clear message, not a traceback, for what the user can fix
         print(f"mori {args.command}: error: {exc}", file=sys.stderr)
         return 2

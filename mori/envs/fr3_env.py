@@ -251,6 +251,10 @@ class Fr3Env(gym.Env):
         """The environment's time: the simulated time, s."""
         return float(self.driver.data.time)
 
+    def joint_positions(self) -> np.ndarray:
+        """The arm's measured joint positions, rad (7,)."""
+        return self.driver.read().q.copy()
+
     # -- helpers --
 
     def set_telemetry(self, sink: Callable[[dict], None] | None, every: int = 10) -> None:

@@ -174,6 +174,10 @@ class ZenohFr3Env(gym.Env):
         """The node's time, s (simulated time on a simulated node)."""
         return 0.0 if self.arm.state is None else float(self.arm.state.time)
 
+    def joint_positions(self) -> np.ndarray | None:
+        """The arm's joint positions in the node's newest state, rad (7,); None before one."""
+        return None if self.arm.state is None else np.array(self.arm.state.q, float)
+
     def close(self) -> None:
         arm = getattr(self, "arm", None)
         if arm is not None:

@@ -12,7 +12,8 @@ Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
   ``tcp_quat`` (xyzw), ``gripper_width``, ``object``, ``action`` (executed, env units),
   ``proposal`` (the policy's), ``expert`` ("bc", "rl" or "human"), ``w_bc``, ``w_rl``,
   ``sigma_bc``, ``sigma_rl``, ``q_bc``, ``q_rl`` (the critic's clipped double-Q of each
-  expert's action), ``reward``, ``intervened``;
+  expert's action), ``reward``, ``intervened``, ``q`` (the joint positions after the step,
+  where the environment gives them; null otherwise);
 - ``/mori/switch``: ``from``, ``to``, ``step``, ``tcp_before``, ``tcp_after``: the policy's
   acting expert changed between two consecutive autonomous steps; positions around the step the
   new expert acted;
@@ -21,11 +22,22 @@ Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
   or stream_lost), ``step``, ``tcp_pos``;
 - ``/mori/control``: decimated 1 kHz telemetry ``t``, ``p_ref``, ``p_meas``, ``tau``, ``qp``;
 - ``/mori/tcp``: the TCP pose as ``foxglove.PoseInFrame`` (frame ``fr3_link0``), so Foxglove
-  draws the arm's path.
+  draws the arm's path;
+- ``/mori/arm``: where the environment gives its joint positions (``q`` in ``/mori/step``),
+  the arm as ``foxglove.SceneUpdate``: a line through the joint origins (Pinocchio's forward
+  kinematics of the project's FR3 model) to the TCP, a sphere at each joint;
+- ``/mori/camera/<name>``: with cameras, every ``camera_every``-th step's frame as
+  ``foxglove.CompressedImage`` (JPEG, base64 in the JSON).
+
+A live view (:mod:`mori.net.live_view`) serves the same topics and schemas over Foxglove's
+WebSocket protocol, so a recording and a running arm look alike.
 """
 
 from __future__ import annotations
 
+import base64
+import functools
+import io
 import json
 import queue
 import struct
@@ -73,6 +85,7 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
                 **{k: _NUM for k in ("w_bc", "w_rl", "sigma_bc", "sigma_rl", "q_bc", "q_rl")},
                 "reward": _NUM,
                 "intervened": {"type": "boolean"},
+                "q": {"type": ["array", "null"], "items": {"type": "number"}},
             },
         },
     ),
@@ -134,7 +147,142 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
             },
         },
     ),
+    "/mori/arm": (
+        "foxglove.SceneUpdate",
+        {
+            "type": "object",
+            "properties": {
+                "deletions": {"type": "array"},
+                "entities": {"type": "array", "items": {"type": "object"}},
+            },
+        },
+    ),
 }
+CAMERA_TOPIC = "/mori/camera/"
+CAMERA_SCHEMA = (
+    "foxglove.CompressedImage",
+    {
+        "type": "object",
+        "properties": {
+            "timestamp": {"type": "object"},
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+)
+
+
+def schema_of(topic: str) -> tuple[str, dict]:
+    """(schema name, JSON schema) of a log topic; a :class:`KeyError` for an unknown one."""
+    if topic.startswith(CAMERA_TOPIC) and len(topic) > len(CAMERA_TOPIC):
+        return CAMERA_SCHEMA
+    if topic not in SCHEMAS:
+        raise KeyError(f"unknown topic {topic!r}; known: {sorted(SCHEMAS)}, {CAMERA_TOPIC}<name>")
+    return SCHEMAS[topic]
+
+
+def encode_message(message: dict) -> bytes:
+    """A log message as its JSON bytes (the format version added)."""
+    return json.dumps({"v": FORMAT_VERSION, **_plain(message)}).encode()
+
+
+def _stamp(t: int) -> dict:
+    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+
+
+def pose_message(p: np.ndarray, quat_xyzw: np.ndarray, t: int) -> dict:
+    """The TCP pose as a ``foxglove.PoseInFrame`` in the arm's base frame."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return {
+        "timestamp": _stamp(t),
+        "frame_id": BASE_FRAME,
+        "pose": {
+            "position": dict(zip("xyz", (float(v) for v in p), strict=True)),
+            "orientation": {"x": x, "y": y, "z": z, "w": w},
+        },
+    }
+
+
+def _point(v) -> dict:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+_IDENTITY = {"position": _point((0, 0, 0)), "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}
+ARM_COLOR = {"r": 0.85, "g": 0.85, "b": 0.88, "a": 1.0}
+JOINT_COLOR = {"r": 0.2, "g": 0.2, "b": 0.22, "a": 1.0}
+
+
+def arm_scene(points: np.ndarray, t: int) -> dict:
+    """The arm drawn through ``points`` (joint origins then the TCP, (N, 3), base frame) as a
+    ``foxglove.SceneUpdate`` replacing the entity ``fr3``."""
+    spheres = [
+        {"pose": {**_IDENTITY, "position": _point(p)}, "size": _point((0.09, 0.09, 0.09)),
+         "color": JOINT_COLOR}
+        for p in points[:-1]
+    ]  # fmt: skip
+    line = {
+        "type": 0,  # LINE_STRIP
+        "pose": _IDENTITY,
+        "thickness": 0.07,
+        "scale_invariant": False,
+        "points": [_point(p) for p in points],
+        "color": ARM_COLOR,
+        "colors": [],
+        "indices": [],
+    }
+    entity = {
+        "timestamp": _stamp(t),
+        "frame_id": BASE_FRAME,
+        "id": "fr3",
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
+        "metadata": [],
+        "arrows": [],
+        "cubes": [],
+        "spheres": spheres,
+        "cylinders": [],
+        "lines": [line],
+        "triangles": [],
+        "texts": [],
+        "models": [],
+    }
+    return {"deletions": [], "entities": [entity]}
+
+
+def jpeg_image(name: str, frame: np.ndarray, t: int, quality: int = 80) -> dict:
+    """An (H, W, 3) uint8 camera frame as a ``foxglove.CompressedImage`` (JPEG)."""
+    from PIL import Image  # matplotlib's dependency; only camera runs need it
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(frame, np.uint8)).save(buf, "JPEG", quality=quality)
+    return {
+        "timestamp": _stamp(t),
+        "frame_id": name,
+        "data": base64.b64encode(buf.getvalue()).decode(),
+        "format": "jpeg",
+    }
+
+
+class ArmDrawing:
+    """Joint origins and TCP of the project's FR3 model at a configuration (for ``/mori/arm``)."""
+
+    def __init__(self) -> None:
+        import pinocchio as pin
+
+        from mori.control.model import Fr3Model
+
+        self._pin = pin
+        self._fr3 = Fr3Model()
+
+    def points(self, q: np.ndarray) -> np.ndarray:
+        pin, m = self._pin, self._fr3
+        q = np.asarray(q, float)
+        pin.forwardKinematics(m.model, m.data, q)
+        pin.updateFramePlacement(m.model, m.data, m.tcp_frame_id)
+        joints = [m.data.oMi[i].translation for i in range(1, m.model.njoints)]
+        base = np.zeros(3)
+        return np.array([base, *joints, m.data.oMf[m.tcp_frame_id].translation])
 
 
 def _plain(value: Any) -> Any:
@@ -180,13 +328,10 @@ class EpisodeLog:
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="mori", library=f"mori episode log v{FORMAT_VERSION}")
         self._channels: dict[str, int] = {}
-        for topic, (name, schema) in SCHEMAS.items():
-            sid = self._writer.register_schema(
-                name=name, encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=sid
-            )
+        """Topic -> channel id; the writer thread's once it runs."""
+        for topic in SCHEMAS:
+            self._register(topic)
+        self._topics = set(SCHEMAS)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._flush_s = flush_s
         self._seq = 0
@@ -194,29 +339,29 @@ class EpisodeLog:
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
+    def _register(self, topic: str) -> int:
+        """The topic's channel in the file (in __init__, or in the writer thread)."""
+        name, schema = schema_of(topic)
+        sid = self._writer.register_schema(
+            name=name, encoding="jsonschema", data=json.dumps(schema).encode()
+        )
+        self._channels[topic] = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=sid
+        )
+        return self._channels[topic]
+
     def write(self, topic: str, message: dict, *, log_time_ns: int | None = None) -> None:
-        """Enqueue one message (cheap: JSON encoding happens here, compression in the thread)."""
-        if topic not in self._channels:
-            raise KeyError(f"unknown topic {topic!r}; known: {sorted(self._channels)}")
-        payload = json.dumps({"v": FORMAT_VERSION, **_plain(message)}).encode()
+        """Enqueue one message (cheap: JSON encoding happens here, compression in the thread).
+        An unknown topic is a :class:`KeyError`, and nothing is written."""
+        if topic not in self._topics:
+            schema_of(topic)
+            self._topics.add(topic)
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self._queue.put((self._channels[topic], t, payload))
+        self._queue.put((topic, t, encode_message(message)))
 
     def pose(self, p: np.ndarray, quat_xyzw: np.ndarray, *, log_time_ns: int | None = None):
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        x, y, z, w = (float(v) for v in quat_xyzw)
-        self.write(
-            "/mori/tcp",
-            {
-                "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
-                "frame_id": BASE_FRAME,
-                "pose": {
-                    "position": dict(zip("xyz", (float(v) for v in p), strict=True)),
-                    "orientation": {"x": x, "y": y, "z": z, "w": w},
-                },
-            },
-            log_time_ns=t,
-        )
+        self.write("/mori/tcp", pose_message(p, quat_xyzw, t), log_time_ns=t)
 
     def _run(self) -> None:
         # Flush on a deadline, not on a poll: a message waits at most flush_s to reach the disk.
@@ -229,7 +374,10 @@ class EpisodeLog:
             if item is None:
                 break
             if item:
-                channel, t, payload = item
+                topic, t, payload = item
+                channel = self._channels.get(topic)
+                if channel is None:
+                    channel = self._register(topic)
                 self._writer.add_message(
                     channel_id=channel, log_time=t, publish_time=t, data=payload, sequence=self._seq
                 )
@@ -284,11 +432,19 @@ def read_log(path: Path) -> dict[str, list[dict]]:
 EXPERT_NAMES = {-1: "human", 0: "bc", 1: "rl"}
 
 
-class EpisodeRecorder:
-    """Turns the steps of one episode into log messages: steps, switches, interventions."""
+@functools.lru_cache(maxsize=1)
+def arm_drawing() -> ArmDrawing:
+    return ArmDrawing()
 
-    def __init__(self, log: EpisodeLog) -> None:
+
+class EpisodeRecorder:
+    """Turns the steps of one episode into log messages: steps, switches, interventions, the
+    arm and the camera frames. ``log`` is anything with :class:`EpisodeLog`'s ``write`` and
+    ``pose`` (a live view, or both: :class:`mori.net.live_view.Tee`)."""
+
+    def __init__(self, log, *, camera_every: int = 5) -> None:
         self.log = log
+        self.camera_every = camera_every
         self.steps = 0
         self._last_expert: str | None = None
         self._intervening = False
@@ -336,7 +492,16 @@ class EpisodeRecorder:
         self.log.write(
             "/mori/step", {"step": step, "tcp_pos": tcp, "tcp_quat": quat, **extra, **record}
         )
-        self.log.pose(tcp_next, quat_next)
+        t = time.time_ns()
+        self.log.pose(tcp_next, quat_next, log_time_ns=t)
+        if record.get("q") is not None:
+            points = arm_drawing().points(record["q"])
+            self.log.write("/mori/arm", arm_scene(points, t), log_time_ns=t)
+        if isinstance(obs, dict) and self.camera_every and step % self.camera_every == 0:
+            for key, frame in obs.items():
+                if key.startswith("image_"):
+                    name = key[len("image_") :]
+                    self.log.write(CAMERA_TOPIC + name, jpeg_image(name, frame, t), log_time_ns=t)
         self.steps += 1
 
     def end(self, **summary: Any) -> None:

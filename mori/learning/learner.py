@@ -322,6 +322,11 @@ class MoRILearner:
         the environment's episodes are added)."""
         self.last_update: dict[str, float] = {}
         """The losses and gate statistics of the latest Stage II update (for the metrics file)."""
+        from mori.net import live_view
+
+        self.live = live_view.current()
+        """A :class:`mori.net.live_view.LiveView` every episode's steps also go to (the
+        process's, `--live PORT`), or None."""
 
     # -- data --
 
@@ -490,6 +495,11 @@ class MoRILearner:
         obs, _ = self.env.reset(seed=seed)
         recorder = None
         telemetry = getattr(self.env.unwrapped, "set_telemetry", None)
+        joints = getattr(self.env.unwrapped, "joint_positions", None)
+        if self.live is not None:
+            from mori.net.live_view import Tee
+
+            log = self.live if log is None else Tee(log, self.live)
         if log is not None:
             recorder = EpisodeRecorder(log)
             if telemetry is not None and self.config.control_log_every:
@@ -554,6 +564,8 @@ class MoRILearner:
                         "q_rl": float(out.q_rl),
                         "reward": float(reward),
                         "intervened": human is not None,
+                        # after the step, with /mori/tcp: the arm as it now stands
+                        "q": None if joints is None else joints(),
                     },
                     info.get("intervention_event", ""),
                 )
