@@ -93,10 +93,11 @@ def test_what_is_logged_is_what_is_read_back_on_every_topic(tmp_path):
 
 def test_the_golden_file_pins_the_format(tmp_path):
     """The committed file was written by this code at format v1; it must read the same. (Topics
-    added since, /mori/arm and the cameras', are not in it: an addition, not a change.)"""
+    added since, /mori/arm, /mori/arm_state and the cameras', are not in it: an addition, not
+    a change.)"""
     write_episode(tmp_path / "new.mcap")
     golden, new = read_log(GOLDEN), read_log(tmp_path / "new.mcap")
-    old_topics = [t for t in SCHEMAS if t != "/mori/arm"]
+    old_topics = [t for t in SCHEMAS if t not in ("/mori/arm", "/mori/arm_state")]
     for topic in old_topics:
         a, b = golden[topic], new[topic]
         if topic == "/mori/tcp":  # wall-clock stamps differ

@@ -127,3 +127,58 @@ def test_the_live_view_listens_on_loopback_only():
     with live_view.serving(0), pytest.raises(ConfigError, match="already"):
         with live_view.serving(0):
             pass
+
+
+def test_mori_view_draws_an_arm_node_as_its_state_says(tmp_path):
+    """`mori view` beside a sim node (`mori node --backend sim`): what the client decodes is
+    the node's own published state, and the drawn arm ends at the node's TCP."""
+    import subprocess
+    import sys
+
+    import zenoh
+
+    from helpers import start_sim_node
+    from mori.net.codec import ArmStateMsg
+    from mori.net.zenoh_session import free_port, open_session
+    from mori.node.arm_node import arm_keys
+
+    node_port, view_port = free_port(), free_port()
+    node, line = start_sim_node("--task", "drawer", port=node_port)
+    viewer = None
+    try:
+        assert "serving" in line
+        viewer = subprocess.Popen(
+            [sys.executable, "-P", "-m", "mori.tools.cli", "view", "--arm",
+             f"zenoh://127.0.0.1:{node_port}/fr3", "--port", str(view_port), "--duration", "60"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )  # fmt: skip
+        assert f"ws://127.0.0.1:{view_port}" in viewer.stdout.readline()
+        client = FoxgloveClient(view_port)
+        # The node's state as another subscriber gets it, for reference.
+        session = open_session(connect=node_port)
+        states = session.declare_subscriber(arm_keys("fr3")["state"], zenoh.handlers.RingChannel(4))
+        deadline = time.monotonic() + 20
+        while len(client.messages("/mori/arm_state")) < 5:
+            assert time.monotonic() < deadline, "no arm state reached the client"
+            time.sleep(0.05)
+        sample = None
+        while sample is None:
+            sample = states.try_recv()
+            time.sleep(0.01)
+        reference = ArmStateMsg.decode(sample.payload.to_bytes())
+        client.close()
+        states.undeclare()
+        session.close()
+    finally:
+        for p in (viewer, node):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(timeout=10)
+    # The arm stands still (no client holds the node): every state the view sent is the node's.
+    state = client.messages("/mori/arm_state")[-1]
+    np.testing.assert_allclose(state["q"], reference.q, atol=1e-6)
+    arm = client.messages("/mori/arm")[-1]["entities"][0]
+    tip = arm["lines"][0]["points"][-1]
+    np.testing.assert_allclose([tip["x"], tip["y"], tip["z"]], reference.tcp_pos, atol=1e-3)
+    pose = client.messages("/mori/tcp")[-1]["pose"]["position"]
+    np.testing.assert_allclose([pose["x"], pose["y"], pose["z"]], reference.tcp_pos, atol=1e-9)

@@ -396,6 +396,25 @@ def node_canopen_gripper(args: argparse.Namespace):
         raise ConfigError(f"{exc}; --gripper none runs the arm without it") from exc
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from mori.tools import view
+
+    def ready(v) -> None:
+        print(f"live view of {args.arm}: ws://127.0.0.1:{v.port} (Foxglove: Open connection)")
+        sys.stdout.flush()
+
+    counts = view.run(
+        args.arm,
+        args.port,
+        hz=args.hz,
+        duration_s=args.duration,
+        zenoh_config=args.zenoh_config,
+        on_ready=ready,
+    )
+    print(json.dumps(counts))
+    return 0
+
+
 def _cmd_node(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -744,6 +763,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     nd.add_argument("--duration", type=float, default=None, help="stop after this many s")
     nd.set_defaults(func=_cmd_node)
+
+    vw = sub.add_parser("view", help="a live Foxglove view of an arm node, on 127.0.0.1")
+    vw.add_argument("--arm", default="zenoh://127.0.0.1:7447/fr3", help="the node's zenoh URL")
+    vw.add_argument("--port", type=int, default=8765, help="serve ws://127.0.0.1:PORT")
+    vw.add_argument("--hz", type=float, default=30.0, help="messages per second at most")
+    vw.add_argument("--duration", type=float, default=None, help="seconds (default: until ^C)")
+    vw.add_argument(
+        "--zenoh-config", default="", help="a Zenoh JSON5 file (an arm on another machine)"
+    )
+    vw.set_defaults(func=_cmd_view)
 
     rp = sub.add_parser("replay", help="re-execute a logged episode in the simulator")
     rp.add_argument("file", type=Path, help="an episode's .mcap log")

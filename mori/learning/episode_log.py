@@ -26,6 +26,8 @@ Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
 - ``/mori/arm``: where the environment gives its joint positions (``q`` in ``/mori/step``),
   the arm as ``foxglove.SceneUpdate``: a line through the joint origins (Pinocchio's forward
   kinematics of the project's FR3 model) to the TCP, a sphere at each joint;
+- ``/mori/arm_state``: an arm node's measured state (`mori view` only): ``t`` (node clock),
+  ``mode``, ``q``, ``dq``, ``tau``, ``tau_ext``, ``gripper_width``;
 - ``/mori/camera/<name>``: with cameras, every ``camera_every``-th step's frame as
   ``foxglove.CompressedImage`` (JPEG, base64 in the JSON).
 
@@ -144,6 +146,21 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
                         },
                     },
                 },
+            },
+        },
+    ),
+    "/mori/arm_state": (
+        "mori.ArmState",
+        {
+            "type": "object",
+            "properties": {
+                "t": _NUM,
+                "mode": {"type": "integer"},
+                "q": _VEC,
+                "dq": _VEC,
+                "tau": _VEC,
+                "tau_ext": _VEC,
+                "gripper_width": _NUM,
             },
         },
     ),
