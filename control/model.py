@@ -100,6 +100,18 @@ class Fr3Model:
             self.coriolis,
         )
 
+    def arm_points(self, q: np.ndarray | None = None) -> np.ndarray:
+        """(9, 3): the base, the seven joint origins and the TCP, base frame; at the last
+        :meth:`update` (no computation), or at ``q`` on a separate data (the cache untouched).
+        The arm drawn as a line through them."""
+        data = self.data
+        if q is not None:
+            data = self.model.createData()
+            pin.forwardKinematics(self.model, data, np.asarray(q, float))
+            pin.updateFramePlacement(self.model, data, self.tcp_frame_id)
+        joints = [data.oMi[i].translation for i in range(1, self.model.njoints)]
+        return np.array([np.zeros(3), *joints, data.oMf[self.tcp_frame_id].translation])
+
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP (position, rotation) at q, computed on a separate data (the cache is untouched)."""
         data = self.model.createData()

@@ -13,9 +13,9 @@ from websockets.sync.client import connect
 
 from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
+from mori.learning import live_view
 from mori.learning.episode_log import SCHEMAS
 from mori.learning.learner import LearnerConfig, MoRILearner
-from mori.net import live_view
 from mori.policies.agent import MoRIConfig
 from mori.tasks import make_task
 

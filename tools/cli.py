@@ -855,7 +855,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        from mori.net import live_view
+        from mori.learning import live_view
 
         with live_view.serving(getattr(args, "live", None)) as view:
             if view is not None:

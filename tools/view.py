@@ -12,10 +12,11 @@ import time
 
 import zenoh
 
+from mori.control.model import Fr3Model
 from mori.envs.zenoh_env import check_arm_url
-from mori.learning.episode_log import arm_drawing, arm_scene
+from mori.learning.episode_log import arm_scene
+from mori.learning.live_view import LiveView
 from mori.net.codec import ArmStateMsg, DecodeError
-from mori.net.live_view import LiveView
 from mori.net.zenoh_session import open_session
 from mori.node.arm_node import arm_keys
 
@@ -37,7 +38,7 @@ def run(
         connect=node_port, config_file=Path(zenoh_config) if zenoh_config else None
     )
     states = session.declare_subscriber(arm_keys(name)["state"], zenoh.handlers.RingChannel(4))
-    drawing = arm_drawing()
+    model = Fr3Model()
     counts = {"states": 0, "sent": 0, "refused": 0}
     try:
         with LiveView(port) as view:
@@ -60,7 +61,7 @@ def run(
                     next_send = now + period
                     t = time.time_ns()
                     view.pose(newest.tcp_pos, newest.tcp_quat, log_time_ns=t)
-                    view.write("/mori/arm", arm_scene(drawing.points(newest.q), t), log_time_ns=t)
+                    view.write("/mori/arm", arm_scene(model.arm_points(newest.q), t), log_time_ns=t)
                     view.write(
                         "/mori/arm_state",
                         {

@@ -255,6 +255,10 @@ class Fr3Env(gym.Env):
         """The arm's measured joint positions, rad (7,)."""
         return self.driver.read().q.copy()
 
+    def arm_points(self) -> np.ndarray:
+        """The arm at the last observation, base to TCP (see ``Fr3Model.arm_points``)."""
+        return self.controller.model.arm_points()
+
     # -- helpers --
 
     def set_telemetry(self, sink: Callable[[dict], None] | None, every: int = 10) -> None:

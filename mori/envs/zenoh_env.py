@@ -178,6 +178,10 @@ class ZenohFr3Env(gym.Env):
         """The arm's joint positions in the node's newest state, rad (7,); None before one."""
         return None if self.arm.state is None else np.array(self.arm.state.q, float)
 
+    def arm_points(self) -> np.ndarray:
+        """The arm at the last observation, base to TCP (see ``Fr3Model.arm_points``)."""
+        return self.model.arm_points()
+
     def close(self) -> None:
         arm = getattr(self, "arm", None)
         if arm is not None:

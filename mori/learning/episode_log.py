@@ -23,22 +23,21 @@ Topics (JSON messages, JSON-schema schemas, ``"v": 1`` in every message):
 - ``/mori/control``: decimated 1 kHz telemetry ``t``, ``p_ref``, ``p_meas``, ``tau``, ``qp``;
 - ``/mori/tcp``: the TCP pose as ``foxglove.PoseInFrame`` (frame ``fr3_link0``), so Foxglove
   draws the arm's path;
-- ``/mori/arm``: where the environment gives its joint positions (``q`` in ``/mori/step``),
-  the arm as ``foxglove.SceneUpdate``: a line through the joint origins (Pinocchio's forward
-  kinematics of the project's FR3 model) to the TCP, a sphere at each joint;
+- ``/mori/arm``: where the environment gives them (``arm_points``), the arm as
+  ``foxglove.SceneUpdate``: a line from the base through the joint origins (the Pinocchio
+  model's, at the measured joints) to the TCP, a sphere at each joint;
 - ``/mori/arm_state``: an arm node's measured state (`mori view` only): ``t`` (node clock),
   ``mode``, ``q``, ``dq``, ``tau``, ``tau_ext``, ``gripper_width``;
 - ``/mori/camera/<name>``: with cameras, every ``camera_every``-th step's frame as
   ``foxglove.CompressedImage`` (JPEG, base64 in the JSON).
 
-A live view (:mod:`mori.net.live_view`) serves the same topics and schemas over Foxglove's
+A live view (:mod:`mori.learning.live_view`) serves the same topics and schemas over Foxglove's
 WebSocket protocol, so a recording and a running arm look alike.
 """
 
 from __future__ import annotations
 
 import base64
-import functools
 import io
 import json
 import queue
@@ -281,27 +280,6 @@ def jpeg_image(name: str, frame: np.ndarray, t: int, quality: int = 80) -> dict:
     }
 
 
-class ArmDrawing:
-    """Joint origins and TCP of the project's FR3 model at a configuration (for ``/mori/arm``)."""
-
-    def __init__(self) -> None:
-        import pinocchio as pin
-
-        from mori.control.model import Fr3Model
-
-        self._pin = pin
-        self._fr3 = Fr3Model()
-
-    def points(self, q: np.ndarray) -> np.ndarray:
-        pin, m = self._pin, self._fr3
-        q = np.asarray(q, float)
-        pin.forwardKinematics(m.model, m.data, q)
-        pin.updateFramePlacement(m.model, m.data, m.tcp_frame_id)
-        joints = [m.data.oMi[i].translation for i in range(1, m.model.njoints)]
-        base = np.zeros(3)
-        return np.array([base, *joints, m.data.oMf[m.tcp_frame_id].translation])
-
-
 def _plain(value: Any) -> Any:
     """JSON-ready: arrays to lists, numpy scalars to Python numbers."""
     if isinstance(value, np.ndarray):
@@ -449,15 +427,10 @@ def read_log(path: Path) -> dict[str, list[dict]]:
 EXPERT_NAMES = {-1: "human", 0: "bc", 1: "rl"}
 
 
-@functools.lru_cache(maxsize=1)
-def arm_drawing() -> ArmDrawing:
-    return ArmDrawing()
-
-
 class EpisodeRecorder:
     """Turns the steps of one episode into log messages: steps, switches, interventions, the
     arm and the camera frames. ``log`` is anything with :class:`EpisodeLog`'s ``write`` and
-    ``pose`` (a live view, or both: :class:`mori.net.live_view.Tee`)."""
+    ``pose`` (a live view, or both: :class:`mori.learning.live_view.Tee`)."""
 
     def __init__(self, log, *, camera_every: int = 5) -> None:
         self.log = log
@@ -470,8 +443,16 @@ class EpisodeRecorder:
     def start(self, **meta: Any) -> None:
         self.log.write("/mori/episode", {"kind": "start", **meta})
 
-    def step(self, obs: dict, next_obs: dict, record: dict, event: str = "") -> None:
-        """``record``: the step's fields (see the module docstring) except the pose ones."""
+    def step(
+        self,
+        obs: dict,
+        next_obs: dict,
+        record: dict,
+        event: str = "",
+        arm_points: np.ndarray | None = None,
+    ) -> None:
+        """``record``: the step's fields (see the module docstring) except the pose ones;
+        ``arm_points``: the arm after the step, (N, 3) from its base to the TCP, if known."""
         tcp, quat = _pose(obs)
         tcp_next, quat_next = _pose(next_obs)
         step = self.steps
@@ -511,9 +492,8 @@ class EpisodeRecorder:
         )
         t = time.time_ns()
         self.log.pose(tcp_next, quat_next, log_time_ns=t)
-        if record.get("q") is not None:
-            points = arm_drawing().points(record["q"])
-            self.log.write("/mori/arm", arm_scene(points, t), log_time_ns=t)
+        if arm_points is not None:
+            self.log.write("/mori/arm", arm_scene(arm_points, t), log_time_ns=t)
         if isinstance(obs, dict) and self.camera_every and step % self.camera_every == 0:
             for key, frame in obs.items():
                 if key.startswith("image_"):

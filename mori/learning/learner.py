@@ -322,10 +322,10 @@ class MoRILearner:
         the environment's episodes are added)."""
         self.last_update: dict[str, float] = {}
         """The losses and gate statistics of the latest Stage II update (for the metrics file)."""
-        from mori.net import live_view
+        from mori.learning import live_view
 
         self.live = live_view.current()
-        """A :class:`mori.net.live_view.LiveView` every episode's steps also go to (the
+        """A :class:`mori.learning.live_view.LiveView` every episode's steps also go to (the
         process's, `--live PORT`), or None."""
 
     # -- data --
@@ -496,8 +496,9 @@ class MoRILearner:
         recorder = None
         telemetry = getattr(self.env.unwrapped, "set_telemetry", None)
         joints = getattr(self.env.unwrapped, "joint_positions", None)
+        arm_points = getattr(self.env.unwrapped, "arm_points", None)
         if self.live is not None:
-            from mori.net.live_view import Tee
+            from mori.learning.live_view import Tee
 
             log = self.live if log is None else Tee(log, self.live)
         if log is not None:
@@ -568,6 +569,7 @@ class MoRILearner:
                         "q": None if joints is None else joints(),
                     },
                     info.get("intervention_event", ""),
+                    None if arm_points is None else arm_points(),
                 )
             if train and inline_updates:
                 self.counters["env_steps"] += 1
