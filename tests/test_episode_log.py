@@ -91,6 +91,45 @@ def test_what_is_logged_is_what_is_read_back_on_every_topic(tmp_path):
     assert summary["interventions"] == 1 and summary["switches"] == 2 and summary["success"]
 
 
+def test_camera_frames_and_the_arm_are_logged_for_foxglove(tmp_path):
+    """With cameras, every camera_every-th step's frame as a foxglove.CompressedImage (a JPEG
+    that decodes back to the frame); with the arm's points, the arm as a SceneUpdate."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    # a smooth frame (JPEG is lossy on noise): a gradient and a square
+    frame = np.zeros((32, 48, 3), np.uint8)
+    frame[..., 0] = np.linspace(0, 255, 48, dtype=np.uint8)[None, :]
+    frame[8:20, 10:30, 1] = 200
+    points = rng.normal(size=(9, 3))
+    with EpisodeLog(tmp_path / "cam.mcap") as log:
+        rec = EpisodeRecorder(log, camera_every=2)
+        for i in range(5):
+            obs = {**_obs(PATH[i]), "image_wrist": frame}
+            rec.step(obs, _obs(PATH[i + 1]), _record("bc"), arm_points=points)
+    log = read_log(tmp_path / "cam.mcap")
+    images = log["/mori/camera/wrist"]
+    assert len(images) == 3  # steps 0, 2, 4
+    assert images[0]["format"] == "jpeg" and images[0]["frame_id"] == "wrist"
+    decoded = np.asarray(Image.open(io.BytesIO(base64.b64decode(images[0]["data"]))))
+    assert decoded.shape == frame.shape
+    assert np.abs(decoded.astype(int) - frame).mean() < 10.0  # lossy (chroma subsampled)
+    arm = log["/mori/arm"]
+    assert len(arm) == 5
+    line = arm[-1]["entities"][0]["lines"][0]["points"]
+    np.testing.assert_allclose([[p["x"], p["y"], p["z"]] for p in line], points)
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "cam.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert names["/mori/camera/wrist"] == "foxglove.CompressedImage"
+    assert names["/mori/arm"] == "foxglove.SceneUpdate"
+
+
 def test_the_golden_file_pins_the_format(tmp_path):
     """The committed file was written by this code at format v1; it must read the same. (Topics
     added since, /mori/arm, /mori/arm_state and the cameras', are not in it: an addition, not
