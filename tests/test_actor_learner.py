@@ -221,3 +221,74 @@ def test_a_learner_told_to_stop_saves_and_returns_without_an_actor(tmp_path):
     )
     assert summary["env_steps"] == 0 and summary["offline_updates"] == 20
     assert latest_checkpoint(tmp_path / "learner" / "checkpoints") is not None
+
+
+def test_the_learner_knows_each_actor_by_incarnation_and_refuses_a_second_of_one_id():
+    """In one process over loopback: a restarted actor's episodes (a new incarnation, seq from
+    1 again) are new, a replayed message is not, and a second live actor 1 is refused."""
+    import threading
+
+    from pointmass import PointMassGrasp
+
+    from mori.errors import DriverError
+    from mori.learning.actor_learner import ActorClient, LearnerService
+    from mori.learning.learner import LearnerConfig, MoRILearner
+    from mori.net.zenoh_session import open_session
+    from mori.policies.agent import MoRIConfig
+
+    cfg = LearnerConfig(agent=MoRIConfig(hidden=(16, 16), gate_hidden=(8, 8)), batch_size=8)
+    port = free_port()
+    learner_session = open_session(listen=port)
+    sessions = [open_session(connect=port) for _ in range(3)]
+    service = LearnerService(MoRILearner(PointMassGrasp(), cfg), learner_session, "t")
+    stop = threading.Event()
+    taken: list = []
+
+    def serve():  # what serve_learner does, without the updates
+        while not stop.is_set():
+            taken.extend(service.poll())
+            service.publish()
+            time.sleep(0.03)
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    clients = []
+    try:
+        first = ActorClient(MoRILearner(PointMassGrasp(), cfg), sessions[0], "t", actor=1)
+        clients.append(first)
+        assert first.wait_for_learner(10)
+        first.wait_params(10)
+        first.ensure_unique()
+        second = ActorClient(MoRILearner(PointMassGrasp(), cfg), sessions[1], "t", actor=1)
+        clients.append(second)
+        second.wait_params(10)
+        with pytest.raises(DriverError, match="already feeds"):
+            second.ensure_unique(timeout_s=1.0)
+        second.close()
+        clients.remove(second)
+        # Episodes of two incarnations of actor 2, both numbered from 1; one sent twice.
+        a = ActorClient(MoRILearner(PointMassGrasp(), cfg), sessions[2], "t", actor=2)
+        clients.append(a)
+        assert a.wait_for_learner(10)
+        a.send(_episode())
+        a._episodes.put(episode_message(2, 1, _episode(), a.incarnation).encode())  # replay
+        a.leave()
+        b_inc = a.incarnation ^ 1
+        b_msg = episode_message(2, 1, _episode(), b_inc)
+        a._episodes.put(b_msg.encode())
+        deadline = time.monotonic() + 10
+        while len(taken) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        server.join()
+        for c in clients:
+            c.close()
+        service.close()
+        for s in (*sessions, learner_session):
+            s.close()
+    assert sorted((m.actor, m.incarnation, m.seq) for m in taken) == sorted(
+        [(2, a.incarnation, 1), (2, b_inc, 1)]
+    )
+    assert service.replayed == 1

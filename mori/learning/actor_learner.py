@@ -218,7 +218,7 @@ class LearnerService:
             "refused": {k: v for k, v in self.counters.items() if k != "episodes"},
             "pending": self.pending,
             "actors": self.actors(),
-            "live_actors": len(self.live),
+            "live": sorted(source_name(*s) for s in self.live),
             # [last seq, steps] taken in, for the actors whose token is up
             "sources": {
                 source_name(*s): [c.last_seq, c.steps]
@@ -318,6 +318,27 @@ class ActorClient:
         self.sent_steps += result.length
         msg = episode_message(self.actor, self.seq, result, self.incarnation)
         self._episodes.put(msg.encode())
+
+    def ensure_unique(self, timeout_s: float = 5.0) -> None:
+        """Refuse to act beside a live actor of the same id (two actor 1s would both evaluate
+        and report). Judged on parameters that show this actor's own token (the learner saw
+        the others' first); waits up to ``timeout_s`` for a killed predecessor's to go."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll_params()
+            live = self.params.stats.get("live", []) if self.params is not None else []
+            others = [n for n in live if n.split("-")[0] == str(self.actor) and n != self.source]
+            if self.source in live and not others:
+                return
+            if time.monotonic() > deadline:
+                if others:
+                    raise DriverError(
+                        f"actor {self.actor} already feeds this learner ({others[0]}): give "
+                        "this one another --actor-id"
+                    )
+                return  # a learner that does not list live actors (or is slow to): go on
+            self._check_alive()
+            time.sleep(0.05)
 
     def taken_in(self) -> tuple[int, int]:
         """(last seq, steps) of this actor's episodes in the newest parameters' statistics."""

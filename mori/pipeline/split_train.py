@@ -139,6 +139,7 @@ def serve_learner(
         service.publish(final=True)
         summary = {"run": str(run_dir), **service.stats(), "replayed": service.replayed}
         summary.pop("sources")
+        summary["live_at_end"] = summary.pop("live")  # tokens still up (drain_s ran out)
         (run_dir / "learner.json").write_text(json.dumps(summary, indent=2))
         # The final parameters must reach the actor before this session closes.
         time.sleep(1.0)
@@ -197,6 +198,7 @@ def run_actor(
                 if not client.wait_for_learner(wait_s):
                     raise ConfigError(f"no learner on tcp/127.0.0.1:{port} within {wait_s} s")
                 first = client.wait_params(wait_s)
+                client.ensure_unique()
                 bar = progress_bar(r.env_steps, min(r.env_steps, first.env_steps), progress)
                 steps, train_s, successes = 0, 0.0, 0
                 episode = int(first.stats.get("episodes", 0))
