@@ -133,7 +133,10 @@ def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
     model = Fr3Model()
     # Velocity rows of a 5 ms horizon at the full limit leave these random states' acceleration
     # bounds wide enough that clip(tau_imp) often meets them; the shortcut does not depend on it.
-    wide = TorqueQpConfig(velocity_horizon_s=0.005, velocity_scale=1.0)
+    # No wall-time bound: a solve stopped early by a loaded machine warm-starts the next one
+    # elsewhere, and the sequence of OSQP iterates (within eps of each other) then depends on
+    # the machine's load (a CI run beside two training runs saw 5e-3 Nm).
+    wide = TorqueQpConfig(velocity_horizon_s=0.005, velocity_scale=1.0, time_budget_s=None)
     fast = TorqueQp(wide)
     full = TorqueQp(dataclasses.replace(wide, always_solve=True))
     compared = 0
@@ -144,8 +147,8 @@ def test_box_optimality_shortcut_gives_the_osqp_solution(rng):
         inexact = full.stats.inexact
         a = fast.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq).copy()
         b = full.solve(tau_imp, tau_prev, model.Minv, model.coriolis, q, dq)
-        # Where the shortcut claimed optimality, OSQP (when it converged, within its time
-        # limit: a loaded machine stops it early) finds the same torque.
+        # Where the shortcut claimed optimality, OSQP (when it converged within max_iter)
+        # finds the same torque.
         converged = full.stats.fallbacks == falls and full.stats.inexact == inexact
         if fast.stats.box_optimal > shortcuts and converged:
             # OSQP stops on residuals relative to the problem's size (eps_rel), so its iterate
