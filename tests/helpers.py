@@ -76,3 +76,21 @@ def node_publisher(session, key: str):
     pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_for_subscriber(pub)
     return pub
+
+
+def tiny_train_args(env_steps: int = 60, eval_every: int = 1000, lag: int = 5) -> list[str]:
+    """`mori train` overrides for a run of seconds: small networks, 2 demonstrations,
+    30-step episodes, 20 offline updates."""
+    pairs = {
+        "agent.hidden": "[32, 32]",
+        "agent.gate_hidden": "[16, 16]",
+        "run.demos": "2",
+        "run.env_steps": str(env_steps),
+        "run.eval_every": str(eval_every),
+        "run.max_episode_steps": "30",
+        "run.final_eval_episodes": "1",
+        "learner.offline_iterations": "20",
+        "learner.batch_size": "32",
+        "learner.max_update_lag": str(lag),
+    }
+    return [x for k, v in pairs.items() for x in ("--set", f"{k}={v}")]

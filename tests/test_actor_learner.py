@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import tiny_train_args
 from mori.learning.actor_learner import episode_message, episode_transitions
 from mori.learning.buffers import HUMAN, Transition
 from mori.learning.learner import EpisodeResult
@@ -70,19 +71,8 @@ def test_an_episode_crosses_the_wire_intact_and_bad_ones_are_refused():
         ParamsMsg.decode(params.encode()[:-2])
 
 
-TINY = [
-    "--set", "agent.hidden=[32, 32]",
-    "--set", "agent.gate_hidden=[16, 16]",
-    "--set", "run.demos=2",
-    "--set", "run.env_steps=60",
-    "--set", "run.eval_every=1000",
-    "--set", "run.max_episode_steps=30",
-    "--set", "run.final_eval_episodes=1",
-    "--set", "learner.offline_iterations=20",
-    "--set", "learner.batch_size=32",
-    "--set", "learner.max_update_lag=5",
-]  # fmt: skip
 LAG = 5
+TINY = tiny_train_args(env_steps=60, lag=LAG)
 
 
 def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_path, capsys):

@@ -12,22 +12,11 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from helpers import start_sim_node
+from helpers import start_sim_node, tiny_train_args
 from mori.net.zenoh_session import free_port
 
 BUDGET = 1200
-TINY = [
-    "--set", "agent.hidden=[32, 32]",
-    "--set", "agent.gate_hidden=[16, 16]",
-    "--set", "run.demos=2",
-    "--set", f"run.env_steps={BUDGET}",
-    "--set", "run.eval_every=100000",
-    "--set", "run.max_episode_steps=30",
-    "--set", "run.final_eval_episodes=1",
-    "--set", "learner.offline_iterations=20",
-    "--set", "learner.batch_size=32",
-    "--set", "learner.max_update_lag=5",
-]  # fmt: skip
+TINY = tiny_train_args(env_steps=BUDGET, eval_every=100000)
 
 
 def _train(role_args: list[str], out: Path) -> subprocess.Popen:

@@ -17,19 +17,12 @@ preset's)."""
 
 
 def _bench_config(task: str, steps: int, seed: int):
-    from mori.pipeline import config as run_config
+    from mori.tools.bench_train import bench_config
 
-    config = run_config.load(run_config.preset_path(task))
+    config = bench_config(task, steps, seed)
     return dataclasses.replace(
         config,
-        run=dataclasses.replace(
-            config.run,
-            env_steps=steps,
-            eval_every=10 * steps + 1,
-            final_eval_episodes=1,
-            demos=min(config.run.demos, BENCH_DEMOS),
-            seed=seed,
-        ),
+        run=dataclasses.replace(config.run, demos=min(config.run.demos, BENCH_DEMOS)),
         learner=dataclasses.replace(
             config.learner,
             offline_iterations=min(config.learner.offline_iterations, BENCH_OFFLINE_ITERATIONS),

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 
-def _bench_config(task: str, steps: int, seed: int):
+def bench_config(task: str, steps: int, seed: int):
     """The task's preset to ``steps`` Stage II steps, no periodic evaluation, one final
     episode."""
     from mori.pipeline import config as run_config
@@ -42,7 +42,7 @@ def run(
         return run_split(task=task, steps=steps, seed=seed)
     from mori.pipeline.train import train
 
-    config = _bench_config(task, steps, seed)
+    config = bench_config(task, steps, seed)
     config = dataclasses.replace(
         config, learner=dataclasses.replace(config.learner, overlap=overlap)
     )
@@ -76,7 +76,7 @@ def run_split(*, task: str = "drawer", steps: int = 2000, seed: int = 0) -> dict
     from mori.pipeline.split_train import train_split
 
     with tempfile.TemporaryDirectory(prefix="mori-bench-split-") as tmp:
-        config = _bench_config(task, steps, seed)
+        config = bench_config(task, steps, seed)
         config = dataclasses.replace(config, run=dataclasses.replace(config.run, runs_dir=tmp))
         t0 = time.perf_counter()
         report = train_split(config, progress=False)
