@@ -14,7 +14,7 @@ Any number of actors may feed one learner, and join or leave at any time. An epi
 by (actor id, incarnation, seq): the incarnation is drawn at random by each actor process, so
 a restarted actor's episodes are new ones and a replayed message is refused. The learner's
 statistics in every parameter message say how far it has taken in each actor's episodes
-(``sources``) and how many updates it still owes (``pending``): an actor waits on that, not on
+(``sources``; at most ``MAX_SOURCES``) and how many updates it still owes (``pending``): an actor waits on that, not on
 a count of its own, so the ratio holds with any number of actors. The learner ends Stage II
 once the budget is reached, its updates are made and no actor's token is left (a killed
 actor's token goes with its session), so no finished episode is lost at the end.
@@ -219,12 +219,9 @@ class LearnerService:
             "pending": self.pending,
             "actors": self.actors(),
             "live": sorted(source_name(*s) for s in self.live),
-            # [last seq, steps] taken in, for the actors whose token is up
-            "sources": {
-                source_name(*s): [c.last_seq, c.steps]
-                for s, c in self.sources.items()
-                if s in self.live
-            },
+            # [last seq, steps] taken in from each actor process (its token up or not: an
+            # actor's pacing must not hang on the liveliness of its token)
+            "sources": {source_name(*s): [c.last_seq, c.steps] for s, c in self.sources.items()},
         }
 
     def publish(self, *, final: bool = False) -> None:
