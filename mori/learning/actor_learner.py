@@ -14,8 +14,8 @@ Any number of actors may feed one learner, and join or leave at any time. An epi
 by (actor id, incarnation, seq): the incarnation is drawn at random by each actor process, so
 a restarted actor's episodes are new ones and a replayed message is refused. The learner's
 statistics in every parameter message say how far it has taken in each actor's episodes
-(``sources``; at most ``MAX_SOURCES``) and how many updates it still owes (``pending``): an actor waits on that, not on
-a count of its own, so the ratio holds with any number of actors. The learner ends Stage II
+(``sources``, at most ``MAX_SOURCES``) and how many updates it still owes (``pending``): an
+actor waits on that, not on a count of its own, so the ratio holds with any number of actors. The learner ends Stage II
 once the budget is reached, its updates are made and no actor's token is left (a killed
 actor's token goes with its session), so no finished episode is lost at the end.
 
