@@ -15,9 +15,10 @@ by (actor id, incarnation, seq): the incarnation is drawn at random by each acto
 a restarted actor's episodes are new ones and a replayed message is refused. The learner's
 statistics in every parameter message say how far it has taken in each actor's episodes
 (``sources``, at most ``MAX_SOURCES``) and how many updates it still owes (``pending``): an
-actor waits on that, not on a count of its own, so the ratio holds with any number of actors. The learner ends Stage II
-once the budget is reached, its updates are made and no actor's token is left (a killed
-actor's token goes with its session), so no finished episode is lost at the end.
+actor waits on that, not on a count of its own, so the ratio holds with any number of actors.
+The learner ends Stage II once the budget is reached, its updates are made and no actor's
+token is left (a killed actor's token goes with its session), so no finished episode is lost
+at the end.
 
 The learner keeps the buffers, the agent and the checkpoints and does the updates: for each
 received episode of T steps, T x ``updates_per_step`` updates, as the single process does, run
