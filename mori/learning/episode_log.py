@@ -348,11 +348,15 @@ class EpisodeLog:
     def write(self, topic: str, message: dict, *, log_time_ns: int | None = None) -> None:
         """Enqueue one message (cheap: JSON encoding happens here, compression in the thread).
         An unknown topic is a :class:`KeyError`, and nothing is written."""
+        self.write_encoded(topic, encode_message(message), log_time_ns)
+
+    def write_encoded(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        """:meth:`write` of a message already encoded (:func:`encode_message`)."""
         if topic not in self._topics:
             schema_of(topic)
             self._topics.add(topic)
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self._queue.put((topic, t, encode_message(message)))
+        self._queue.put((topic, t, payload))
 
     def pose(self, p: np.ndarray, quat_xyzw: np.ndarray, *, log_time_ns: int | None = None):
         t = time.time_ns() if log_time_ns is None else log_time_ns

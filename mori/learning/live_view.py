@@ -51,7 +51,6 @@ class LiveView:
         except Exception as exc:  # the SDK raises its own error for a port in use
             raise ConfigError(f"the live view cannot listen on {host}:{port}: {exc}") from exc
         self.port = self._server.port
-        self.sent = 0
 
     def _channel(self, topic: str):
         channel = self._channels.get(topic)
@@ -69,9 +68,11 @@ class LiveView:
         return channel
 
     def write(self, topic: str, message: dict, *, log_time_ns: int | None = None) -> None:
+        self.write_encoded(topic, encode_message(message), log_time_ns)
+
+    def write_encoded(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None:
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self._channel(topic).log(encode_message(message), log_time=t)
-        self.sent += 1
+        self._channel(topic).log(payload, log_time=t)
 
     def pose(self, p: np.ndarray, quat_xyzw: np.ndarray, *, log_time_ns: int | None = None):
         t = time.time_ns() if log_time_ns is None else log_time_ns
@@ -88,21 +89,21 @@ class LiveView:
 
 
 class Tee:
-    """Every message to an episode's MCAP log and to the live view; closing it closes the log
-    only (the view outlives the episode)."""
+    """Every message to an episode's MCAP log and to the live view, encoded once; closing it
+    closes the log only (the view outlives the episode)."""
 
     def __init__(self, log, live: LiveView) -> None:
         self.log, self.live = log, live
 
     def write(self, topic: str, message: dict, *, log_time_ns: int | None = None) -> None:
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self.log.write(topic, message, log_time_ns=t)
-        self.live.write(topic, message, log_time_ns=t)
+        payload = encode_message(message)
+        self.log.write_encoded(topic, payload, t)
+        self.live.write_encoded(topic, payload, t)
 
     def pose(self, p, quat_xyzw, *, log_time_ns: int | None = None) -> None:
         t = time.time_ns() if log_time_ns is None else log_time_ns
-        self.log.pose(p, quat_xyzw, log_time_ns=t)
-        self.live.pose(p, quat_xyzw, log_time_ns=t)
+        self.write("/mori/tcp", pose_message(p, quat_xyzw, t), log_time_ns=t)
 
     def close(self) -> None:
         self.log.close()

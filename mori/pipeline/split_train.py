@@ -200,7 +200,7 @@ def run_actor(
                 first = client.wait_params(wait_s)
                 client.ensure_unique()
                 bar = progress_bar(r.env_steps, min(r.env_steps, first.env_steps), progress)
-                steps, train_s, successes = 0, 0.0, 0
+                train_s, successes = 0.0, 0
                 episode = int(first.stats.get("episodes", 0))
                 lcfg = config.learner_config()
                 # Evaluations at the learner's step counts (all actors' steps, a resumed
@@ -226,7 +226,6 @@ def run_actor(
                         if log is not None:
                             log.close()
                     client.send(result)
-                    steps += result.length
                     successes += int(result.success)
                     waited_s = 0.0
                     learned = client.learner_env_steps()
@@ -241,7 +240,7 @@ def run_actor(
                     metrics.write_episode(
                         episode=episode,
                         env_steps=learned,
-                        actor_steps=steps,
+                        actor_steps=client.sent_steps,
                         success=result.success,
                         length=result.length,
                         interventions=result.interventions,
@@ -290,7 +289,7 @@ def run_actor(
                     "id": actor_id,
                     "source": client.source,
                     "episodes": client.seq,
-                    "env_steps": steps,
+                    "env_steps": client.sent_steps,
                     "successes": successes,
                 }
                 report["actors"] = final.stats.get("actors", {})
