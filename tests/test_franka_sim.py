@@ -213,6 +213,8 @@ class Circle:
     """How long that was."""
     node_cpu: float
     """CPU time the node's process used meanwhile, s."""
+    send_gap: float
+    """The longest time between two of the client's targets, s (the node holds after 0.2 s)."""
 
     @property
     def cpu_per_cycle(self) -> float:
@@ -227,8 +229,22 @@ class Circle:
         error = f"largest error {self.max_error:.4f} m" if self.errors else "no error measured"
         return (
             f"{self.lost} robot cycles missed in {self.seconds:.1f} s, node CPU "
-            f"{self.cpu_per_cycle * 1e3:.2f} ms per cycle ({self.mode}, {error})"
+            f"{self.cpu_per_cycle * 1e3:.2f} ms per cycle, client's longest gap "
+            f"{self.send_gap * 1e3:.0f} ms ({self.mode}, {error})"
         )
+
+    @property
+    def starved(self) -> bool:
+        """The machine, not the node, broke the loop: it took the node's CPU (robot cycles
+        lost), or the client's, past the node's hold timeout (then holding is right)."""
+        return _starved(self.lost, self.seconds) or self.send_gap > 0.15
+
+    @property
+    def node_result(self) -> bool:
+        """A result the node alone answers for: tracked within 1 cm, or failed unstarved."""
+        if self.mode == "tracking" and self.max_error < 0.01:
+            return True
+        return not self.starved
 
 
 def _track_circle(arm, node_pid: int) -> Circle:
@@ -247,12 +263,13 @@ def _track_circle(arm, node_pid: int) -> Circle:
 
     _wait(tracking)
     lost0, t0, cpu0 = _lost_cycles(arm), time.monotonic(), _cpu_seconds(node_pid)
-    errors = []
+    errors, send_gap, sent_at = [], 0.0, time.monotonic()
     for k in range(550):
         t = 0.02 * k
         w = 2 * np.pi * 0.1 * t
         target = p0 + 0.04 * np.array([0.0, np.sin(w), 1.0 - np.cos(w)])
         arm.send_target(target, q0)
+        send_gap, sent_at = max(send_gap, time.monotonic() - sent_at), time.monotonic()
         time.sleep(0.02)
         arm.poll()
         if t > 1.0:
@@ -261,7 +278,7 @@ def _track_circle(arm, node_pid: int) -> Circle:
             break
     lost = _lost_cycles(arm) - lost0
     cpu = _cpu_seconds(node_pid) - cpu0
-    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu)
+    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu, send_gap)
 
 
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
@@ -277,12 +294,12 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
                     f"the node left tracking at {c.t:.1f} s: {reason}"
                 )
                 assert arm.command("enable").ok
-            elif c.max_error < 0.01 or not _starved(c.lost, c.seconds):
-                break  # a result of the node's own
+            elif c.node_result:
+                break
             if attempt == 1:
                 warnings.warn(f"first circle: {c}; tracking once more", stacklevel=1)
         assert c.cpu_per_cycle < NODE_CPU_PER_CYCLE, f"the node is too slow: {c}"
-        if _starved(c.lost, c.seconds) and (c.mode == "fault" or c.max_error >= 0.01):
+        if c.mode == "fault" or not c.node_result:  # a fault here is the machine's (above)
             pytest.skip(f"this machine took the loop's CPU twice; second circle: {c}")
         assert c.mode == "tracking", f"the node left tracking at {c.t:.1f} s: {_fault_reason(arm)}"
         assert arm.status.counter("accepted") > 400

@@ -108,7 +108,11 @@ def test_an_operator_commands_the_arm_and_a_viewer_can_only_watch(secured_node):
         after = operator.wait_status(before.seq + 1)
         received = after.counter("received") - before.counter("received")
         assert received == 2 + 20 + 1  # acquire, enable, targets, gripper: nothing from viewer
-        assert after.counter("accepted") - before.counter("accepted") == received
+        # Each was executed, or (a target) superseded by the next in the same control cycle,
+        # when the two arrived together: the machine's scheduling, counted as ``rate``.
+        delta = {k: after.counter(k) - before.counter(k) for k in ("accepted", "rate")}
+        assert delta["accepted"] + delta["rate"] == received, delta
+        assert delta["rate"] <= 10, delta
         operator.poll()
         assert operator.tcp_pos[0] - p0[0] == pytest.approx(0.01, abs=2e-3)
         np.testing.assert_allclose(operator.state.gripper_width, 0.05, atol=5e-3)
