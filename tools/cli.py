@@ -232,7 +232,7 @@ def resolve_train_config(args: argparse.Namespace):
 
     from mori.pipeline import config as run_config
 
-    preset = run_config.load(run_config.preset_path(args.preset))
+    preset = run_config.load(run_config.preset_for(args.preset, args.task))
     config = run_config.apply_overrides(preset, args.set)
     flags = {
         "task": args.task,
@@ -346,10 +346,12 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
         raise ConfigError("--seeds must be at least 1 and --first-seed at least 0")
     from mori.pipeline import config as run_config
 
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    if args.task == "all":
+        return _experiments_on_every_task(args, seeds)
     base = run_config.apply_overrides(
         experiments.base_config(args.preset, args.task, args.budget), args.set
     )
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     result = experiments.run(
         base,
         seeds,
@@ -364,6 +366,31 @@ def _cmd_experiments(args: argparse.Namespace) -> int:
         result = experiments.run(base, seeds, args.out, algos=args.algos, train=False)
     if args.json:
         print(json.dumps(result["tables"]))
+    else:
+        print((args.out / "experiments.md").read_text())
+    return 0
+
+
+def _experiments_on_every_task(args: argparse.Namespace, seeds: list[int]) -> int:
+    from mori.errors import ConfigError
+    from mori.pipeline import experiments
+
+    if args.preset is not None:
+        raise ConfigError("--task all runs each task at its own preset: drop --preset")
+    tasks = list(experiments.TASK_ALGOS)
+    kwargs = {"overrides": args.set, "budget": args.budget, "algos": args.algos}
+    summary = experiments.run_tasks(
+        tasks, seeds, args.out, jobs=args.jobs, train=not args.no_train, **kwargs
+    )
+    if args.archive is not None:
+        for task in tasks:
+            result = json.loads((args.out / task / "experiments.json").read_text())
+            experiments.archive(result, args.archive / task)
+        args.out = args.archive  # the tables of the archived copies, which must be the same
+        summary = experiments.run_tasks(tasks, seeds, args.out, train=False, **kwargs)
+    if args.json:
+        print(json.dumps({"tasks": summary["rows"], "average": summary["average"],
+                          "goals": summary["goals"]}))  # fmt: skip
     else:
         print((args.out / "experiments.md").read_text())
     return 0
@@ -615,7 +642,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the MoRI procedure on a simulated task: demos, Stage I, Stage II with the "
         "simulated human, evaluation, report (a run folder under runs/)",
     )
-    tr.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
+    tr.add_argument(
+        "--preset",
+        default=None,
+        help="a preset in configs/ or a .toml file (default: --task's own, else drawer)",
+    )
     tr.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
     tr.add_argument("--task", default=None, help=f"task ({TASK_HELP}; default: the preset's)")
     tr.add_argument("--algo", default=None, choices=ALGOS, help="algorithm or baseline")
@@ -699,8 +730,17 @@ def build_parser() -> argparse.ArgumentParser:
     xp = sub.add_parser(
         "experiments", help="the paper's four comparison tables in simulation, over seeds"
     )
-    xp.add_argument("--task", default=None, help="task (default: the preset's)")
-    xp.add_argument("--preset", default="drawer", help="a preset in configs/ or a .toml file")
+    xp.add_argument(
+        "--task",
+        default=None,
+        help="task (default: the preset's); `all`: every task at its own preset, with the "
+        "tables across tasks and the goals",
+    )
+    xp.add_argument(
+        "--preset",
+        default=None,
+        help="a preset in configs/ or a .toml file (default: --task's own, else drawer)",
+    )
     xp.add_argument("--seeds", type=int, default=3, help="N seeds per algorithm")
     xp.add_argument(
         "--first-seed",

@@ -214,6 +214,16 @@ def preset_path(name_or_path: str) -> Path:
     raise ConfigError(f"no preset {name_or_path!r}: not a .toml file, and not one of {names}")
 
 
+def preset_for(preset: str | None, task: str | None) -> Path:
+    """The preset a command starts from: the one named, else the task's own (its budget, demos
+    and Stage I length), else the drawer's."""
+    if preset is not None:
+        return preset_path(preset)
+    if task is not None and (resources.files("mori.configs") / f"{task}.toml").is_file():
+        return preset_path(task)
+    return preset_path("drawer")
+
+
 def load(path: Path, base: TrainConfig | None = None) -> TrainConfig:
     try:
         data = tomllib.loads(Path(path).read_bytes().decode("utf-8"))

@@ -337,8 +337,170 @@ def _cell(stat: dict | None, runs: int) -> str:
     return text if stat["n"] == runs else f"{text} ({stat['n']}/{runs})"
 
 
-def base_config(preset: str, task: str | None, budget: float | None) -> TrainConfig:
-    config = run_config.load(run_config.preset_path(preset))
+def base_config(preset: str | None, task: str | None, budget: float | None) -> TrainConfig:
+    config = run_config.load(run_config.preset_for(preset, task))
     if task is not None:
         config = dataclasses.replace(config, run=dataclasses.replace(config.run, task=task))
     return config.scaled(budget) if budget is not None else config
+
+
+# -- every task --------------------------------------------------------------------------------
+
+TASK_ALGOS = {
+    "drawer": ["mori", "bc", "rl", "conrft", "mori-noreg", "mori-dqn"],
+    "sockets": ["mori", "bc", "rl", "conrft", "mori-noreg", "mori-dqn"],
+    "towel_box": ["mori", "bc", "rl", "conrft"],
+    "towel_fold": ["mori", "bc", "rl", "conrft"],
+}
+"""What `--task all` runs on each task: the paper's four algorithms everywhere, the two
+ablations on the drawer and the sockets (the paper's Tables 3 and 4 are on two tasks)."""
+
+ACROSS = ("success (det)", "success (stoch)", "episode length", "steps to 95%", "demo ratio",
+          "human share", "RL-expert ratio", "train time (s)")  # fmt: skip
+"""The columns of the table across tasks."""
+
+
+def run_tasks(
+    tasks: list[str],
+    seeds: list[int],
+    out: Path,
+    *,
+    overrides: list[str] | None = None,
+    budget: float | None = None,
+    algos: list[str] | None = None,
+    jobs: int = 1,
+    train: bool = True,
+) -> dict:
+    """:func:`run` on each task at its own preset (with ``overrides`` and ``budget``), into
+    ``out/<task>``; then the tables across tasks and the goals, in ``out/experiments.md``."""
+    results = {}
+    for task in tasks:
+        if task not in TASK_ALGOS:
+            raise ConfigError(f"unknown task {task!r}; known: {', '.join(TASK_ALGOS)}")
+        base = run_config.apply_overrides(base_config(None, task, budget), overrides)
+        wanted = [a for a in TASK_ALGOS[task] if algos is None or a in algos]
+        results[task] = run(base, seeds, out / task, algos=wanted, jobs=jobs, train=train)
+    summary = across(results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiments.json").write_text(json.dumps(summary, indent=2))
+    (out / "experiments.md").write_text(markdown_across(summary))
+    return summary
+
+
+def across(results: dict[str, dict]) -> dict:
+    """Per algorithm and task the mean over seeds of each :data:`ACROSS` column, each
+    algorithm's average over the tasks it ran on (a task where no run has a value, such as
+    steps to 95% never reached, is left out of that average and counted), and the goals."""
+    rows: dict[str, dict] = {}
+    for task, result in results.items():
+        for algo, reports in result["runs"].items():
+            row = rows.setdefault(algo, {})
+            by_name = dict(COLUMNS)
+            row[task] = {name: _mean_std([by_name[name](r) for r in reports]) for name in ACROSS}
+            row[task]["runs"] = len(reports)
+    average = {
+        algo: {
+            name: _mean_std([cells[name]["mean"] for cells in per_task.values() if cells[name]])
+            for name in ACROSS
+        }
+        for algo, per_task in rows.items()
+    }
+    tasks = list(results)
+    return {
+        "tasks": tasks,
+        "seeds": next(iter(results.values()))["seeds"] if results else [],
+        "rows": rows,
+        "average": average,
+        "goals": goals(rows, average, tasks),
+    }
+
+
+def _mean_of(rows: dict, algo: str, task: str, name: str) -> float | None:
+    cell = rows.get(algo, {}).get(task, {}).get(name)
+    return None if cell is None else cell["mean"]
+
+
+def goals(rows: dict, average: dict, tasks: list[str]) -> list[dict]:
+    """The goals of the paper's claim, each ``met`` True, False or None (not measured: an
+    algorithm not run, or no run reached 95%), with what was measured."""
+    out = []
+
+    def goal(text: str, met: bool | None, measured: str) -> None:
+        out.append({"goal": text, "met": met, "measured": measured})
+
+    for task in tasks:
+        success = _mean_of(rows, "mori", task, "success (det)")
+        goal(
+            f"MoRI >= 90% deterministic success on {task}",
+            None if success is None else success >= 0.9,
+            "not run" if success is None else f"{success:.3f}",
+        )
+    mori_avg = (average.get("mori") or {}).get("success (det)")
+    goal(
+        "MoRI >= 95% deterministic success on average",
+        None if mori_avg is None else mori_avg["mean"] >= 0.95,
+        "not run" if mori_avg is None else f"{mori_avg['mean']:.3f} over {mori_avg['n']} tasks",
+    )
+    for task in tasks:
+        ran = all(task in rows.get(a, {}) for a in ("mori", "conrft"))
+        ours, theirs = (_mean_of(rows, a, task, "steps to 95%") for a in ("mori", "conrft"))
+        if not ran:
+            met = None
+        elif ours is None or theirs is None:
+            met = ours is not None  # only one converged (or neither: not met)
+        else:
+            met = ours < theirs
+        measured = f"MoRI {_text(ours)}, ConRFT {_text(theirs)}" if ran else "not run"
+        goal(f"fewer steps to 95% than ConRFT on {task}", met, measured)
+        ours, theirs = (_mean_of(rows, a, task, "demo ratio") for a in ("mori", "conrft"))
+        met = None if ours is None or theirs is None else ours < theirs
+        measured = f"MoRI {_text(ours)}, ConRFT {_text(theirs)}" if ran else "not run"
+        goal(f"a lower demo ratio than ConRFT on {task}", met, measured)
+    for expert in ("bc", "rl"):  # over the tasks both ran on
+        pairs = [
+            (ours, theirs)
+            for t in tasks
+            if (ours := _mean_of(rows, "mori", t, "success (det)")) is not None
+            and (theirs := _mean_of(rows, expert, t, "success (det)")) is not None
+        ]
+        ours, theirs = (float(np.mean(x)) for x in zip(*pairs, strict=True)) if pairs else (0, 0)
+        goal(
+            f"MoRI ahead of {expert} alone on the average",
+            ours > theirs if pairs else None,
+            f"MoRI {ours:.3f}, {expert} {theirs:.3f} over {len(pairs)} tasks"
+            if pairs
+            else "not run",
+        )
+    return out
+
+
+def _text(x: float | None) -> str:
+    return "never" if x is None else _number(x)
+
+
+def markdown_across(summary: dict) -> str:
+    tasks = summary["tasks"]
+    lines = [f"# MoRI experiments on {len(tasks)} tasks (seeds {summary['seeds']})", ""]
+    lines += [
+        "Each task's own tables are in its folder; here the mean ± std over seeds per task and "
+        "each algorithm's average over the tasks it ran on.",
+        "",
+    ]
+    for name in ACROSS:
+        lines += [f"## {name}", "", "| algo | " + " | ".join(tasks) + " | average |"]
+        lines.append("|---" * (len(tasks) + 2) + "|")
+        for algo, per_task in summary["rows"].items():
+            cells = [
+                _cell(per_task[t][name], per_task[t]["runs"]) if t in per_task else "not run"
+                for t in tasks
+            ]
+            avg = summary["average"][algo][name]
+            cells.append(_cell(avg, len(per_task)))
+            lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["## Goals", "", "| goal | met | measured |", "|---|---|---|"]
+    marks = {True: "yes", False: "**no**", None: "not measured"}
+    for g in summary["goals"]:
+        lines.append(f"| {g['goal']} | {marks[g['met']]} | {g['measured']} |")
+    lines.append("")
+    return "\n".join(lines)
