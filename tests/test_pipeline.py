@@ -155,6 +155,27 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluated["env_steps"] == report["env_steps"]
     assert set(evaluated["deterministic"]) >= {"success_rate", "episode_length", "rl_ratio"}
+    # Exported, the parameters alone: evaluated the same, episode for episode, where no run is.
+    kept = tmp_path / "kept"
+    assert main(["export", str(run), str(kept), "--json"]) == 0
+    exported = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    state = next((run / "checkpoints").glob("ckpt-*/state.msgpack")).stat().st_size
+    assert exported["policy_bytes"] == (kept / "policy.msgpack").stat().st_size < state / 2
+    assert sorted(p.name for p in kept.iterdir()) == [
+        "config.toml", "metrics.jsonl", "policy.msgpack", "report.json"
+    ]  # fmt: skip
+    assert main(["eval", str(kept), "--episodes", "1", "--json"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    timed = ("eval_s",)  # the one field that is the machine's, not the policy's
+    assert {k: v for k, v in again["deterministic"].items() if k not in timed} == {
+        k: v for k, v in evaluated["deterministic"].items() if k not in timed
+    }
+    assert again["env_steps"] == report["env_steps"] and again["checkpoint"] == "policy.msgpack"
+    assert main(["export", str(run), str(kept)]) == 2  # never over a kept policy
+    assert "not empty" in capsys.readouterr().err
+    (kept / "policy.msgpack").write_bytes(b"\x93garbage")
+    assert main(["eval", str(kept), "--episodes", "1"]) == 2
+    assert "policy.msgpack" in capsys.readouterr().err
     # Each expert alone: every policy step is that expert's.
     for expert, rl_ratio in (("bc", 0.0), ("rl", 1.0)):
         assert main(["eval", str(run), "--episodes", "1", "--expert", expert, "--json"]) == 0

@@ -336,6 +336,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from mori.pipeline import train as pipeline
+
+    _print_report(pipeline.export_run(args.run, args.out), args.json)
+    return 0
+
+
 def _cmd_experiments(args: argparse.Namespace) -> int:
     from mori.errors import ConfigError
     from mori.pipeline import experiments
@@ -690,8 +697,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--json", action="store_true", help="print the report as one JSON object")
     tr.set_defaults(func=_cmd_train)
 
+    ex = sub.add_parser(
+        "export", help="a run's final policy (parameters only) with its config and report"
+    )
+    ex.add_argument("run", type=Path, help="a finished run folder")
+    ex.add_argument("out", type=Path, help="a new folder, for `mori eval OUT`")
+    ex.add_argument("--json", action="store_true", help="print one JSON object")
+    ex.set_defaults(func=_cmd_export)
+
     ev = sub.add_parser("eval", help="success rate and the paper's ratios of a run")
-    ev.add_argument("run", type=Path, help="a run folder")
+    ev.add_argument("run", type=Path, help="a run folder, or one `mori export` wrote")
     ev.add_argument("--live", type=int, default=None, metavar="PORT", help=LIVE_HELP)
     ev.add_argument(
         "--episodes",

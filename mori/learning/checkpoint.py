@@ -35,6 +35,8 @@ from mori.errors import MoriError
 
 LATEST = "latest"
 FILES = ("state.msgpack", "buffers.npz", "meta.json")
+POLICY = "policy.msgpack"
+"""A kept policy: the agent's parameters alone (no optimiser state, targets or buffers)."""
 _NAME = re.compile(r"^ckpt-(\d+)(?:-(\d+))?$")
 
 FaultHook = Callable[[str], None]
@@ -213,3 +215,38 @@ def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.
     if not isinstance(meta, dict):
         raise CheckpointError(f"{file}: not a JSON object")
     return state, buffers, meta
+
+
+def save_policy(path: Path, params: Any) -> Path:
+    """Write ``params`` (a pytree of arrays) to ``path``, atomically: a policy to keep and
+    evaluate, a fraction of a checkpoint's size."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex}")
+    _write(tmp, flax.serialization.to_bytes(jax.tree.map(np.asarray, params)))
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+    return path
+
+
+def load_policy(path: Path, template_params: Any) -> Any:
+    """The parameters in a :func:`save_policy` file, shaped like ``template_params`` and
+    checked leaf by leaf (shape, dtype, finite)."""
+    path = Path(path)
+    try:
+        raw = flax.serialization.msgpack_restore(path.read_bytes())
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
+    except Exception as exc:  # msgpack raises its own types for cut and garbage input
+        raise CheckpointError(
+            f"{path}: not a readable parameter file ({type(exc).__name__}): cut short or damaged"
+        ) from exc
+    try:
+        params = flax.serialization.from_state_dict(template_params, raw)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(
+            f"{path} does not match this configuration's policy ({exc}): written by another "
+            "version of mori or for another configuration"
+        ) from exc
+    _check_like(template_params, params, path)
+    return params

@@ -27,7 +27,9 @@ from mori.learning.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
+    load_policy,
     save_checkpoint,
+    save_policy,
 )
 from mori.learning.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.policies.agent import AgentState, Batch, MoRIConfig, shared_agent
@@ -692,6 +694,15 @@ class MoRILearner:
             buffers=self.buffers.state_dict(),
             meta=meta,
         )
+
+    def save_policy(self, path: Path) -> Path:
+        """The parameters alone (:func:`checkpoint.save_policy`): to keep and evaluate."""
+        return save_policy(path, self.state.params)
+
+    def restore_policy(self, path: Path) -> Path:
+        """Act with the parameters of a :meth:`save_policy` file (training state untouched)."""
+        self.state = self.state.replace(params=load_policy(path, self.state.params))
+        return Path(path)
 
     def restore(self, directory: Path) -> Path:
         """Restore the newest checkpoint in ``directory``; returns its path."""

@@ -25,7 +25,7 @@ from mori.errors import ConfigError
 from mori.hil.intervention import InterventionWrapper, SpacemouseReceiver
 from mori.hil.sim_human import SimulatedHuman
 from mori.learning.background import BackgroundUpdates
-from mori.learning.checkpoint import NoCheckpointError
+from mori.learning.checkpoint import POLICY, NoCheckpointError
 from mori.learning.episode_log import EpisodeLog, episode_log_path
 from mori.learning.learner import EVAL_SEED, MoRILearner
 from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
@@ -573,9 +573,15 @@ def evaluate_run(
     if n < 1:
         raise ConfigError(f"--episodes must be at least 1, got {n}")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
+    kept = Path(run_dir) / POLICY  # an exported run: the parameters and the run's own report
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config())
-        ckpt = learner.restore(Path(run_dir) / "checkpoints")
+        if (Path(run_dir) / "checkpoints").exists() or not kept.exists():
+            ckpt = learner.restore(Path(run_dir) / "checkpoints")
+            trained = {"env_steps": learner.counters["env_steps"], **learner.buffers.ratios()}
+        else:
+            ckpt = learner.restore_policy(kept)
+            trained = _exported_counts(Path(run_dir))
         train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
         det = evaluate(learner, env, n, force, progress=progress, desc="deterministic")
         sto = evaluate(
@@ -586,11 +592,50 @@ def evaluate_run(
         "checkpoint": ckpt.name,
         "algo": config.run.algo,
         "expert": expert or ("gate" if config.algorithm.gated else config.run.algo),
-        "env_steps": learner.counters["env_steps"],
+        "env_steps": trained["env_steps"],
         "train_s": train_s,
         "deterministic": det,
         "stochastic": sto,
-        **learner.buffers.ratios(),
+        **{k: v for k, v in trained.items() if k != "env_steps"},
+    }
+
+
+EXPORTED = ("config.toml", "metrics.jsonl", "report.json")
+"""What `mori export` keeps of a run beside its policy: how it was trained and how it did."""
+
+
+def _exported_counts(run_dir: Path) -> dict:
+    """The training counts of an exported run (its buffers are not kept): from its report."""
+    report = json.loads((run_dir / "report.json").read_text())
+    keys = ("env_steps", "demo_ratio", "auto_success_ratio")
+    return {k: report.get(k) for k in keys}
+
+
+def export_run(run_dir: Path, out: Path) -> dict:
+    """`mori export RUN OUT`: the run's final parameters (``policy.msgpack``, no optimiser
+    state or buffers) with its config, metrics and report: a folder small enough to keep in a
+    repository that `mori eval OUT` evaluates as it would the run."""
+    run_dir, out = Path(run_dir), Path(out)
+    config = load_run(run_dir)
+    check_buildable(config)
+    for name in EXPORTED:
+        if not (run_dir / name).is_file():
+            raise ConfigError(f"{run_dir} has no {name}: export a finished run")
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"{out} exists and is not empty")
+    with simulated_setup(config, human=False) as env:
+        learner = MoRILearner(env, config.learner_config())
+        ckpt = learner.restore(run_dir / "checkpoints")
+        out.mkdir(parents=True, exist_ok=True)
+        policy = learner.save_policy(out / POLICY)
+    for name in EXPORTED:
+        shutil.copyfile(run_dir / name, out / name)
+    return {
+        "run": str(run_dir),
+        "checkpoint": ckpt.name,
+        "out": str(out),
+        "policy_bytes": policy.stat().st_size,
+        "env_steps": learner.counters["env_steps"],
     }
 
 
