@@ -11,20 +11,28 @@ def random_arm_q(rng: np.random.Generator, margin: float = 0.1) -> np.ndarray:
 
 
 def run_episode(env, policy, seed: int) -> dict:
-    """One episode of ``policy(env, obs)`` from ``env.reset(seed)``; returns the last info."""
+    """One episode of ``policy(env, obs)`` from ``env.reset(seed)``; returns the last info,
+    with ``stages``: the task's stage after each step."""
     obs, _ = env.reset(seed=seed)
+    stages = []
     while True:
         obs, _, term, trunc, info = env.step(policy(env, obs))
+        stages.append(info["stage"])
         if term or trunc:
-            return info
+            return {**info, "stages": stages}
 
 
 def expert_wins(env, seeds) -> int:
-    """Successes of the task's scripted expert over seeded episodes."""
+    """Successes of the task's scripted expert over seeded episodes. Each success went
+    through every one of the task's stages (its failure probe's sub-goals), in order."""
     wins = 0
     for seed in seeds:
         expert = env.task.expert(np.random.default_rng(seed))
-        wins += run_episode(env, lambda e, o, ex=expert: ex(e.view()), seed)["is_success"]
+        info = run_episode(env, lambda e, o, ex=expert: ex(e.view()), seed)
+        if info["is_success"]:
+            wins += 1
+            first = [info["stages"].index(k) for k in range(len(env.task.stages))]
+            assert first == sorted(first), (env.task.name, seed, first)
     return wins
 
 

@@ -22,6 +22,7 @@ from mori.learning.checkpoint import latest_checkpoint
 from mori.learning.episode_log import read_log
 from mori.pipeline import config as run_config
 from mori.pipeline import experiments
+from mori.tasks.drawer import DrawerTask
 from mori.tools.cli import build_parser, main, resolve_train_config
 
 
@@ -155,6 +156,13 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluated["env_steps"] == report["env_steps"]
     assert set(evaluated["deterministic"]) >= {"success_rate", "episode_length", "rl_ratio"}
+    # The failure probe: each failed episode counted at the furthest sub-goal it reached.
+    det = evaluated["deterministic"]
+    failed = [r["stage"] for r in det["results"] if not r["success"]]
+    assert sum(det["failed_at"].values()) == len(failed)
+    assert det["failed_at"] == {
+        name: failed.count(k) for k, name in enumerate(DrawerTask.stages) if k in failed
+    }
     # Exported, the parameters alone: evaluated the same, episode for episode, where no run is.
     kept = tmp_path / "kept"
     assert main(["export", str(run), str(kept), "--json"]) == 0

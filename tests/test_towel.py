@@ -108,6 +108,7 @@ def test_the_fold_detector_on_hand_made_towels(fold_env, rng):
         assert m["corner_spread"] == pytest.approx(spread, abs=1e-6)
         assert m["footprint_ratio"] == pytest.approx(ratio, abs=1e-6)
         assert task.success(env.view()) == (folds == 2)
+        assert task.stage(env.view()) == (0, 1, 3)[folds]  # let go of: the last stage
     # A double fold a few millimetres off still counts; one corner left out does not.
     noisy = _folded(flat, L, 2) + rng.normal(0.0, 0.003, flat.shape) * [1, 1, 0]
     _set_towel(env, noisy)
@@ -119,6 +120,7 @@ def test_the_fold_detector_on_hand_made_towels(fold_env, rng):
     _set_towel(env, _folded(flat, L, 2))
     env.driver.data.eq_active[task.towel._eq[task.towel.corners[0]]] = 1
     assert not task.success(env.view())
+    assert task.stages[task.stage(env.view())] == "folded twice"
 
 
 def _set_lid(env, xy, z, tilt=0.0):

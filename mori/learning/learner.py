@@ -271,6 +271,9 @@ class EpisodeResult:
     rl_steps: int
     """Policy steps the RL expert chose (the paper's RL-expert selection ratio numerator)."""
     policy_steps: int
+    stage: int | None = None
+    """The furthest sub-goal the episode reached, where the environment reports one
+    (``info["stage"]``, an index into its task's ``stages``)."""
 
 
 class MoRILearner:
@@ -517,6 +520,7 @@ class MoRILearner:
             )
         transitions: list[Transition] = []
         success, total, interventions, rl_steps, policy_steps = False, 0.0, 0, 0, 0
+        stage = None
         while True:
             proposed, expert, out = self.policy_action(
                 obs, deterministic=deterministic, force_expert=force_expert
@@ -537,6 +541,8 @@ class MoRILearner:
             else:
                 interventions += 1
             total += float(reward)
+            if info.get("stage") is not None:
+                stage = max(int(info["stage"]), -1 if stage is None else stage)
             transitions.append(
                 self.transition(
                     obs,
@@ -596,7 +602,14 @@ class MoRILearner:
                 if not inline_updates:
                     self.counters["env_steps"] += len(transitions)
         return EpisodeResult(
-            transitions, success, len(transitions), total, interventions, rl_steps, policy_steps
+            transitions,
+            success,
+            len(transitions),
+            total,
+            interventions,
+            rl_steps,
+            policy_steps,
+            stage,
         )
 
     def add_online_episode(self, transitions: list[Transition], success: bool) -> int:
@@ -662,6 +675,7 @@ class MoRILearner:
             "episode_length": float(np.mean([r.length for r in res])),
             "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
             "eval_s": time.perf_counter() - t0,
+            **self._failure_probe(res),
             "results": [
                 {
                     "seed": seed + i,
@@ -671,10 +685,25 @@ class MoRILearner:
                     "interventions": r.interventions,
                     "rl_steps": r.rl_steps,
                     "policy_steps": r.policy_steps,
+                    "stage": r.stage,
                 }
                 for i, r in enumerate(res)
             ],
         }
+
+    def _failure_probe(self, results: list[EpisodeResult]) -> dict:
+        """``failed_at``: of the failed episodes, how many got no further than each sub-goal
+        (by name where the environment's task has ``stages``); nothing where no stage was
+        reported."""
+        failed = [r.stage for r in results if not r.success and r.stage is not None]
+        if not any(r.stage is not None for r in results):
+            return {}
+        names = getattr(getattr(self.env.unwrapped, "task", None), "stages", None)
+        counts: dict[str, int] = {}
+        for k in sorted(failed):
+            name = names[k] if names is not None and 0 <= k < len(names) else str(k)
+            counts[name] = counts.get(name, 0) + 1
+        return {"failed_at": counts}
 
     # -- checkpoints --
 

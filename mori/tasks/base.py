@@ -97,6 +97,14 @@ class Task(abc.ABC):
     def success(self, view: SimView) -> bool:
         """The task's success detector."""
 
+    stages: tuple[str, ...] = ("start", "success")
+    """The task's sub-goals in order, the first the scene at reset and the last success: a
+    failed episode is known by the furthest it reached (:meth:`stage`, the failure probe)."""
+
+    def stage(self, view: SimView) -> int:
+        """The index in :attr:`stages` of the furthest sub-goal the scene now shows."""
+        return len(self.stages) - 1 if self.success(view) else 0
+
     @abc.abstractmethod
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         """A fresh scripted expert for one episode."""

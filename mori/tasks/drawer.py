@@ -218,6 +218,20 @@ class DrawerTask(Task):
     def success(self, view: SimView) -> bool:
         return self.block_in_drawer(view.data) and self.opening(view.data) < CLOSED_TOL
 
+    stages = ("start", "drawer open", "block held", "block in drawer", "drawer closed")
+
+    def stage(self, view: SimView) -> int:
+        data = view.data
+        if self.success(view):
+            return 4
+        if self.block_in_drawer(data):
+            return 3
+        block_p, _ = self.block_pose(data)
+        near = np.linalg.norm(block_p - view.tcp_pos) <= CARRY_RADIUS
+        if near and view.gripper_width < GRIPPED_WIDTH:
+            return 2
+        return 1 if self.opening(data) > OPEN_ENOUGH else 0
+
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         return DrawerExpert(self, rng, noise)
 

@@ -146,6 +146,20 @@ class SocketsTask(Task):
     def success(self, view: SimView) -> bool:
         return all(self.seated(view.data, n) for n in PLUGS)
 
+    stages = ("start", "a plug held", "one seated", "the second held", "both seated")
+
+    def stage(self, view: SimView) -> int:
+        data = view.data
+        seated = [n for n in PLUGS if self.seated(data, n)]
+        if len(seated) == len(PLUGS):
+            return len(self.stages) - 1
+        held = view.gripper_width < HELD_WIDTH and any(
+            np.linalg.norm(view.tcp_pos - self.plug_pos(data, n)) <= HOLD_RADIUS
+            for n in PLUGS
+            if n not in seated
+        )
+        return 2 * len(seated) + held
+
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         return SocketsExpert(self, rng, noise)
 

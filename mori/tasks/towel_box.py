@@ -178,6 +178,15 @@ class TowelBoxTask(Task):
     def success(self, view: SimView) -> bool:
         return self.inside_fraction(view.data) >= INSIDE_FRACTION and self.lid_closed(view.data)
 
+    stages = ("start", "lid off", "towel in", "lid on")
+
+    def stage(self, view: SimView) -> int:
+        if self.success(view):
+            return 3
+        if self.towel_in(view.data):
+            return 2
+        return 1 if self.lid_off(view.data) else 0
+
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         t = self.towel
         handle_above_lid = LID_HALF[2] + HANDLE_RISE

@@ -112,6 +112,22 @@ class TowelFoldTask(Task):
             and f["held"] == 0
         )
 
+    stages = ("start", "folded once", "folded twice", "let go")
+
+    def stage(self, view: SimView) -> int:
+        """Once: the i = 4 edge's corners each within ``CORNER_TOL`` of the i = 0 edge's (in
+        the table's plane); twice: all four corners within it and the footprint in range."""
+        if self.success(view):
+            return 3
+        x = self.towel.positions(view.data)[:, :2]
+        c00, c40, c04, c44 = (x[k] for k in self.towel.corners)
+        lo, hi = FOOTPRINT_RANGE
+        f = self.fold_measures(view.data)
+        if f["corner_spread"] < CORNER_TOL and lo <= f["footprint_ratio"] <= hi:
+            return 2
+        once = max(np.linalg.norm(c40 - c00), np.linalg.norm(c44 - c04)) < CORNER_TOL
+        return int(once)
+
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         t, m, h = self.towel, TOWEL.count - 1, TOWEL.count // 2
         v = t.vertex
