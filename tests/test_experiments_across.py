@@ -10,7 +10,9 @@ from mori.pipeline.train import Metrics
 from mori.tools.cli import main
 
 
-def _report(tmp_path, name: str, det: float, demo: float, evals: list[tuple[int, float]]) -> dict:
+def _report(
+    tmp_path, name: str, det: float, demo: float, evals: list[tuple[int, float]], failed=None
+) -> dict:
     run = tmp_path / name
     run.mkdir()
     metrics = Metrics(run / "metrics.jsonl")
@@ -18,7 +20,8 @@ def _report(tmp_path, name: str, det: float, demo: float, evals: list[tuple[int,
         metrics.write("eval", env_steps=steps, success_rate=success)
     return {
         "run": str(run),
-        "deterministic": {"success_rate": det, "episode_length": 100.0, "rl_ratio": 0.5},
+        "deterministic": {"success_rate": det, "episode_length": 100.0, "rl_ratio": 0.5}
+        | ({} if failed is None else {"failed_at": failed}),
         "stochastic": {"success_rate": det - 0.1},
         "train_s": 60.0,
         "demo_ratio": demo,
@@ -32,10 +35,11 @@ def test_the_goals_are_judged_on_the_numbers_of_each_task(tmp_path):
     # drawer: MoRI 0.97 and 0.85 (mean 0.91: met), converges at 10k and 20k (mean 15k) where
     # ConRFT converges at 30k on its one seed of two; sockets: MoRI 0.8, never at 95%, ConRFT 0.97
     # at 5k; BC only on the drawer.
+    m0 = _report(tmp_path, "m0", 0.97, 0.2, [(5000, 0.5), (10000, 0.96)], {"block held": 1})
+    m1 = _report(tmp_path, "m1", 0.85, 0.4, [(20000, 0.95)], {"start": 1, "block held": 2})
     results = {
         "drawer": {"seeds": [0, 1], "runs": {
-            "mori": [_report(tmp_path, "m0", 0.97, 0.2, [(5000, 0.5), (10000, 0.96)]),
-                     _report(tmp_path, "m1", 0.85, 0.4, [(20000, 0.95)])],
+            "mori": [m0, m1],
             "conrft": [_report(tmp_path, "c0", 0.96, 0.5, [(30000, 0.96)]),
                        _report(tmp_path, "c1", 0.6, 0.7, [(30000, 0.6)])],
             "bc": [_report(tmp_path, "b0", 0.99, 0.9, [])],

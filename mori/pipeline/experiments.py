@@ -308,16 +308,20 @@ def markdown(result: dict) -> str:
         "## Runs",
         "",
         "| algo | seed | success (det / stoch) | evaluations (success at Stage II steps) "
+        "| failed deterministic episodes by the furthest stage reached "
         "| demo ratio | human share | train time (s) | folder |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for algo, reports in result["runs"].items():
         for r in reports:
             evals = " / ".join(f"{x:.1f}@{n / 1000:.0f}k" for n, x in r.get("evaluations", []))
             demo = "-" if r["demo_ratio"] is None else f"{r['demo_ratio']:.2f}"
+            failed = r["deterministic"].get("failed_at")  # not in reports before the probe
+            failed = "-" if failed is None else ", ".join(f"{k} {n}" for k, n in failed.items())
             lines.append(
                 f"| {algo} | {r['seed']} | {r['deterministic']['success_rate']:.2f} / "
-                f"{r['stochastic']['success_rate']:.2f} | {evals or '-'} | {demo} "
+                f"{r['stochastic']['success_rate']:.2f} | {evals or '-'} | {failed or 'none'} "
+                f"| {demo} "
                 f"| {human_share(r):.2f} | {r['train_s']:.0f} | {Path(r['run']).name} |"
             )
     lines.append("")
@@ -398,6 +402,7 @@ def across(results: dict[str, dict]) -> dict:
             by_name = dict(COLUMNS)
             row[task] = {name: _mean_std([by_name[name](r) for r in reports]) for name in ACROSS}
             row[task]["runs"] = len(reports)
+            row[task]["failed_at"] = failed_at(reports)
     average = {
         algo: {
             name: _mean_std([cells[name]["mean"] for cells in per_task.values() if cells[name]])
@@ -413,6 +418,20 @@ def across(results: dict[str, dict]) -> dict:
         "average": average,
         "goals": goals(rows, average, tasks),
     }
+
+
+def failed_at(reports: list[dict]) -> dict[str, int] | None:
+    """The final deterministic evaluations' failed episodes by the furthest stage they reached,
+    summed over the runs that counted them (None: none did)."""
+    counts: dict[str, int] = {}
+    found = False
+    for r in reports:
+        probe = r["deterministic"].get("failed_at")
+        if probe is not None:
+            found = True
+            for stage, n in probe.items():
+                counts[stage] = counts.get(stage, 0) + n
+    return counts if found else None
 
 
 def _mean_of(rows: dict, algo: str, task: str, name: str) -> float | None:
@@ -498,6 +517,24 @@ def markdown_across(summary: dict) -> str:
             cells.append(_cell(avg, len(per_task)))
             lines.append(f"| {algo} | " + " | ".join(cells) + " |")
         lines.append("")
+    lines += [
+        "## Where the failed episodes stopped",
+        "",
+        "The final deterministic evaluations' failures, summed over seeds, by the furthest of the "
+        "task's stages each reached.",
+        "",
+        "| algo | " + " | ".join(tasks) + " |",
+        "|---" * (len(tasks) + 1) + "|",
+    ]
+    for algo, per_task in summary["rows"].items():
+        cells = []
+        for t in tasks:
+            probe = per_task.get(t, {}).get("failed_at")
+            cells.append(
+                "-" if probe is None else ", ".join(f"{k} {n}" for k, n in probe.items()) or "none"
+            )
+        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+    lines.append("")
     lines += ["## Goals", "", "| goal | met | measured |", "|---|---|---|"]
     marks = {True: "yes", False: "**no**", None: "not measured"}
     for g in summary["goals"]:
