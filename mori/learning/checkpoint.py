@@ -177,10 +177,8 @@ def _check_like(template: Any, state: Any, file: Path) -> None:
             raise CheckpointError(f"{file}: non-finite (NaN or inf) parameters")
 
 
-def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
-    """(state, buffers, meta) of a checkpoint folder, the state shaped like ``template_state``."""
-    path = Path(path)
-    file = path / "state.msgpack"
+def _read_msgpack(file: Path) -> dict:
+    """The state dictionary in a flax msgpack file, or a CheckpointError naming the file."""
     try:
         raw = flax.serialization.msgpack_restore(file.read_bytes())
     except OSError as exc:
@@ -191,6 +189,14 @@ def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.
         ) from exc
     if not isinstance(raw, dict):
         raise CheckpointError(f"{file}: not a parameter file (no state dictionary)")
+    return raw
+
+
+def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
+    """(state, buffers, meta) of a checkpoint folder, the state shaped like ``template_state``."""
+    path = Path(path)
+    file = path / "state.msgpack"
+    raw = _read_msgpack(file)
     try:
         state = flax.serialization.from_state_dict(template_state, raw)
     except (ValueError, KeyError, TypeError) as exc:  # a field added or removed since
@@ -233,14 +239,7 @@ def load_policy(path: Path, template_params: Any) -> Any:
     """The parameters in a :func:`save_policy` file, shaped like ``template_params`` and
     checked leaf by leaf (shape, dtype, finite)."""
     path = Path(path)
-    try:
-        raw = flax.serialization.msgpack_restore(path.read_bytes())
-    except OSError as exc:
-        raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
-    except Exception as exc:  # msgpack raises its own types for cut and garbage input
-        raise CheckpointError(
-            f"{path}: not a readable parameter file ({type(exc).__name__}): cut short or damaged"
-        ) from exc
+    raw = _read_msgpack(path)
     try:
         params = flax.serialization.from_state_dict(template_params, raw)
     except (ValueError, KeyError, TypeError) as exc:
