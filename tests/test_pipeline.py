@@ -179,6 +179,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
         k: v for k, v in evaluated["deterministic"].items() if k not in timed
     }
     assert again["env_steps"] == report["env_steps"] and again["checkpoint"] == "policy.msgpack"
+    assert main(["eval", str(kept), "--watch", "--episodes", "1", "--json"]) == 0  # judged too
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"]
     assert main(["export", str(run), str(kept)]) == 2  # never over a kept policy
     assert "not empty" in capsys.readouterr().err
     (kept / "policy.msgpack").write_bytes(b"\x93garbage")

@@ -541,8 +541,8 @@ class MoRILearner:
             else:
                 interventions += 1
             total += float(reward)
-            if info.get("stage") is not None:
-                stage = max(int(info["stage"]), -1 if stage is None else stage)
+            if info.get("stage") is not None:  # the furthest: a later step may undo a sub-goal
+                stage = int(info["stage"]) if stage is None else max(stage, int(info["stage"]))
             transitions.append(
                 self.transition(
                     obs,

@@ -573,15 +573,13 @@ def evaluate_run(
     if n < 1:
         raise ConfigError(f"--episodes must be at least 1, got {n}")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
-    kept = Path(run_dir) / POLICY  # an exported run: the parameters and the run's own report
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config())
-        if (Path(run_dir) / "checkpoints").exists() or not kept.exists():
-            ckpt = learner.restore(Path(run_dir) / "checkpoints")
-            trained = {"env_steps": learner.counters["env_steps"], **learner.buffers.ratios()}
-        else:
-            ckpt = learner.restore_policy(kept)
+        ckpt = restore_for_eval(learner, Path(run_dir))
+        if ckpt.name == POLICY:  # an exported run: its counts are in its own report
             trained = _exported_counts(Path(run_dir))
+        else:
+            trained = {"env_steps": learner.counters["env_steps"], **learner.buffers.ratios()}
         train_s = _train_seconds(Metrics(Path(run_dir) / "metrics.jsonl").read())
         det = evaluate(learner, env, n, force, progress=progress, desc="deterministic")
         sto = evaluate(
@@ -598,6 +596,15 @@ def evaluate_run(
         "stochastic": sto,
         **{k: v for k, v in trained.items() if k != "env_steps"},
     }
+
+
+def restore_for_eval(learner: MoRILearner, run_dir: Path) -> Path:
+    """The policy to evaluate: the run's latest checkpoint, or the parameters `mori export`
+    kept where the folder has no checkpoints; returns the file or folder read."""
+    kept = run_dir / POLICY
+    if (run_dir / "checkpoints").exists() or not kept.exists():
+        return learner.restore(run_dir / "checkpoints")
+    return learner.restore_policy(kept)
 
 
 EXPORTED = ("config.toml", "metrics.jsonl", "report.json")
@@ -663,7 +670,7 @@ def assist_run(
     with simulated_setup(config, human=True) as env:
         person = env.human
         learner = MoRILearner(env, config.learner_config())
-        ckpt = learner.restore(Path(run_dir) / "checkpoints")
+        ckpt = restore_for_eval(learner, Path(run_dir))
         bar = progress_bar(2 * episodes, 0, progress, desc=f"alone / with {model}", unit="ep")
         for i in range(episodes):
             env.enabled = False
@@ -732,7 +739,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
         person = env.human
         person.watch_only = True
         learner = MoRILearner(env, config.learner_config())
-        ckpt = learner.restore(Path(run_dir) / "checkpoints")
+        ckpt = restore_for_eval(learner, Path(run_dir))
         for i in range(episodes):
             before = dict(person.reasons)
             # The evaluation's episode seeds, so the successes match `mori eval`.
