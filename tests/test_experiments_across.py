@@ -74,6 +74,11 @@ def test_the_goals_are_judged_on_the_numbers_of_each_task(tmp_path):
     assert (
         "| fewer steps to 95% than ConRFT on sockets | **no** | MoRI never, ConRFT 5000 |" in text
     )
+    # The failure probe summed over seeds; a report from before it says nothing ("-").
+    assert summary["rows"]["mori"]["drawer"]["failed_at"] == {"block held": 3, "start": 1}
+    assert summary["rows"]["mori"]["sockets"]["failed_at"] is None
+    assert "| mori | block held 3, start 1 | - |" in text
+    assert "| bc | - | not run |" in text
 
 
 def test_a_task_named_alone_starts_from_its_own_preset():

@@ -159,7 +159,6 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # The failure probe: each failed episode counted at the furthest sub-goal it reached.
     det = evaluated["deterministic"]
     failed = [r["stage"] for r in det["results"] if not r["success"]]
-    assert sum(det["failed_at"].values()) == len(failed)
     assert det["failed_at"] == {
         name: failed.count(k) for k, name in enumerate(DrawerTask.stages) if k in failed
     }

@@ -228,7 +228,7 @@ class Fr3Env(gym.Env):
         reward, terminated, truncated, info = step_outcome(
             obs, success, detector, safety, self._steps, self.task.max_steps
         )
-        info["stage"] = self.task.stage(view)  # how far the scene is: the failure probe
+        info["stage"] = self.task.stage(view, detector)  # how far it is: the failure probe
         if reflex is not None:
             info["reflex"] = reflex
             self.reflexes[reflex] = self.reflexes.get(reflex, 0) + 1

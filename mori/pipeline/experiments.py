@@ -316,16 +316,21 @@ def markdown(result: dict) -> str:
         for r in reports:
             evals = " / ".join(f"{x:.1f}@{n / 1000:.0f}k" for n, x in r.get("evaluations", []))
             demo = "-" if r["demo_ratio"] is None else f"{r['demo_ratio']:.2f}"
-            failed = r["deterministic"].get("failed_at")  # not in reports before the probe
-            failed = "-" if failed is None else ", ".join(f"{k} {n}" for k, n in failed.items())
+            failed = _failed_text(r["deterministic"].get("failed_at"))
             lines.append(
                 f"| {algo} | {r['seed']} | {r['deterministic']['success_rate']:.2f} / "
-                f"{r['stochastic']['success_rate']:.2f} | {evals or '-'} | {failed or 'none'} "
-                f"| {demo} "
+                f"{r['stochastic']['success_rate']:.2f} | {evals or '-'} | {failed} | {demo} "
                 f"| {human_share(r):.2f} | {r['train_s']:.0f} | {Path(r['run']).name} |"
             )
     lines.append("")
     return "\n".join(lines)
+
+
+def _failed_text(probe: dict[str, int] | None) -> str:
+    """A failure probe's counts by stage; "-" for a report from before the probe."""
+    if probe is None:
+        return "-"
+    return ", ".join(f"{stage} {n}" for stage, n in probe.items()) or "none"
 
 
 def _number(x: float) -> str:
@@ -396,10 +401,10 @@ def across(results: dict[str, dict]) -> dict:
     algorithm's average over the tasks it ran on (a task where no run has a value, such as
     steps to 95% never reached, is left out of that average and counted), and the goals."""
     rows: dict[str, dict] = {}
+    by_name = dict(COLUMNS)
     for task, result in results.items():
         for algo, reports in result["runs"].items():
             row = rows.setdefault(algo, {})
-            by_name = dict(COLUMNS)
             row[task] = {name: _mean_std([by_name[name](r) for r in reports]) for name in ACROSS}
             row[task]["runs"] = len(reports)
             row[task]["failed_at"] = failed_at(reports)
@@ -441,7 +446,8 @@ def _mean_of(rows: dict, algo: str, task: str, name: str) -> float | None:
 
 def goals(rows: dict, average: dict, tasks: list[str]) -> list[dict]:
     """The goals of the paper's claim, each ``met`` True, False or None (not measured: an
-    algorithm not run, or no run reached 95%), with what was measured."""
+    algorithm it needs was not run), with what was measured. MoRI never reaching 95% fails the
+    steps goal; ConRFT never reaching it, MoRI having, meets it."""
     out = []
 
     def goal(text: str, met: bool | None, measured: str) -> None:
@@ -473,7 +479,7 @@ def goals(rows: dict, average: dict, tasks: list[str]) -> list[dict]:
         goal(f"fewer steps to 95% than ConRFT on {task}", met, measured)
         ours, theirs = (_mean_of(rows, a, task, "demo ratio") for a in ("mori", "conrft"))
         met = None if ours is None or theirs is None else ours < theirs
-        measured = f"MoRI {_text(ours)}, ConRFT {_text(theirs)}" if ran else "not run"
+        measured = f"MoRI {_text(ours, '-')}, ConRFT {_text(theirs, '-')}" if ran else "not run"
         goal(f"a lower demo ratio than ConRFT on {task}", met, measured)
     for expert in ("bc", "rl"):  # over the tasks both ran on
         pairs = [
@@ -493,8 +499,8 @@ def goals(rows: dict, average: dict, tasks: list[str]) -> list[dict]:
     return out
 
 
-def _text(x: float | None) -> str:
-    return "never" if x is None else _number(x)
+def _text(x: float | None, missing: str = "never") -> str:
+    return missing if x is None else _number(x)
 
 
 def markdown_across(summary: dict) -> str:
@@ -529,10 +535,7 @@ def markdown_across(summary: dict) -> str:
     for algo, per_task in summary["rows"].items():
         cells = []
         for t in tasks:
-            probe = per_task.get(t, {}).get("failed_at")
-            cells.append(
-                "-" if probe is None else ", ".join(f"{k} {n}" for k, n in probe.items()) or "none"
-            )
+            cells.append(_failed_text(per_task[t]["failed_at"]) if t in per_task else "not run")
         lines.append(f"| {algo} | " + " | ".join(cells) + " |")
     lines.append("")
     lines += ["## Goals", "", "| goal | met | measured |", "|---|---|---|"]

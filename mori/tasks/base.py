@@ -101,9 +101,16 @@ class Task(abc.ABC):
     """The task's sub-goals in order, the first the scene at reset and the last success: a
     failed episode is known by the furthest it reached (:meth:`stage`, the failure probe)."""
 
-    def stage(self, view: SimView) -> int:
-        """The index in :attr:`stages` of the furthest sub-goal the scene now shows."""
-        return len(self.stages) - 1 if self.success(view) else 0
+    def progress(self, view: SimView) -> int:
+        """The index in :attr:`stages` of the furthest sub-goal short of success the scene
+        shows (0: none). A task with stages between start and success overrides this."""
+        return 0
+
+    def stage(self, view: SimView, success: bool | None = None) -> int:
+        """The index in :attr:`stages` of the furthest sub-goal the scene now shows;
+        ``success``: the detector's verdict on this scene, where the caller has it."""
+        done = self.success(view) if success is None else success
+        return len(self.stages) - 1 if done else self.progress(view)
 
     @abc.abstractmethod
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:

@@ -220,17 +220,18 @@ class DrawerTask(Task):
 
     stages = ("start", "drawer open", "block held", "block in drawer", "drawer closed")
 
-    def stage(self, view: SimView) -> int:
-        data = view.data
-        if self.success(view):
-            return 4
-        if self.block_in_drawer(data):
-            return 3
-        block_p, _ = self.block_pose(data)
+    def block_held(self, view: SimView) -> bool:
+        """The block in the closed fingers (within ``CARRY_RADIUS`` of the TCP)."""
+        block_p, _ = self.block_pose(view.data)
         near = np.linalg.norm(block_p - view.tcp_pos) <= CARRY_RADIUS
-        if near and view.gripper_width < GRIPPED_WIDTH:
+        return bool(near and view.gripper_width < GRIPPED_WIDTH)
+
+    def progress(self, view: SimView) -> int:
+        if self.block_in_drawer(view.data):
+            return 3
+        if self.block_held(view):
             return 2
-        return 1 if self.opening(data) > OPEN_ENOUGH else 0
+        return 1 if self.opening(view.data) > OPEN_ENOUGH else 0
 
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         return DrawerExpert(self, rng, noise)
@@ -272,18 +273,17 @@ class DrawerExpert(ScriptedExpert):
         close (6-11) once the block is in the drawer. The phase moves to a stage's first phase
         only when it is outside that stage; within one, the expert's own events order it."""
         t, data = self.task, view.data
-        block_p, _ = t.block_pose(data)
-        tcp = view.tcp_pos
-        opening = t.opening(data)
-        held = np.linalg.norm(block_p - tcp) <= CARRY_RADIUS and view.gripper_width < GRIPPED_WIDTH
-        if t.block_in_drawer(data):
+        # the task's own stages (the failure probe's), each a span of the expert's phases
+        reached = t.progress(view)
+        if reached == 3:  # block in drawer
             stage, first = range(6, 12), 7
-        elif held:
+        elif reached == 2:  # block held
             stage, first = (5, 6), 5
-        elif opening > OPEN_ENOUGH:
+        elif reached == 1:  # drawer open
             stage, first = (2, 3, 4), 2
         else:
             stage, first = (0, 1), 0
+            tcp, opening = view.tcp_pos, t.opening(data)
             # Pulling with the fingers behind the bar is phase 1 (its own "still hooked" test),
             # wherever the hand went down behind it.
             if self.phase == 0 and opening > 0.005 and behind_bar(tcp, t.bar_pos(data)):

@@ -148,17 +148,15 @@ class SocketsTask(Task):
 
     stages = ("start", "a plug held", "one seated", "the second held", "both seated")
 
-    def stage(self, view: SimView) -> int:
-        data = view.data
-        seated = [n for n in PLUGS if self.seated(data, n)]
-        if len(seated) == len(PLUGS):
-            return len(self.stages) - 1
-        held = view.gripper_width < HELD_WIDTH and any(
-            np.linalg.norm(view.tcp_pos - self.plug_pos(data, n)) <= HOLD_RADIUS
-            for n in PLUGS
-            if n not in seated
-        )
-        return 2 * len(seated) + held
+    def holds(self, view: SimView, name: str) -> bool:
+        """Plug ``name`` in the closed fingers (within ``HOLD_RADIUS`` of the TCP)."""
+        near = np.linalg.norm(view.tcp_pos - self.plug_pos(view.data, name)) <= HOLD_RADIUS
+        return bool(near and view.gripper_width < HELD_WIDTH)
+
+    def progress(self, view: SimView) -> int:
+        seated = [n for n in PLUGS if self.seated(view.data, n)]
+        held = any(self.holds(view, n) for n in PLUGS if n not in seated)
+        return min(2 * len(seated) + held, len(self.stages) - 1)
 
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         return SocketsExpert(self, rng, noise)
@@ -196,8 +194,7 @@ class SocketsExpert(ScriptedExpert):
         if self.plug != k or k >= len(self.order):
             return
         plug = t.plug_pos(data, self.order[k])
-        held = np.linalg.norm(tcp - plug) <= HOLD_RADIUS and view.gripper_width < HELD_WIDTH
-        if held:
+        if t.holds(view, self.order[k]):
             if self.phase not in range(2, 8):
                 self.phase, self.offset = 3, tcp - plug
             return

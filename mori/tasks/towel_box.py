@@ -180,9 +180,7 @@ class TowelBoxTask(Task):
 
     stages = ("start", "lid off", "towel in", "lid on")
 
-    def stage(self, view: SimView) -> int:
-        if self.success(view):
-            return 3
+    def progress(self, view: SimView) -> int:
         if self.towel_in(view.data):
             return 2
         return 1 if self.lid_off(view.data) else 0

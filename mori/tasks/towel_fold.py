@@ -53,6 +53,12 @@ PLACED_TOL = 0.025
 between vertices): the move is done, whoever made it."""
 
 
+def _folded_twice(f: dict[str, float]) -> bool:
+    """All four corners on one point and a quarter's footprint (:meth:`fold_measures`)."""
+    lo, hi = FOOTPRINT_RANGE
+    return f["corner_spread"] < CORNER_TOL and lo <= f["footprint_ratio"] <= hi
+
+
 class TowelFoldTask(Task):
     name = "towel_fold"
     max_steps = 400
@@ -104,29 +110,18 @@ class TowelFoldTask(Task):
 
     def success(self, view: SimView) -> bool:
         f = self.fold_measures(view.data)
-        lo, hi = FOOTPRINT_RANGE
-        return bool(
-            f["corner_spread"] < CORNER_TOL
-            and lo <= f["footprint_ratio"] <= hi
-            and f["max_height"] < REST_HEIGHT
-            and f["held"] == 0
-        )
+        return bool(_folded_twice(f) and f["max_height"] < REST_HEIGHT and f["held"] == 0)
 
     stages = ("start", "folded once", "folded twice", "let go")
 
-    def stage(self, view: SimView) -> int:
+    def progress(self, view: SimView) -> int:
         """Once: the i = 4 edge's corners each within ``CORNER_TOL`` of the i = 0 edge's (in
-        the table's plane); twice: all four corners within it and the footprint in range."""
-        if self.success(view):
-            return 3
+        the table's plane); twice: the success's corner and footprint tests."""
+        if _folded_twice(self.fold_measures(view.data)):
+            return 2
         x = self.towel.positions(view.data)[:, :2]
         c00, c40, c04, c44 = (x[k] for k in self.towel.corners)
-        lo, hi = FOOTPRINT_RANGE
-        f = self.fold_measures(view.data)
-        if f["corner_spread"] < CORNER_TOL and lo <= f["footprint_ratio"] <= hi:
-            return 2
-        once = max(np.linalg.norm(c40 - c00), np.linalg.norm(c44 - c04)) < CORNER_TOL
-        return int(once)
+        return int(max(np.linalg.norm(c40 - c00), np.linalg.norm(c44 - c04)) < CORNER_TOL)
 
     def expert(self, rng: np.random.Generator, noise: float = 0.0) -> ScriptedExpert:
         t, m, h = self.towel, TOWEL.count - 1, TOWEL.count // 2
