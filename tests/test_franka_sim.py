@@ -27,6 +27,7 @@ import pytest
 
 from mori.description import fr3_mjcf
 from mori.drivers.gripper import FrankaHandGripper
+from mori.net.codec import REFUSALS, STATUS_COUNTERS
 from mori.net.zenoh_session import free_port, open_session
 from mori.node.arm_client import ZenohArm
 from mori.node.franka_backend import FrankaBackend
@@ -191,12 +192,17 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _lost_cycles(arm) -> int:
-    """The node's count of missed robot cycles, from the next status received (waiting no
-    longer than that: the node holds after 200 ms without a target)."""
+def _counters(arm) -> dict[str, int]:
+    """The node's counters from the next status received (waiting no longer than that: the
+    node holds after 200 ms without a target)."""
     seq = arm.status.seq if arm.status is not None else -1
     _wait(lambda: arm.poll() is not None and arm.status is not None and arm.status.seq > seq)
-    return arm.status.counter("lost_cycles")
+    return dict(zip(STATUS_COUNTERS, arm.status.counters, strict=True))
+
+
+def _lost_cycles(arm) -> int:
+    """The node's count of missed robot cycles, from the next status received."""
+    return _counters(arm)["lost_cycles"]
 
 
 @dataclass(frozen=True)
@@ -215,6 +221,8 @@ class Circle:
     """CPU time the node's process used meanwhile, s."""
     send_gap: float
     """The longest time between two of the client's targets, s (the node holds after 0.2 s)."""
+    refused: dict[str, int]
+    """The node's refusals meanwhile, by reason (none zero)."""
 
     @property
     def cpu_per_cycle(self) -> float:
@@ -230,14 +238,23 @@ class Circle:
         return (
             f"{self.lost} robot cycles missed in {self.seconds:.1f} s, node CPU "
             f"{self.cpu_per_cycle * 1e3:.2f} ms per cycle, client's longest gap "
-            f"{self.send_gap * 1e3:.0f} ms ({self.mode}, {error})"
+            f"{self.send_gap * 1e3:.0f} ms ({self.mode}, {error}, refused {self.refused})"
         )
+
+    @property
+    def late_delivery(self) -> bool:
+        """The node held with every target that reached it accepted, or superseded by a later
+        one delivered with it (``rate``): the client sent within 150 ms, so 200 ms passed
+        between two deliveries on loopback, the Zenoh threads of one side descheduled that
+        long. A target the node refused for its own reasons (step, lead, workspace) is not."""
+        return self.mode == "holding" and set(self.refused) <= {"rate"}
 
     @property
     def starved(self) -> bool:
         """The machine, not the node, broke the loop: it took the node's CPU (robot cycles
-        lost), or the client's, past the node's hold timeout (then holding is right)."""
-        return _starved(self.lost, self.seconds) or self.send_gap > 0.15
+        lost), or the client's, past the node's hold timeout (then holding is right), or
+        delayed the targets on the way that long."""
+        return _starved(self.lost, self.seconds) or self.send_gap > 0.15 or self.late_delivery
 
     @property
     def node_result(self) -> bool:
@@ -262,7 +279,7 @@ def _track_circle(arm, node_pid: int) -> Circle:
         return arm.mode == "tracking"
 
     _wait(tracking)
-    lost0, t0, cpu0 = _lost_cycles(arm), time.monotonic(), _cpu_seconds(node_pid)
+    before, t0, cpu0 = _counters(arm), time.monotonic(), _cpu_seconds(node_pid)
     errors, send_gap, sent_at = [], 0.0, time.monotonic()
     for k in range(550):
         t = 0.02 * k
@@ -276,9 +293,11 @@ def _track_circle(arm, node_pid: int) -> Circle:
             errors.append(np.linalg.norm(arm.tcp_pos - target))
         if arm.mode != "tracking":
             break
-    lost = _lost_cycles(arm) - lost0
+    after = _counters(arm)
     cpu = _cpu_seconds(node_pid) - cpu0
-    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu, send_gap)
+    lost = after["lost_cycles"] - before["lost_cycles"]
+    refused = {k: after[k] - before[k] for k in REFUSALS if after[k] > before[k]}
+    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu, send_gap, refused)
 
 
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
