@@ -218,3 +218,42 @@ def test_the_person_of_a_resumed_run_has_been_on_duty_all_along():
     b = human.behaviour
     assert attention(b, human.session_steps * DT) < attention(b, 0.0)
     assert engagement(b, human.episodes) < 0.5
+
+
+def test_the_hand_waits_for_a_button_press_and_for_moving_fingers():
+    hand = Hand(OPERATOR, np.random.default_rng(0), 0.05, DT)
+    view = view_at([0.5, 0.0, 0.3])
+    assert not hand.waiting(view)  # nothing pressed, the fingers at rest
+    close = np.array([0, 0, 0, 0, 0, 0, -1.0])
+    hand.command(view, None, np.zeros(7))  # the hand on the device, the gripper held
+    hand.command(view, None, close)  # wanted: close; the press comes after a latency
+    assert hand.waiting(view)
+    for _ in range(40):  # the press comes and goes
+        hand.command(view, None, close)
+    assert [hand.waiting(view) for _ in range(3)] == [True, False, False]  # 2 steps at rest
+    closing = SimView(None, None, view.tcp_pos, view.tcp_rot, 0.08 - 0.01)
+    assert hand.waiting(closing)  # 1 cm in a step: the fingers still move
+    assert [hand.waiting(closing) for _ in range(2)] == [True, False]  # at rest again
+    assert not Hand(PRESETS["oracle"], np.random.default_rng(0), 0.05, DT).waiting(closing)
+
+
+def test_a_teleoperating_person_lifts_only_what_the_fingers_have_closed_on():
+    with watched_env("drawer", SimulatedHumanConfig(model="operator")) as (env, human, _):
+        human.teleop = True
+        env.reset(seed=0)
+        widths, moves = [], []
+        while True:
+            *_, terminated, truncated, info = env.step(np.zeros(7, np.float32))
+            widths.append(env.unwrapped.view().gripper_width)
+            moves.append(np.abs(info["executed_action"][:3]).max())
+            if terminated or truncated:
+                break
+        assert info["is_success"]
+        # The fingers moved during step k + 1 (they move ~1 cm a step): seen at the start of
+        # step k + 2, the person waits, and the hand, acting on what it saw delay_s before,
+        # pushes nothing from step k + 2 + delay on.
+        lag = 2 + human._hand.delay_steps
+        moving = np.flatnonzero(np.abs(np.diff(widths)) > 0.001)
+        assert len(moving) >= 5  # they closed on the handle and the block, opened between
+        pushed = [k for k in moving if k + lag < len(moves) and moves[k + lag] > 0]
+        assert not pushed, f"pushed while the fingers moved: steps {pushed}"

@@ -2,6 +2,7 @@
 and leaves a policy that does the task alone."""
 
 import contextlib
+import json
 from dataclasses import replace
 
 import mujoco
@@ -251,3 +252,51 @@ def test_at_the_floor_the_person_lets_the_policy_go_where_the_expert_goes():
         assert judged(down, harder) == "workspace"  # into the wall harder than the expert
         assert judged(up, down) == "workspace"  # into the wall where the expert leaves it
         assert judged(up, up) == ""
+
+
+def test_a_teleoperating_person_finishes_the_drawer_one_who_never_pushes_fails_at_start(capsys):
+    from mori.tools.cli import main
+
+    def bench(*extra):
+        argv = ["bench", "human", "--task", "drawer", "--episodes", "1", "--json", *extra]
+        assert main(argv) == 0
+        return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+    # The operator's hand alone, every step through the spacemouse channel, opens the drawer
+    # and stores the block; slower than the scripted expert, whose demonstration takes 156
+    # steps on this seed (the oracle's replay of it: the same).
+    operator, oracle = bench(), bench("--human", "oracle")
+    assert oracle["success_rate"] == 1.0 and oracle["steps_to_success_median"] == 156
+    assert operator["success_rate"] == 1.0
+    assert operator["steps_to_success_median"] > oracle["steps_to_success_median"]
+    # A person who takes anything within a metre as "there" never pushes: the episode times
+    # out at the first stage, and the probe counts it there.
+    idle = bench("--behaviour", "precision_m=1.0")
+    assert idle["success_rate"] == 0.0 and idle["failed_at"]["start"] == 1
+    # A bad change to the person is a clear error, before any episode runs.
+    assert main(["bench", "human", "--behaviour", "gain"]) == 2
+    assert "KEY=NUMBER" in capsys.readouterr().err
+    assert main(["bench", "human", "--behaviour", "grain=0.3"]) == 2
+    assert "unknown human behaviour keys: grain" in capsys.readouterr().err
+
+
+def test_a_person_gives_up_on_a_sub_goal_that_stands_still_not_on_one_that_progresses():
+    with watched_env("drawer", SimulatedHumanConfig(model="operator")) as (env, human, _):
+        env.reset(seed=0)
+        limit = human.config.max_takeover_steps
+
+        def given_up_at(advance_at: int | None) -> int:
+            """The takeover step at which the person gives up; the plan advances one phase
+            (of the two that would release) at step ``advance_at``."""
+            human._early, human._idle_steps = False, 0
+            human._taken_at_phase = human._progress_phase = human._progress_steps = 0
+            for step in range(1, 10 * limit):
+                human._takeover_steps = step
+                phase = 1 if advance_at is not None and step >= advance_at else 0
+                if human._release(phase):
+                    assert human._release(phase) == "gave_up"
+                    return step
+            raise AssertionError("never gave up")
+
+        assert given_up_at(None) == limit
+        assert given_up_at(limit - 10) == 2 * limit - 10  # the count restarted at the advance

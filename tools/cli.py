@@ -108,6 +108,22 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _behaviour(pairs: list[str] | None) -> dict[str, float]:
+    """``KEY=VALUE`` pairs as the person's numbers (unknown keys are refused by the model)."""
+    from mori.errors import ConfigError
+
+    out = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError(f"--behaviour wants KEY=NUMBER, got {pair!r}")
+    return out
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "control":
         from mori.tools import bench_control
@@ -148,6 +164,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench_fleet.run(
             actors=tuple(args.actors), task=args.task, steps=args.stage2_steps, seed=args.seed
+        )
+    elif args.what == "human":
+        from mori.tools import bench_human
+
+        result = bench_human.run(
+            task=args.task,
+            human=args.human,
+            episodes=args.episodes,
+            seed=args.seed,
+            behaviour=_behaviour(args.behaviour),
         )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
@@ -539,7 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure a part of the stack")
     bench.add_argument(
         "what",
-        choices=["control", "learner", "env", "train", "fleet", "intervention", "node"],
+        choices=["control", "learner", "env", "train", "fleet", "intervention", "node", "human"],
         help="which part to measure",
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -596,6 +622,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="train: learner and actor in two processes, one core each (--role learner|actor)",
     )
     bench.add_argument("--trials", type=int, default=20, help="intervention, node: timed trials")
+    bench.add_argument(
+        "--human",
+        choices=["oracle", "operator", "novice"],
+        default="operator",
+        help="human: the simulated person who teleoperates whole episodes",
+    )
+    bench.add_argument("--episodes", type=int, default=10, help="human: seeded episodes")
+    bench.add_argument(
+        "--behaviour",
+        action="append",
+        metavar="KEY=VALUE",
+        help="human: change one of the person's numbers (mori.hil.human_model.HumanBehaviour)",
+    )
     bench.add_argument(
         "--fuzz",
         type=int,

@@ -13,9 +13,10 @@ reacts after a skewed, random latency; (ii) corrects by aiming the hand at where
 should go, as a delayed proportional controller on what it saw (McRuer's crossover model for a
 rate-controlled element), with signal-dependent motor noise, a slow drift, cross-talk between
 the device's axes, limited precision and the device's dead-band; the gripper through buttons,
-with their own latency; (iii) lets go once the failed sub-goal looks done, sometimes a sub-goal
-too early; (iv) steps in less often as training goes on. Each number's source is in
-``docs/interventions.md`` ("The simulated human's numbers").
+with their own latency, waiting to see the fingers close or open before going on; (iii) lets
+go once the failed sub-goal looks done, sometimes a sub-goal too early; (iv) steps in less
+often as training goes on. Each number's source is in ``docs/interventions.md`` ("The
+simulated human's numbers").
 """
 
 from __future__ import annotations
@@ -32,6 +33,12 @@ from mori.policies.gripper import command_to_mode, mode_to_command
 from mori.tasks.base import ACTION_ROTATION, ACTION_TRANSLATION, Aim, SimView, rotation_to_down
 
 MODELS = ("oracle", "operator", "novice")
+FINGERS_SETTLED = 0.001
+"""m the finger opening may change in one step and still look at rest (moving, the Hand's
+fingers cover 1 cm a step)."""
+FINGERS_REST_S = 0.2
+"""How long the fingers must look at rest, after the last press, before the person goes on,
+s (the gripper answers a press a step late: a person sees that it has begun to move)."""
 
 
 @dataclass(frozen=True)
@@ -187,7 +194,9 @@ class Hand:
     motor noise (SD ``motor_noise`` x |deflection| + ``remnant``), a slow Ornstein-Uhlenbeck
     drift and cross-talk from translation into rotation; full deflection saturates at 1. The
     gripper: when the wanted mode changes, the button is pressed after a log-normal latency
-    for ``button_press_s``, then released (hold)."""
+    for ``button_press_s``, then released (hold). While a press is pending or held, or the
+    fingers still move, the person waits (:meth:`waiting`): a person lifts what they see
+    held, not what a clock says should be by now."""
 
     def __init__(
         self, behaviour: HumanBehaviour, rng: np.random.Generator, deadband: float, dt: float
@@ -206,6 +215,20 @@ class Hand:
         self._wanted = None
         self._press_in = -1
         self._pressing = 0
+        self._width: float | None = None
+        self._at_rest = self.rest_steps = max(1, round(FINGERS_REST_S / self.dt))
+
+    def waiting(self, view: SimView) -> bool:
+        """Whether the person waits on the gripper this step: a button press pending or held,
+        or the fingers not yet at rest (changed by at most ``FINGERS_SETTLED`` a step) for
+        ``FINGERS_REST_S`` since (called once a step, before :meth:`command`)."""
+        last, self._width = self._width, float(view.gripper_width)
+        if self.b.replay_expert:
+            return False
+        moving = last is not None and abs(self._width - last) > FINGERS_SETTLED
+        pressing = self._press_in >= 0 or self._pressing > 0
+        self._at_rest = 0 if moving or pressing else self._at_rest + 1
+        return self._at_rest < self.rest_steps
 
     def _gripper(self, wanted: float) -> float:
         """The button command (-1 close, +1 open, 0 none) for the wanted gripper command."""

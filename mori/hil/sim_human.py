@@ -27,7 +27,8 @@ drives, through spacemouse messages on Zenoh exactly as :mod:`mori.tools.spacemo
 for a real device: the oracle sends the expert's own actions, the others aim their hand at
 where the expert heads (:class:`~mori.hil.human_model.Hand`); and lets go once the expert has
 advanced ``release_phases`` phases (the sub-goal the policy failed at is done; sometimes one
-early), after ``max_takeover_steps``, or when the hand has rested for the switch's ``hold_s``.
+early), after ``max_takeover_steps`` with no phase advanced (a person keeps at a sub-goal while
+it visibly progresses), or when the hand has rested for the switch's ``hold_s``.
 After letting go it watches ``cooldown_steps`` steps before it may take over again. When not
 intervening it publishes an idle (zero) twist, as a device at rest does, so the stream stays
 live.
@@ -35,6 +36,10 @@ live.
 With ``watch_only`` it never takes over: it counts each time it would have (``takeovers``,
 ``reasons``), then judges afresh after as many steps as the shortest takeover and its cooldown
 would have lasted. That measures the judge against a policy (``mori eval RUN --watch``).
+
+With ``teleop`` it drives every step from the episode's first and never lets go: the person
+teleoperating a whole episode, as a demonstration is recorded (``mori bench human``: can this
+person do the task at all with this hand).
 """
 
 from __future__ import annotations
@@ -92,6 +97,8 @@ class SimulatedHumanConfig:
     release_phases: int = 2
     min_takeover_steps: int = 3
     max_takeover_steps: int = 60
+    """Steps a takeover may go on without the expert's plan advancing a phase before the
+    person gives up (the count restarts at each phase: a slow hand on a long task goes on)."""
     cooldown_steps: int = 2
     expert_noise: float = 0.0
 
@@ -169,16 +176,20 @@ class SimulatedHuman:
         """The reaction latency of each takeover, s."""
         self.releases: dict[str, int] = dict.fromkeys(RELEASES, 0)
         """How takeovers ended: the failed sub-goal done (``release_phases`` of the expert's
-        phases, or one with an early release), given up after ``max_takeover_steps``, or the
+        phases, or one with an early release), given up after ``max_takeover_steps`` with no
+        phase advanced, or the
         hand held still long enough for the intervention to end."""
         self.steps_driven = 0
         self.episodes = -1
         self.session_steps = 0
         """Steps watched over the person's lifetime (the session's time on duty)."""
         self._expert = None
+        self._last_expert_action = np.zeros(7)
         self._hand: Hand | None = None
         self.watch_only = False
         """Judge only: count the takeovers it would make, never make them."""
+        self.teleop = False
+        """Drive every step, never judge or let go (a whole teleoperated episode)."""
 
     def wait_for_subscriber(self, timeout_s: float = 5.0) -> bool:
         """Wait until a subscriber matches (routes propagate asynchronously)."""
@@ -254,6 +265,15 @@ class SimulatedHuman:
         cfg = self.config
         view = env.view()
         self.session_steps += 1
+        if self.teleop and not self.active:
+            self.active = True  # the hand is on the device from the first step
+            self._hand.reset()
+        if self.active and self._hand.waiting(view):
+            # The person watches the fingers close (or open) before going on: their plan, the
+            # expert, waits with them (its timers do not run), the hand still on the device.
+            self.steps_driven += 1
+            self._takeover_steps += 1
+            return self._drive(view, None, self._last_expert_action)
         if not self.active:
             # A person knows the stage the robot has reached, whatever path it took there.
             self._expert.sync(view)
@@ -261,7 +281,7 @@ class SimulatedHuman:
         # run while the policy does something else with the gripper.
         expert = self._expert if self.active else copy.copy(self._expert)
         expert.aim = None
-        expert_action = expert(view)
+        expert_action = self._last_expert_action = expert(view)
         if not self.active and (
             getattr(expert, "phase", 0) != getattr(self._expert, "phase", 0)
             or command_to_mode(proposal[6]) == command_to_mode(expert_action[6])
@@ -273,6 +293,9 @@ class SimulatedHuman:
         phase = getattr(self._expert, "phase", 0)
         self._tcp_history.append(view.tcp_pos.copy())
         del self._tcp_history[: -cfg.stuck_steps - 2]
+        if self.teleop:
+            self.steps_driven += 1
+            return self._drive(view, expert, expert_action)
         if self.active:
             self._takeover_steps += 1
             release = self._release(phase)
@@ -335,6 +358,7 @@ class SimulatedHuman:
         self._expert = expert
         self.active, self.last_reason = True, reason
         self._taken_at_phase, self._takeover_steps, self._idle_steps = phase, 0, 0
+        self._progress_phase, self._progress_steps = phase, 0
         self._early = self._rng.random() < self.behaviour.release_early
         self._hand.reset()
         self.steps_driven += 1
@@ -349,7 +373,9 @@ class SimulatedHuman:
                 return "recovered"
             if advanced >= 1 and self._early:
                 return "early"
-        if self._takeover_steps >= cfg.max_takeover_steps:
+        if phase != self._progress_phase:
+            self._progress_phase, self._progress_steps = phase, self._takeover_steps
+        if self._takeover_steps - self._progress_steps >= cfg.max_takeover_steps:
             return "gave_up"
         # The intervention switch ends a takeover once the device rests for hold_s; the person
         # knows it, and a hand held still that long has let go.
@@ -358,9 +384,12 @@ class SimulatedHuman:
         return ""
 
     def _drive(self, view, expert, expert_action: np.ndarray) -> np.ndarray:
+        """The hand's action toward the expert's aim (None: hold still, the gripper as
+        ``expert_action`` wants it)."""
         if self.behaviour.replay_expert:
             return expert_action
-        action = self._hand.command(view, expert.aim, expert_action)
+        aim = None if expert is None else expert.aim
+        action = self._hand.command(view, aim, expert_action)
         resting = np.all(np.abs(action[:6]) <= self.intervention.deadband) and action[6] == 0
         self._idle_steps = self._idle_steps + 1 if resting else 0
         return action
