@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from mori.envs.fr3_env import Fr3Env
+from mori.errors import ConfigError
 from mori.hil.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
 from mori.hil.sim_human import SimulatedHuman, SimulatedHumanConfig
 from mori.net.zenoh_session import free_port, open_session
@@ -29,16 +30,24 @@ def run(
     episodes: int = 10,
     seed: int = 0,
     behaviour: dict | None = None,
+    max_steps: int | None = None,
 ) -> dict:
     """Teleoperate ``episodes`` seeded episodes (seeds ``seed``, ``seed + 1``, ...): the
-    success rate, the steps of the successful ones, and the failures by stage."""
+    success rate, the steps of the successful ones, and the failures by stage. A person
+    slower than the scripted expert may run out of the task's time: ``max_steps`` gives
+    them more (default: the task's own limit)."""
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"max_steps must be >= 1, got {max_steps}")
     config = SimulatedHumanConfig(model=human, behaviour=dict(behaviour or {}))  # checked first
     port = free_port()
     person_session, env_session = open_session(listen=port), open_session(connect=port)
     intervention = InterventionConfig()
     receiver = SpacemouseReceiver(env_session, intervention)
     person = SimulatedHuman(person_session, config, intervention, seed=seed)
-    env = InterventionWrapper(Fr3Env(make_task(task)), receiver, human=person)
+    fr3_task = make_task(task)
+    if max_steps is not None:
+        fr3_task.max_steps = max_steps
+    env = InterventionWrapper(Fr3Env(fr3_task), receiver, human=person)
     stages = env.unwrapped.task.stages
     idle = np.zeros(env.action_space.shape, np.float32)
     successes, steps_to_success, failed_at = 0, [], dict.fromkeys(stages[:-1], 0)
@@ -72,6 +81,7 @@ def run(
         "human": human,
         "behaviour": dict(behaviour or {}),
         "episodes": episodes,
+        "max_steps": fr3_task.max_steps,
         "success_rate": successes / max(1, episodes),
         "steps_to_success_median": float(np.median(steps_to_success)) if successes else None,
         "failed_at": failed_at,

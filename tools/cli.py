@@ -174,6 +174,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             seed=args.seed,
             behaviour=_behaviour(args.behaviour),
+            max_steps=args.max_steps,
         )
     elif args.what == "intervention":
         from mori.tools import bench_intervention
@@ -629,6 +630,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="human: the simulated person who teleoperates whole episodes",
     )
     bench.add_argument("--episodes", type=int, default=10, help="human: seeded episodes")
+    bench.add_argument(
+        "--max-steps", type=int, default=None, help="human: the episodes' step limit (the task's)"
+    )
     bench.add_argument(
         "--behaviour",
         action="append",
