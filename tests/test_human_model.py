@@ -222,19 +222,27 @@ def test_the_person_of_a_resumed_run_has_been_on_duty_all_along():
 
 def test_the_hand_waits_for_a_button_press_and_for_moving_fingers():
     hand = Hand(OPERATOR, np.random.default_rng(0), 0.05, DT)
-    view = view_at([0.5, 0.0, 0.3])
-    assert not hand.waiting(view)  # nothing pressed, the fingers at rest
     close = np.array([0, 0, 0, 0, 0, 0, -1.0])
-    hand.command(view, None, np.zeros(7))  # the hand on the device, the gripper held
-    hand.command(view, None, close)  # wanted: close; the press comes after a latency
-    assert hand.waiting(view)
-    for _ in range(40):  # the press comes and goes
-        hand.command(view, None, close)
-    assert [hand.waiting(view) for _ in range(3)] == [True, False, False]  # 2 steps at rest
-    closing = SimView(None, None, view.tcp_pos, view.tcp_rot, 0.08 - 0.01)
-    assert hand.waiting(closing)  # 1 cm in a step: the fingers still move
-    assert [hand.waiting(closing) for _ in range(2)] == [True, False]  # at rest again
-    assert not Hand(PRESETS["oracle"], np.random.default_rng(0), 0.05, DT).waiting(closing)
+
+    def step(width: float) -> tuple[bool, float]:
+        """One step of a person who wants the gripper closed: (waits, button command)."""
+        view = SimView(None, None, np.array([0.5, 0.0, 0.3]), R_DOWN.copy(), width)
+        waits = hand.waiting(view)
+        return waits, hand.command(view, None, close, hold=waits)[6]
+
+    hand.command(view_at([0.5, 0.0, 0.3]), None, np.zeros(7))  # on the device, gripper held
+    # Wanted: close, from step 0. The press comes after a latency and lasts button_press_s;
+    # the person waits from step 1 until the fingers have looked at rest two steps (0.2 s).
+    steps = [step(0.08) for _ in range(20)]
+    pressed = [k for k, (_, button) in enumerate(steps) if button == -1.0]
+    assert pressed and pressed == list(range(pressed[0], pressed[0] + 3))  # 0.3 s
+    waited = [k for k, (waits, _) in enumerate(steps) if waits]
+    assert waited == list(range(1, pressed[-1] + 2))
+    # Now the fingers close, 1 cm a step: the button stays down until they stop.
+    closing = [step(w) for w in (0.07, 0.06, 0.05, 0.05, 0.05, 0.05)]
+    assert closing == [(True, -1.0)] * 3 + [(True, 0.0), (False, 0.0), (False, 0.0)]
+    oracle = Hand(PRESETS["oracle"], np.random.default_rng(0), 0.05, DT)
+    assert not oracle.waiting(view_at([0, 0, 0]))
 
 
 def test_a_teleoperating_person_lifts_only_what_the_fingers_have_closed_on():
@@ -250,10 +258,8 @@ def test_a_teleoperating_person_lifts_only_what_the_fingers_have_closed_on():
                 break
         assert info["is_success"]
         # The fingers moved during step k + 1 (they move ~1 cm a step): seen at the start of
-        # step k + 2, the person waits, and the hand, acting on what it saw delay_s before,
-        # pushes nothing from step k + 2 + delay on.
-        lag = 2 + human._hand.delay_steps
+        # step k + 2, that step the person waits and the hand pushes nothing.
         moving = np.flatnonzero(np.abs(np.diff(widths)) > 0.001)
         assert len(moving) >= 5  # they closed on the handle and the block, opened between
-        pushed = [k for k in moving if k + lag < len(moves) and moves[k + lag] > 0]
+        pushed = [k for k in moving if k + 2 < len(moves) and moves[k + 2] > 0]
         assert not pushed, f"pushed while the fingers moved: steps {pushed}"

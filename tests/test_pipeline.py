@@ -18,6 +18,7 @@ import pytest
 import tomli_w
 
 from mori.errors import ConfigError
+from mori.hil.sim_human import RELEASES
 from mori.learning.checkpoint import latest_checkpoint
 from mori.learning.episode_log import read_log
 from mori.pipeline import config as run_config
@@ -242,6 +243,14 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # The human drives only after taking over in that episode (both are reset per episode).
     assert any(m["interventions"] > 0 for m in rows)
     assert all(sum(m["takeovers"].values()) > 0 for m in rows if m["interventions"] > 0)
+    # Each row names the furthest stage its episode reached, and how the person's takeovers
+    # ended: as many endings as takeovers, or one fewer when the episode ended on a takeover.
+    assert all(m["stage"] in DrawerTask.stages for m in rows)
+    assert all(m["stage"] == "success" for m in rows if m["success"])
+    for m in rows:
+        ended, taken = sum(m["person"]["releases"].values()), sum(m["takeovers"].values())
+        assert set(m["person"]["releases"]) == set(RELEASES) and ended in (taken, taken - 1)
+        assert (m["person"]["steps_driven"] > 0) == (taken > 0)
     # The MCAP logs name the reason of each takeover they record. A takeover within the switch's
     # hold_s after a release continues the intervention without a new start, so the logs may
     # hold fewer than were counted, never more.

@@ -226,6 +226,10 @@ class Hand:
         if self.b.replay_expert:
             return False
         moving = last is not None and abs(self._width - last) > FINGERS_SETTLED
+        if moving and self._wanted and self._press_in < 0:
+            # The button stays down while the fingers move (a button is input: the switch
+            # keeps the intervention on while the person waits).
+            self._pressing = max(self._pressing, 1)
         pressing = self._press_in >= 0 or self._pressing > 0
         self._at_rest = 0 if moving or pressing else self._at_rest + 1
         return self._at_rest < self.rest_steps
@@ -252,7 +256,11 @@ class Hand:
             return self._wanted
         return 0.0
 
-    def command(self, view: SimView, aim: Aim | None, expert_action: np.ndarray) -> np.ndarray:
+    def command(
+        self, view: SimView, aim: Aim | None, expert_action: np.ndarray, hold: bool = False
+    ) -> np.ndarray:
+        """The 7-D action this step; ``hold``: the person sees as ever but holds the cap still
+        (waiting on the gripper), the buttons as the gripper wants."""
         b = self.b
         if aim is None:
             # The expert's step is no move toward a point (it waits): the person holds still.
@@ -264,6 +272,8 @@ class Hand:
             cap, grip = min(1.0, aim.max_step / ACTION_TRANSLATION), aim.grip
         self._seen.append((error, rot_error))
         seen_error, seen_rot = self._seen[0]  # the oldest: what was seen delay_s ago
+        if hold:
+            seen_error, seen_rot = np.zeros(3), np.zeros(3)
         u = np.zeros(6)
         # Where the expert moves carefully the person does too, and aims finer (Fitts: a
         # smaller target, a slower approach).

@@ -268,44 +268,42 @@ class SimulatedHuman:
         if self.teleop and not self.active:
             self.active = True  # the hand is on the device from the first step
             self._hand.reset()
-        if self.active and self._hand.waiting(view):
-            # The person watches the fingers close (or open) before going on: their plan, the
-            # expert, waits with them (its timers do not run), the hand still on the device.
-            self.steps_driven += 1
-            self._takeover_steps += 1
-            return self._drive(view, None, self._last_expert_action)
-        if not self.active:
-            # A person knows the stage the robot has reached, whatever path it took there.
-            self._expert.sync(view)
-        # While only watching, ask a copy: the expert's timers (wait while closing) must not
-        # run while the policy does something else with the gripper.
-        expert = self._expert if self.active else copy.copy(self._expert)
-        expert.aim = None
-        expert_action = self._last_expert_action = expert(view)
-        if not self.active and (
-            getattr(expert, "phase", 0) != getattr(self._expert, "phase", 0)
-            or command_to_mode(proposal[6]) == command_to_mode(expert_action[6])
-        ):
-            # The policy reached the expert's next sub-goal itself, or does with the gripper
-            # what the expert would (its timers may run): follow its progress, or the person
-            # would judge the policy against a sub-goal it has already done.
-            self._expert = expert
+        # A driving person watches the fingers close (or open) before going on: their plan,
+        # the expert, waits with them (its timers do not run) and the hand holds still.
+        waiting = self.active and self._hand.waiting(view)
+        if waiting:
+            expert, expert_action = self._expert, self._last_expert_action
+        else:
+            if not self.active:
+                # A person knows the stage the robot has reached, whatever path it took there.
+                self._expert.sync(view)
+            # While only watching, ask a copy: the expert's timers (wait while closing) must
+            # not run while the policy does something else with the gripper.
+            expert = self._expert if self.active else copy.copy(self._expert)
+            expert.aim = None
+            expert_action = self._last_expert_action = expert(view)
+            if not self.active and (
+                getattr(expert, "phase", 0) != getattr(self._expert, "phase", 0)
+                or command_to_mode(proposal[6]) == command_to_mode(expert_action[6])
+            ):
+                # The policy reached the expert's next sub-goal itself, or does with the
+                # gripper what the expert would (its timers may run): follow its progress, or
+                # the person would judge the policy against a sub-goal it has already done.
+                self._expert = expert
         phase = getattr(self._expert, "phase", 0)
         self._tcp_history.append(view.tcp_pos.copy())
         del self._tcp_history[: -cfg.stuck_steps - 2]
-        if self.teleop:
-            self.steps_driven += 1
-            return self._drive(view, expert, expert_action)
         if self.active:
-            self._takeover_steps += 1
-            release = self._release(phase)
-            if release:
-                self.releases[release] += 1
-                self.active, self._cooldown = False, cfg.cooldown_steps
-                self._forget_what_it_saw()
-                return None
+            if not self.teleop:  # teleoperating, the person never lets go
+                self._takeover_steps += 1
+                release = self._release(phase)
+                if release:
+                    self.releases[release] += 1
+                    self.active, self._cooldown = False, cfg.cooldown_steps
+                    self._forget_what_it_saw()
+                    return None
             self.steps_driven += 1
-            return self._drive(view, expert, expert_action)
+            return self._drive(view, expert, expert_action, hold=waiting)
         if self._pending is not None:
             reason, steps = self._pending
             if steps > 1:
@@ -383,13 +381,12 @@ class SimulatedHuman:
             return "idle"
         return ""
 
-    def _drive(self, view, expert, expert_action: np.ndarray) -> np.ndarray:
-        """The hand's action toward the expert's aim (None: hold still, the gripper as
-        ``expert_action`` wants it)."""
+    def _drive(self, view, expert, expert_action: np.ndarray, hold: bool = False) -> np.ndarray:
+        """The hand's action toward the expert's aim (``hold``: the hand still, the gripper
+        as ``expert_action`` wants it)."""
         if self.behaviour.replay_expert:
             return expert_action
-        aim = None if expert is None else expert.aim
-        action = self._hand.command(view, aim, expert_action)
+        action = self._hand.command(view, expert.aim, expert_action, hold=hold)
         resting = np.all(np.abs(action[:6]) <= self.intervention.deadband) and action[6] == 0
         self._idle_steps = self._idle_steps + 1 if resting else 0
         return action

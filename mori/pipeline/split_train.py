@@ -43,6 +43,7 @@ from mori.pipeline.train import (
     progress_bar,
     restore_or_pretrain,
     simulated_setup,
+    stage_name,
 )
 from mori.tasks import make_task
 
@@ -246,6 +247,7 @@ def run_actor(
                         interventions=result.interventions,
                         rl_steps=result.rl_steps,
                         policy_steps=result.policy_steps,
+                        stage=stage_name(env, result.stage),
                         updates=client.params.updates,
                         # the learner's buffers, as of the parameters acted with
                         demo_ratio=client.params.stats.get("demo_ratio", 0.0),

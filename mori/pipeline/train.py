@@ -321,13 +321,13 @@ def train(
                 interventions=result.interventions,
                 rl_steps=result.rl_steps,
                 policy_steps=result.policy_steps,
+                stage=stage_name(env, result.stage),
                 updates=learner.counters["updates"],
                 **ratios,
                 updates_per_s=ups,
                 wall_s=wall,
                 learner=learner.last_update,
-                # Why the simulated human took over in this episode, by reason, and what else
-                # the person did: failures missed or let be, the reaction latencies.
+                # Why the simulated human took over in this episode and what else they did.
                 **(episode_of_person(person, before) if person is not None else {"takeovers": {}}),
             )
             bar.update(min(result.length, r.env_steps - bar.n))
@@ -349,14 +349,24 @@ def train(
     return {"run": str(run_dir), **report}
 
 
+def stage_name(env, stage: int | None) -> str | None:
+    """The name of the furthest stage an episode reached (None where the task names none)."""
+    stages = getattr(getattr(env.unwrapped, "task", None), "stages", None)
+    return None if stage is None or not stages else stages[stage]
+
+
 def episode_of_person(person: SimulatedHuman, before: dict) -> dict:
-    """What the simulated person did in the episode since ``before`` (their ``stats()``)."""
+    """What the simulated person did in the episode since ``before`` (their ``stats()``): the
+    takeovers by reason, how they ended (a failed sub-goal done, given up...), failures missed
+    or let be, the reaction latencies."""
     now = person.stats()
     return {
         "takeovers": {k: v - before["reasons"][k] for k, v in now["reasons"].items()},
         "person": {
             "missed": now["missed"] - before["missed"],
             "declined": now["declined"] - before["declined"],
+            "releases": {k: v - before["releases"][k] for k, v in now["releases"].items()},
+            "steps_driven": now["steps_driven"] - before["steps_driven"],
             "latencies_s": person.latencies_s[before["noticed"] :],
         },
     }
