@@ -212,6 +212,11 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     ended = sum(helped["releases"].values())  # a takeover may last to the episode's end
     assert helped["takeovers_per_episode"] == episode["takeovers"] in (ended, ended + 1)
     assert 0.0 <= helped["human_share"] <= 1.0
+    # Where the episode stopped, alone and helped, and the failures by stage agree with it.
+    for mode, key in (("alone", "stage_alone"), ("assisted", "stage")):
+        success = episode["success_alone" if mode == "alone" else "success"]
+        assert episode[key] in DrawerTask.stages and (episode[key] == "success") == success
+        assert helped[f"failed_at_{mode}"] == ({} if success else {episode[key]: 1})
     assert main([*assist, "--watch"]) == 2
     assert "not both" in capsys.readouterr().err
     # Extended: a copy goes on from the last checkpoint to the new total; the run is untouched.

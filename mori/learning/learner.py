@@ -675,7 +675,7 @@ class MoRILearner:
             "episode_length": float(np.mean([r.length for r in res])),
             "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
             "eval_s": time.perf_counter() - t0,
-            **self._failure_probe(res),
+            **self.failure_probe(res),
             "results": [
                 {
                     "seed": seed + i,
@@ -691,7 +691,7 @@ class MoRILearner:
             ],
         }
 
-    def _failure_probe(self, results: list[EpisodeResult]) -> dict:
+    def failure_probe(self, results: list[EpisodeResult]) -> dict:
         """``failed_at``: of the failed episodes, how many got no further than each sub-goal
         (by name where the environment's task has ``stages``); nothing where no stage was
         reported."""

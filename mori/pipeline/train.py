@@ -676,7 +676,7 @@ def assist_run(
     check_buildable(config)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
     force = config.algorithm.forced_expert
-    rows = []
+    rows, outcomes = [], []
     with simulated_setup(config, human=True) as env:
         person = env.human
         learner = MoRILearner(env, config.learner_config())
@@ -695,10 +695,13 @@ def assist_run(
             )
             bar.update(1)
             after = person.stats()
+            outcomes.append((alone, r))
             rows.append(
                 {
                     "success_alone": bool(alone.success),
                     "success": bool(r.success),
+                    "stage_alone": stage_name(env, alone.stage),
+                    "stage": stage_name(env, r.stage),
                     "length": r.length,
                     "human_steps": r.interventions,
                     "takeovers": after["takeovers"] - before["takeovers"],
@@ -711,6 +714,9 @@ def assist_run(
             )
         bar.close()
         stats = person.stats()
+        # Where each failed episode stopped, alone and with the person: what the help added.
+        failed_alone = learner.failure_probe([a for a, _ in outcomes]).get("failed_at")
+        failed_assisted = learner.failure_probe([b for _, b in outcomes]).get("failed_at")
     ends = {k: sum(r["releases"][k] for r in rows) for k in rows[0]["releases"]}
     n_ends = sum(ends.values())
     steps = sum(r["length"] for r in rows)
@@ -722,6 +728,8 @@ def assist_run(
         "success_alone": float(np.mean([r["success_alone"] for r in rows])),
         "success_assisted": float(np.mean([r["success"] for r in rows])),
         "rescued": sum(r["success"] and not r["success_alone"] for r in rows),
+        "failed_at_alone": failed_alone,
+        "failed_at_assisted": failed_assisted,
         "takeovers_per_episode": stats["takeovers"] / episodes,
         "reasons": stats["reasons"],
         "human_share": sum(r["human_steps"] for r in rows) / max(1, steps),
