@@ -44,8 +44,11 @@ class InterventionConfig:
     """Spacemouse name: the key expression is ``mori/spacemouse/<name>/twist``."""
     deadband: float = 0.05
     """Twist components at or below this are zero; input is active when one is above it."""
-    hold_s: float = 0.3
-    """The intervention continues this long (environment clock) after input stops."""
+    hold_s: float = 0.8
+    """The intervention continues this long (environment clock) after input stops. Longer
+    than a person takes from the cap to a button: with 0.3 s (the default before) every press
+    after a log-normal 0.5 s latency (the operator's; p90 0.7 s) ended the takeover first, and
+    the policy acted at the grasp (docs/interventions.md, "The switch and the buttons")."""
     stream_timeout_s: float = 0.25
     """No accepted message for this long (wall clock): the publisher is gone, the intervention
     ends at once."""
