@@ -177,8 +177,7 @@ class SimulatedHuman:
         self.releases: dict[str, int] = dict.fromkeys(RELEASES, 0)
         """How takeovers ended: the failed sub-goal done (``release_phases`` of the expert's
         phases, or one with an early release), given up after ``max_takeover_steps`` with no
-        phase advanced, or the
-        hand held still long enough for the intervention to end."""
+        phase advanced, or the hand held still long enough for the intervention to end."""
         self.steps_driven = 0
         self.episodes = -1
         self.session_steps = 0
