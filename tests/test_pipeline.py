@@ -215,7 +215,8 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # Where the episode stopped, alone and helped, and the failures by stage agree with it.
     for mode, key in (("alone", "stage_alone"), ("assisted", "stage")):
         success = episode["success_alone" if mode == "alone" else "success"]
-        assert episode[key] in DrawerTask.stages and (episode[key] == "success") == success
+        assert episode[key] in DrawerTask.stages
+        assert (episode[key] == DrawerTask.stages[-1]) == success
         assert helped[f"failed_at_{mode}"] == ({} if success else {episode[key]: 1})
     assert main([*assist, "--watch"]) == 2
     assert "not both" in capsys.readouterr().err
@@ -251,7 +252,7 @@ def test_a_killed_run_resumes_from_its_last_episode_and_evaluates(tmp_path, caps
     # Each row names the furthest stage its episode reached, and how the person's takeovers
     # ended: as many endings as takeovers, or one fewer when the episode ended on a takeover.
     assert all(m["stage"] in DrawerTask.stages for m in rows)
-    assert all(m["stage"] == "success" for m in rows if m["success"])
+    assert all((m["stage"] == DrawerTask.stages[-1]) == m["success"] for m in rows)
     for m in rows:
         ended, taken = sum(m["person"]["releases"].values()), sum(m["takeovers"].values())
         assert set(m["person"]["releases"]) == set(RELEASES) and ended in (taken, taken - 1)
