@@ -271,12 +271,13 @@ def test_a_teleoperating_person_finishes_the_drawer_one_who_never_pushes_fails_a
     assert operator["steps_to_success_median"] > oracle["steps_to_success_median"]
     # A person who takes anything within a metre as "there" never pushes: the episode times
     # out at the first stage, and the probe counts it there.
-    idle = bench("--behaviour", "precision_m=1.0")
+    idle = bench("--set", "human.behaviour={precision_m = 1.0}")
     assert idle["success_rate"] == 0.0 and idle["failed_at"]["start"] == 1
+    assert idle["behaviour"]["precision_m"] == 1.0 and idle["behaviour"]["gain"] == 0.35
     # A bad change to the person is a clear error, before any episode runs.
-    assert main(["bench", "human", "--behaviour", "gain"]) == 2
-    assert "KEY=NUMBER" in capsys.readouterr().err
-    assert main(["bench", "human", "--behaviour", "grain=0.3"]) == 2
+    assert main(["bench", "human", "--set", "gain"]) == 2
+    assert "--set needs section.key=value" in capsys.readouterr().err
+    assert main(["bench", "human", "--set", "human.behaviour={grain = 0.3}"]) == 2
     assert "unknown human behaviour keys: grain" in capsys.readouterr().err
 
 

@@ -7,20 +7,24 @@ applies the dead-band and gains, the intervention switch executes them; the poli
 does nothing. Where a person cannot finish a task this way, no rescue in training can finish
 it either, and the learner is left with its scripted demonstrations: this is the measurement
 to take before blaming the learner. Each failure is counted at the furthest stage it reached
-(:attr:`mori.tasks.base.Task.stages`).
+(:attr:`mori.tasks.base.Task.stages`). The person and the switch are the task preset's
+(``[human]``, ``[intervention]``), changed as ``mori train --set`` changes them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
-from mori.hil.intervention import InterventionConfig, InterventionWrapper, SpacemouseReceiver
-from mori.hil.sim_human import SimulatedHuman, SimulatedHumanConfig
+from mori.hil.intervention import InterventionWrapper, SpacemouseReceiver
+from mori.hil.sim_human import SimulatedHuman
+from mori.learning.learner import failed_at
 from mori.net.zenoh_session import free_port, open_session
+from mori.pipeline import config as run_config
 from mori.tasks import make_task
 
 
@@ -29,7 +33,7 @@ def run(
     human: str = "operator",
     episodes: int = 10,
     seed: int = 0,
-    behaviour: dict | None = None,
+    overrides: list[str] | None = None,
     max_steps: int | None = None,
 ) -> dict:
     """Teleoperate ``episodes`` seeded episodes (seeds ``seed``, ``seed + 1``, ...): the
@@ -38,19 +42,20 @@ def run(
     them more (default: the task's own limit)."""
     if max_steps is not None and max_steps < 1:
         raise ConfigError(f"max_steps must be >= 1, got {max_steps}")
-    config = SimulatedHumanConfig(model=human, behaviour=dict(behaviour or {}))  # checked first
+    # Checked before any session opens: a bad change is an error that loses nothing.
+    preset = run_config.load(run_config.preset_for(None, task))
+    config = run_config.apply_overrides(preset, overrides)
+    person_config = dataclasses.replace(config.human, model=human)
     port = free_port()
     person_session, env_session = open_session(listen=port), open_session(connect=port)
-    intervention = InterventionConfig()
-    receiver = SpacemouseReceiver(env_session, intervention)
-    person = SimulatedHuman(person_session, config, intervention, seed=seed)
+    receiver = SpacemouseReceiver(env_session, config.intervention)
+    person = SimulatedHuman(person_session, person_config, config.intervention, seed=seed)
     fr3_task = make_task(task)
     if max_steps is not None:
         fr3_task.max_steps = max_steps
     env = InterventionWrapper(Fr3Env(fr3_task), receiver, human=person)
-    stages = env.unwrapped.task.stages
     idle = np.zeros(env.action_space.shape, np.float32)
-    successes, steps_to_success, failed_at = 0, [], dict.fromkeys(stages[:-1], 0)
+    outcomes, steps_to_success = [], []  # (success, furthest stage) per episode
     t0 = time.perf_counter()
     try:
         if not person.wait_for_subscriber():
@@ -65,11 +70,10 @@ def run(
                 furthest = max(furthest, int(info["stage"]))
                 if terminated or truncated:
                     break
+            outcomes.append((bool(info["is_success"]), furthest))
             if info["is_success"]:
-                successes += 1
                 steps_to_success.append(steps)
-            else:
-                failed_at[stages[furthest]] += 1
+        failures = failed_at(env, outcomes)
     finally:
         env.close()
         person.close()
@@ -79,11 +83,14 @@ def run(
     return {
         "task": task,
         "human": human,
-        "behaviour": dict(behaviour or {}),
+        "behaviour": dataclasses.asdict(person_config.person),
+        "hold_s": config.intervention.hold_s,
         "episodes": episodes,
         "max_steps": fr3_task.max_steps,
-        "success_rate": successes / max(1, episodes),
-        "steps_to_success_median": float(np.median(steps_to_success)) if successes else None,
-        "failed_at": failed_at,
+        "success_rate": len(steps_to_success) / max(1, episodes),
+        "steps_to_success_median": (
+            float(np.median(steps_to_success)) if steps_to_success else None
+        ),
+        "failed_at": failures,
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -108,22 +108,6 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _behaviour(pairs: list[str] | None) -> dict[str, float]:
-    """``KEY=VALUE`` pairs as the person's numbers (unknown keys are refused by the model)."""
-    from mori.errors import ConfigError
-
-    out = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise ConfigError(f"--behaviour wants KEY=NUMBER, got {pair!r}")
-    return out
-
-
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "control":
         from mori.tools import bench_control
@@ -173,7 +157,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             human=args.human,
             episodes=args.episodes,
             seed=args.seed,
-            behaviour=_behaviour(args.behaviour),
+            overrides=args.set,
             max_steps=args.max_steps,
         )
     elif args.what == "intervention":
@@ -634,10 +618,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-steps", type=int, default=None, help="human: the episodes' step limit (the task's)"
     )
     bench.add_argument(
-        "--behaviour",
+        "--set",
         action="append",
-        metavar="KEY=VALUE",
-        help="human: change one of the person's numbers (mori.hil.human_model.HumanBehaviour)",
+        metavar="SECTION.KEY=VALUE",
+        help="human: change the task preset first, e.g. 'human.behaviour={gain = 0.3}' or "
+        "intervention.hold_s=0.3",
     )
     bench.add_argument(
         "--fuzz",

@@ -221,7 +221,8 @@ class Hand:
     def waiting(self, view: SimView) -> bool:
         """Whether the person waits on the gripper this step: a button press pending or held,
         or the fingers not yet at rest (changed by at most ``FINGERS_SETTLED`` a step) for
-        ``FINGERS_REST_S`` since (called once a step, before :meth:`command`)."""
+        ``FINGERS_REST_S`` since. Called once a step, before :meth:`command`: it also keeps
+        the wanted button down while the fingers move."""
         last, self._width = self._width, float(view.gripper_width)
         if self.b.replay_expert:
             return False

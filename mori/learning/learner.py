@@ -11,7 +11,8 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -274,6 +275,26 @@ class EpisodeResult:
     stage: int | None = None
     """The furthest sub-goal the episode reached, where the environment reports one
     (``info["stage"]``, an index into its task's ``stages``)."""
+
+
+def stage_name(env, stage: int | None) -> str | None:
+    """The name of sub-goal ``stage`` of the environment's task (its index as text where the
+    task names none); None for an episode that reported no stage."""
+    if stage is None:
+        return None
+    names = getattr(getattr(env.unwrapped, "task", None), "stages", None)
+    return names[stage] if names is not None and 0 <= stage < len(names) else str(stage)
+
+
+def failed_at(env, episodes: Iterable[tuple[bool, int | None]]) -> dict[str, int] | None:
+    """The failure probe: of the failed episodes (``(success, furthest stage)`` pairs), how
+    many got no further than each sub-goal, in the order of the stages; None where no episode
+    reported a stage."""
+    episodes = list(episodes)
+    if all(stage is None for _, stage in episodes):
+        return None
+    failed = sorted(stage for success, stage in episodes if not success and stage is not None)
+    return dict(Counter(stage_name(env, stage) for stage in failed))
 
 
 class MoRILearner:
@@ -675,7 +696,7 @@ class MoRILearner:
             "episode_length": float(np.mean([r.length for r in res])),
             "rl_ratio": sum(r.rl_steps for r in res) / max(1, policy),
             "eval_s": time.perf_counter() - t0,
-            **self.failure_probe(res),
+            **self._failure_probe(res),
             "results": [
                 {
                     "seed": seed + i,
@@ -691,19 +712,11 @@ class MoRILearner:
             ],
         }
 
-    def failure_probe(self, results: list[EpisodeResult]) -> dict:
-        """``failed_at``: of the failed episodes, how many got no further than each sub-goal
-        (by name where the environment's task has ``stages``); nothing where no stage was
+    def _failure_probe(self, results: list[EpisodeResult]) -> dict:
+        """``failed_at`` (:func:`failed_at`) of ``results``; nothing where no stage was
         reported."""
-        failed = [r.stage for r in results if not r.success and r.stage is not None]
-        if not any(r.stage is not None for r in results):
-            return {}
-        names = getattr(getattr(self.env.unwrapped, "task", None), "stages", None)
-        counts: dict[str, int] = {}
-        for k in sorted(failed):
-            name = names[k] if names is not None and 0 <= k < len(names) else str(k)
-            counts[name] = counts.get(name, 0) + 1
-        return {"failed_at": counts}
+        counts = failed_at(self.env, [(r.success, r.stage) for r in results])
+        return {} if counts is None else {"failed_at": counts}
 
     # -- checkpoints --
 

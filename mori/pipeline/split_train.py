@@ -27,7 +27,7 @@ from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError, DriverError
 from mori.learning.actor_learner import ActorClient, LearnerService, source_name
 from mori.learning.episode_log import EpisodeLog, episode_log_path
-from mori.learning.learner import MoRILearner, training_episode_seed
+from mori.learning.learner import MoRILearner, stage_name, training_episode_seed
 from mori.net.codec import EpisodeMsg
 from mori.net.zenoh_session import free_port, open_session
 from mori.pipeline import config as run_config
@@ -43,7 +43,6 @@ from mori.pipeline.train import (
     progress_bar,
     restore_or_pretrain,
     simulated_setup,
-    stage_name,
 )
 from mori.tasks import make_task
 

@@ -27,7 +27,7 @@ from mori.hil.sim_human import SimulatedHuman
 from mori.learning.background import BackgroundUpdates
 from mori.learning.checkpoint import POLICY, NoCheckpointError
 from mori.learning.episode_log import EpisodeLog, episode_log_path
-from mori.learning.learner import EVAL_SEED, MoRILearner
+from mori.learning.learner import EVAL_SEED, MoRILearner, failed_at, stage_name
 from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
 from mori.pipeline import config as run_config
 from mori.pipeline.algorithms import ALGORITHMS, EXPERTS
@@ -347,12 +347,6 @@ def train(
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
-
-
-def stage_name(env, stage: int | None) -> str | None:
-    """The name of the furthest stage an episode reached (None where the task names none)."""
-    stages = getattr(getattr(env.unwrapped, "task", None), "stages", None)
-    return None if stage is None or not stages else stages[stage]
 
 
 def episode_of_person(person: SimulatedHuman, before: dict) -> dict:
@@ -676,7 +670,7 @@ def assist_run(
     check_buildable(config)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
     force = config.algorithm.forced_expert
-    rows, outcomes = [], []
+    rows, alone_results, assisted_results = [], [], []
     with simulated_setup(config, human=True) as env:
         person = env.human
         learner = MoRILearner(env, config.learner_config())
@@ -695,7 +689,8 @@ def assist_run(
             )
             bar.update(1)
             after = person.stats()
-            outcomes.append((alone, r))
+            alone_results.append((alone.success, alone.stage))
+            assisted_results.append((r.success, r.stage))
             rows.append(
                 {
                     "success_alone": bool(alone.success),
@@ -715,8 +710,8 @@ def assist_run(
         bar.close()
         stats = person.stats()
         # Where each failed episode stopped, alone and with the person: what the help added.
-        failed_alone = learner.failure_probe([a for a, _ in outcomes]).get("failed_at")
-        failed_assisted = learner.failure_probe([b for _, b in outcomes]).get("failed_at")
+        failed_alone = failed_at(env, alone_results)
+        failed_assisted = failed_at(env, assisted_results)
     ends = {k: sum(r["releases"][k] for r in rows) for k in rows[0]["releases"]}
     n_ends = sum(ends.values())
     steps = sum(r["length"] for r in rows)
