@@ -24,21 +24,29 @@ import numpy as np
 OBS_DIM, ACTION_DIM, BATCH = 40, 6, 256
 
 
-def _batches(n: int, seed: int):
+def _batches(n: int, seed: int, obs_dim: int = OBS_DIM, images: tuple[int, ...] | None = None):
     import jax.numpy as jnp
 
     from mori.policies.agent import Batch
 
     r = np.random.default_rng(seed)
     f = np.float32
+    frames = {}
+    if images is not None:
+        shape = (n, BATCH, *images)
+        frames = {
+            "images": jnp.asarray(r.integers(0, 256, shape), jnp.uint8),
+            "next_images": jnp.asarray(r.integers(0, 256, shape), jnp.uint8),
+        }
     return Batch(
-        obs=jnp.asarray(r.normal(size=(n, BATCH, OBS_DIM)), f),
+        obs=jnp.asarray(r.normal(size=(n, BATCH, obs_dim)), f),
         action=jnp.asarray(r.uniform(-1, 1, (n, BATCH, ACTION_DIM)), f),
         gripper=jnp.asarray(r.integers(0, 3, (n, BATCH)), jnp.int32),
         reward=jnp.asarray(r.uniform(size=(n, BATCH)) < 0.1, f),
-        next_obs=jnp.asarray(r.normal(size=(n, BATCH, OBS_DIM)), f),
+        next_obs=jnp.asarray(r.normal(size=(n, BATCH, obs_dim)), f),
         done=jnp.asarray(r.uniform(size=(n, BATCH)) < 0.05, f),
         uid=jnp.asarray(r.integers(0, 2**32, (n, BATCH)), jnp.uint32),
+        **frames,
     )
 
 
@@ -61,15 +69,22 @@ def _matmul_gflop_per_s(n: int = 256, chain: int = 200, calls: int = 10) -> floa
     return calls * chain * 2 * n**3 / (time.perf_counter() - t0) / 1e9
 
 
-def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int = 0) -> dict:
+def run(
+    *,
+    scan: int = 10,
+    calls: int = 10,
+    act_samples: int = 3000,
+    seed: int = 0,
+    obs_dim: int = OBS_DIM,
+) -> dict:
     import jax
 
     from mori.policies.agent import MoRIAgent
     from mori.policies.numpy_policy import NumpyMoRIPolicy
 
-    agent = MoRIAgent(OBS_DIM, ACTION_DIM)
+    agent = MoRIAgent(obs_dim, ACTION_DIM)
     state = agent.init(jax.random.PRNGKey(seed))
-    bc, rl = _batches(scan, seed), _batches(scan, seed + 1)
+    bc, rl = _batches(scan, seed, obs_dim), _batches(scan, seed + 1, obs_dim)
     t0 = time.perf_counter()
     state, _ = agent.online_scan(state, bc, rl)
     jax.block_until_ready(state)
@@ -96,7 +111,7 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
     sac_per_s = scan * calls / (time.perf_counter() - t0)
 
     policy = NumpyMoRIPolicy(state.params)
-    obs = np.random.default_rng(seed).normal(size=OBS_DIM).astype(np.float32)
+    obs = np.random.default_rng(seed).normal(size=obs_dim).astype(np.float32)
     times = np.zeros(act_samples)
     for _ in range(100):
         policy(obs)
@@ -129,9 +144,82 @@ def run(*, scan: int = 10, calls: int = 10, act_samples: int = 3000, seed: int =
         "update_gflop": round(float(cost.get("flops", float("nan"))) / 1e9, 3),
         "matmul_gflop_per_s": round(_matmul_gflop_per_s(), 1),
         "batch": BATCH,
-        "obs_dim": OBS_DIM,
+        "obs_dim": obs_dim,
         "critic_ensemble": agent.config.critic_ensemble,
         "bc_heads": agent.config.bc_heads,
         "hidden": list(agent.config.hidden),
         "last_metrics_finite": bool(all(np.isfinite(float(v)) for v in metrics.values())),
     }
+
+
+PROPRIO_DIM = 20
+"""The vision observation's robot state: TCP position, quaternion and twist, gripper width and
+the external wrench (3 + 4 + 6 + 1 + 6)."""
+
+
+def run_vision(
+    *,
+    scan: int = 10,
+    calls: int = 10,
+    act_samples: int = 3000,
+    seed: int = 0,
+    end_to_end: bool = False,
+) -> dict:
+    """`mori bench learner --obs vision`: the vision preset's learner (the frozen frame
+    encoder's numbers beside the robot's state: :func:`run` at that observation size), the
+    encoder's cost per observation, and with ``end_to_end`` the rate of a full update that
+    trains per-camera CNNs through the critic instead (DrQ; one scanned update, timed once)."""
+    import jax
+
+    from mori.pipeline.config import RunSection
+    from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params
+
+    cfg, cameras = FrameEncoderConfig(), len(RunSection().cameras)
+    result = run(
+        scan=scan,
+        calls=calls,
+        act_samples=act_samples,
+        seed=seed,
+        obs_dim=PROPRIO_DIM + cameras * cfg.latent,
+    )
+    encoder = FrameEncoder(cfg, init_params(cfg)["encoder"])
+    frames = np.random.default_rng(seed).integers(
+        0, 256, (cameras, cfg.image_size, cfg.image_size, 3), np.uint8
+    )
+    for _ in range(20):
+        encoder.encode(frames)
+    times = np.zeros(500)
+    for i in range(len(times)):
+        t = time.perf_counter()
+        encoder.encode(frames)
+        times[i] = time.perf_counter() - t
+    result.update(
+        obs="vision",
+        cameras=cameras,
+        image_size=cfg.image_size,
+        latent=cfg.latent,
+        encode_us_p50=round(float(np.percentile(times * 1e6, 50)), 1),
+        encode_us_p99=round(float(np.percentile(times * 1e6, 99)), 1),
+    )
+    if end_to_end:
+        from mori.policies.agent import MoRIAgent, MoRIConfig
+
+        agent = MoRIAgent(
+            PROPRIO_DIM, ACTION_DIM, MoRIConfig(cameras=cameras, image_size=cfg.image_size)
+        )
+        state = agent.init(jax.random.PRNGKey(seed))
+        images = (cameras, cfg.image_size, cfg.image_size, 3)
+        bc = _batches(1, seed, PROPRIO_DIM, images)
+        rl = _batches(1, seed + 1, PROPRIO_DIM, images)
+        t0 = time.perf_counter()
+        state, _ = agent.online_scan(state, bc, rl)
+        jax.block_until_ready(state)
+        jit_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        state, _ = agent.online_scan(state, bc, rl)
+        jax.block_until_ready(state)
+        result.update(
+            end_to_end_updates_per_s=round(1.0 / (time.perf_counter() - t0), 4),
+            end_to_end_jit_s=round(jit_s, 1),
+        )
+    return result

@@ -73,6 +73,33 @@ def _cmd_demos_record(args: argparse.Namespace) -> int:
     return 0 if result["episodes"] == args.n else 1
 
 
+VISION_CLASSIFIER_KEYS = ("tcp_pos", "gripper_width")
+
+
+def _cmd_encoder_train(args: argparse.Namespace) -> int:
+    from mori.learning.frames import train_frame_encoder
+    from mori.pipeline.config import RunSection, TrainConfig, apply_overrides
+
+    if args.set and any(not t.startswith("encoder.") for t in args.set):
+        raise SystemExit("--set takes encoder.KEY=VALUE here")
+    config = apply_overrides(TrainConfig(), args.set)
+    cameras = tuple(args.cameras) if args.cameras else RunSection().cameras
+    RunSection(obs="vision", cameras=cameras)  # names an unknown camera
+    encoder = train_frame_encoder(
+        args.task,
+        cameras=cameras,
+        config=config.encoder,
+        episodes=args.episodes,
+        probe_episodes=args.probe_episodes,
+        seed=args.seed,
+        progress=not args.json,
+    )
+    encoder.save(args.out)
+    report = {"out": str(args.out), **encoder.history}
+    _print_report(report, args.json)
+    return 0
+
+
 def _cmd_reward_train(args: argparse.Namespace) -> int:
     from mori.learning.reward import (
         ClassifierConfig,
@@ -80,6 +107,7 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
         frames_from_demos,
         frames_from_rollouts,
     )
+    from mori.pipeline.config import RunSection
 
     if args.demos:
         frames, labels = frames_from_demos(args.demos)
@@ -87,9 +115,11 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
         import numpy as np
 
         from mori.envs.fr3_env import Fr3Env
+        from mori.pipeline.config import TrainConfig, apply
         from mori.tasks import make_task
 
-        env = Fr3Env(make_task(args.task))
+        options = apply(TrainConfig(), {"run": {"obs": args.obs}}, where="--obs").env_options()
+        env = Fr3Env(make_task(args.task), **options)
 
         def make_policy(seed: int):
             expert = env.task.expert(np.random.default_rng(seed))
@@ -97,7 +127,15 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
 
         frames, labels = frames_from_rollouts(env, make_policy, args.episodes, seed=args.seed)
         env.close()
-    clf = SuccessClassifier(ClassifierConfig(keys=tuple(args.keys), steps=args.steps))
+    keys = args.keys or (
+        [*VISION_CLASSIFIER_KEYS, *(f"image_{c}" for c in RunSection().cameras)]
+        if args.obs == "vision"
+        else ["tcp_pos", "gripper_width", "object"]
+    )
+    encoder = str(args.encoder) if args.encoder else ""
+    clf = SuccessClassifier(
+        ClassifierConfig(keys=tuple(keys), steps=args.steps, frame_encoder=encoder)
+    )
     metrics = clf.fit(frames, labels)
     clf.save(args.out)
     print(
@@ -128,11 +166,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             seed=args.seed,
             random_episodes=args.random_episodes,
             expert_episodes=args.expert_episodes,
+            obs=args.obs,
         )
     elif args.what == "learner":
         from mori.tools import bench_learner
 
-        result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
+        if args.obs == "vision":
+            result = bench_learner.run_vision(
+                scan=args.scan, calls=args.calls, seed=args.seed, end_to_end=args.end_to_end
+            )
+        else:
+            result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
     elif args.what == "train":
         from mori.tools import bench_train
 
@@ -568,6 +612,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--scan", type=int, default=10, help="learner: updates per jitted call")
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
+    bench.add_argument(
+        "--obs",
+        choices=["state", "vision"],
+        default="state",
+        help="env, learner: the observation preset (run.obs)",
+    )
+    bench.add_argument(
+        "--end-to-end",
+        action="store_true",
+        help="learner --obs vision: also time one update that trains the CNNs (slow on a CPU)",
+    )
     bench.add_argument("--task", default="drawer", help="env: the task")
     bench.add_argument("--steps", type=int, default=300, help="env: policy steps per timed run")
     bench.add_argument("--repeats", type=int, default=3, help="env: timed runs (median, best)")
@@ -889,6 +944,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.set_defaults(func=_cmd_demos_record)
 
+    enc = sub.add_parser("encoder", help="the frozen frame encoder of vision runs")
+    enc_sub = enc.add_subparsers(dest="encoder_command", required=True)
+    fit_enc = enc_sub.add_parser(
+        "train",
+        help="render a task's scripted episodes and pre-train the frame encoder on them "
+        "(what a vision run does before Stage I; docs/vision.md)",
+    )
+    fit_enc.add_argument("--task", default="drawer", help="the task whose frames to render")
+    fit_enc.add_argument("--out", type=Path, required=True, help="output file (.msgpack)")
+    fit_enc.add_argument("--episodes", type=int, default=20, help="episodes to train on")
+    fit_enc.add_argument(
+        "--probe-episodes", type=int, default=5, help="held-out episodes the probe scores"
+    )
+    fit_enc.add_argument("--cameras", nargs="+", default=None, help="cameras (run.cameras)")
+    fit_enc.add_argument("--seed", type=int, default=0, help="the run seed it is for")
+    fit_enc.add_argument(
+        "--set", action="append", metavar="encoder.KEY=VALUE", help="change [encoder]"
+    )
+    fit_enc.add_argument("--json", action="store_true", help="print one JSON object")
+    fit_enc.set_defaults(func=_cmd_encoder_train)
+
     reward = sub.add_parser("reward", help="the learned success classifier")
     reward_sub = reward.add_subparsers(dest="reward_command", required=True)
     fit = reward_sub.add_parser(
@@ -904,8 +980,21 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument(
         "--keys",
         nargs="+",
-        default=["tcp_pos", "gripper_width", "object"],
-        help="observation keys to read (image_* keys go through a CNN)",
+        default=None,
+        help="observation keys to read (image_* keys go through a CNN, or --encoder); default: "
+        "tcp_pos gripper_width object, or with --obs vision tcp_pos gripper_width and the cameras",
+    )
+    fit.add_argument(
+        "--obs",
+        choices=["state", "vision"],
+        default="state",
+        help="--task rollouts: the observation preset (vision: cameras, no object state)",
+    )
+    fit.add_argument(
+        "--encoder",
+        type=Path,
+        default=None,
+        help="a frame encoder file (`mori encoder train`): camera frames through it, frozen",
     )
     fit.add_argument("--steps", type=int, default=1500, help="training steps")
     fit.set_defaults(func=_cmd_reward_train)

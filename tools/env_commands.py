@@ -30,12 +30,18 @@ def bench_env(
     seed: int = 0,
     random_episodes: int = 0,
     expert_episodes: int = 0,
+    obs: str = "state",
 ) -> dict:
     """Policy steps per second under a uniform random policy (one core): the median and the
     best of ``repeats`` runs of ``steps`` steps (on a shared machine the best is the one least
     disturbed); one offscreen frame's cost; and the success rates of the random policy and the
-    scripted expert over seeded episodes (seeds ``seed``, ``seed + 1``, ...)."""
-    env = Fr3Env(make_task(task))
+    scripted expert over seeded episodes (seeds ``seed``, ``seed + 1``, ...). With
+    ``obs="vision"`` the steps render the vision preset's cameras, and ``render_ms`` is what
+    one step's frames cost (all cameras), ``encode_ms`` what the frozen frame encoder adds."""
+    from mori.pipeline.config import TrainConfig, apply
+
+    config = apply(TrainConfig(), {"run": {"obs": obs}}, where="--obs")
+    env = Fr3Env(make_task(task), **config.env_options())
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     rates = []
@@ -51,7 +57,8 @@ def bench_env(
         "env_steps_per_s": round(float(np.median(rates)), 1),
         "env_steps_per_s_best": round(max(rates), 1),
         "repeats": len(rates),
-        "render_ms": _render_ms(task),
+        "obs": obs,
+        **(_frame_costs(env, config) if config.vision else {"render_ms": _render_ms(task)}),
     }
     if random_episodes > 0:
         wins = sum(
@@ -67,6 +74,27 @@ def bench_env(
         result["expert_success_rate"] = wins / expert_episodes
     env.close()
     return result
+
+
+def _frame_costs(env: Fr3Env, config) -> dict:
+    """ms of one step's frames (every camera) and of encoding them, median of 50."""
+    from mori.policies.frame_encoder import FrameEncoder, init_params
+
+    encoder = FrameEncoder(config.encoder, init_params(config.encoder)["encoder"])
+    render, encode = [], []
+    for _ in range(50):
+        t0 = time.perf_counter()
+        frames = np.stack([env.render_camera(c) for c in env.cameras])
+        t1 = time.perf_counter()
+        encoder.encode(frames)
+        render.append(t1 - t0)
+        encode.append(time.perf_counter() - t1)
+    return {
+        "render_ms": round(float(np.median(render)) * 1e3, 2),
+        "encode_ms": round(float(np.median(encode[5:])) * 1e3, 2),
+        "cameras": list(env.cameras),
+        "image_size": config.encoder.image_size,
+    }
 
 
 def _render_ms(task: str) -> float | None:

@@ -9,7 +9,8 @@ Observation (a Dict of Boxes, base frame, SI units):
 - ``tcp_pos`` (3,) m; ``tcp_quat`` (4,) xyzw; ``tcp_vel`` (6,) [v; omega] m/s, rad/s;
 - ``gripper_width`` (1,) m;
 - ``wrench`` (6,) N, Nm: the external wrench at the TCP estimated from tau_ext;
-- ``object`` (k,) the task's privileged object state (simulation only);
+- ``object`` (k,) the task's privileged object state (simulation only; absent with
+  ``privileged=False``, as on a real arm);
 - one ``(128, 128, 3)`` uint8 image per configured camera (``cameras=("wrist", "side")``),
   rendered offscreen (set ``MUJOCO_GL=egl`` or ``osmesa`` before MuJoCo is imported).
 
@@ -38,7 +39,7 @@ from mori.drivers.mujoco_scene import build_scene
 from mori.errors import ConfigError
 from mori.tasks.base import SimView, Task
 
-CAMERAS = ("wrist", "side")
+CAMERAS = ("wrist", "side", "overview")
 
 
 def _look_at(pos, target) -> list[float]:
@@ -52,7 +53,10 @@ def _look_at(pos, target) -> list[float]:
 
 
 def add_cameras(spec: mujoco.MjSpec) -> None:
-    """A wrist camera on the hand looking past the fingers, and a side camera on the scene."""
+    """A wrist camera on the hand looking past the fingers, a side camera looking across the
+    workspace along +y, and an overview camera from above the robot's other side: the side
+    camera alone sees y only as depth (the drawer block's y read from its frames with R^2 0.3,
+    docs/vision.md)."""
     hand = spec.body(f"{fr3.PREFIX}hand")
     # Camera frames look along their -z: flip the hand's z, tilt 20 degrees toward the fingers.
     tilt = np.deg2rad(20.0)
@@ -64,6 +68,10 @@ def add_cameras(spec: mujoco.MjSpec) -> None:
     )
     spec.worldbody.add_camera(
         name="side", pos=[0.5, -0.5, 0.4], xyaxes=_look_at([0.5, -0.5, 0.4], [0.5, 0.0, 0.1])
+    )
+    overview = [0.4, 0.32, 0.5]
+    spec.worldbody.add_camera(
+        name="overview", pos=overview, xyaxes=_look_at(overview, [0.55, 0.0, 0.08]), fovy=65.0
     )
 
 
@@ -77,9 +85,12 @@ GRIPPER_OPEN_WIDTH = fr3.GRIPPER_MAX_WIDTH
 GRIPPER_CLOSED_WIDTH = 0.0
 
 
-def observation_space(task: Task, cameras: tuple[str, ...] = (), image_size: int = 128):
+def observation_space(
+    task: Task, cameras: tuple[str, ...] = (), image_size: int = 128, privileged: bool = True
+):
     """The Dict observation space of a task on the FR3 (see the module docstring)."""
     box, inf = gym.spaces.Box, np.inf
+    objects = {"object": box(-inf, inf, (task.object_state_dim,), np.float32)}
     return gym.spaces.Dict(
         {
             "tcp_pos": box(-inf, inf, (3,), np.float32),
@@ -87,7 +98,7 @@ def observation_space(task: Task, cameras: tuple[str, ...] = (), image_size: int
             "tcp_vel": box(-inf, inf, (6,), np.float32),
             "gripper_width": box(0.0, 0.1, (1,), np.float32),
             "wrench": box(-inf, inf, (6,), np.float32),
-            "object": box(-inf, inf, (task.object_state_dim,), np.float32),
+            **(objects if privileged else {}),
             **{f"image_{c}": box(0, 255, (image_size, image_size, 3), np.uint8) for c in cameras},
         }
     )
@@ -152,11 +163,15 @@ class Fr3Env(gym.Env):
         settle_ticks: int = 100,
         cameras: tuple[str, ...] = (),
         image_size: int = 128,
+        privileged: bool = True,
         success_classifier: Callable[[dict], bool] | None = None,
     ) -> None:
-        """``success_classifier`` (e.g. a trained :class:`mori.learning.reward.SuccessClassifier`)
-        replaces the task's detector as the reward and the success signal, as on the real arm;
-        ``info["detector_success"]`` still reports the detector's verdict in simulation."""
+        """``privileged=False`` leaves the task's object state out of the observation (what a
+        real FR3 and its cameras observe; the task's detector and scripted expert still read the
+        simulation). ``success_classifier`` (e.g. a trained
+        :class:`mori.learning.reward.SuccessClassifier`) replaces the task's detector as the
+        reward and the success signal, as on the real arm; ``info["detector_success"]`` still
+        reports the detector's verdict in simulation."""
         self.task = task
         self.success_classifier = success_classifier
         unknown = set(cameras) - set(CAMERAS)
@@ -174,7 +189,8 @@ class Fr3Env(gym.Env):
         self.controller = CartesianController(cfg)
         self.ticks_per_step = round(1.0 / (policy_hz * self.driver.dt))
         self.settle_ticks = settle_ticks
-        self.observation_space = observation_space(task, self.cameras, image_size)
+        self.privileged = privileged
+        self.observation_space = observation_space(task, self.cameras, image_size, privileged)
         self._renderer = (
             mujoco.Renderer(self.driver.model, image_size, image_size) if self.cameras else None
         )
@@ -310,6 +326,10 @@ class Fr3Env(gym.Env):
         s = self.driver.read()
         return {
             **arm_observation(self.controller.model, s.q, s.dq, s.tau_ext, s.gripper_width),
-            "object": self.task.object_state(self.view()).astype(np.float32),
+            **(
+                {"object": self.task.object_state(self.view()).astype(np.float32)}
+                if self.privileged
+                else {}
+            ),
             **{f"image_{c}": self.render_camera(c) for c in self.cameras},
         }

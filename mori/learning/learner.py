@@ -35,6 +35,7 @@ from mori.learning.checkpoint import (
 from mori.learning.episode_log import EXPERT_NAMES, EpisodeLog, EpisodeRecorder, initial_state
 from mori.policies.agent import AgentState, Batch, MoRIConfig, shared_agent
 from mori.policies.conrft import ConRFTConfig
+from mori.policies.frame_encoder import FrameEncoder
 from mori.policies.gripper import HOLD, GripperMap
 
 Intervention = Callable[[Any, np.ndarray], "np.ndarray | None"]
@@ -93,6 +94,10 @@ class LearnerSettings:
     """Standardise the state observation by D_demo's mean and std, fixed before Stage I."""
     obs_std_floor: float = 0.01
     """Smallest std the normaliser divides by (dimensions the demonstrations barely move)."""
+    frame_encoder: str = ""
+    """A pre-trained frame encoder file (:mod:`mori.policies.frame_encoder`, `mori encoder
+    train`): camera frames are encoded by it, frozen, into the state; empty: frames go to the
+    agent's own per-camera CNNs (``agent.cameras``), trained through the critic (DrQ)."""
 
     def __post_init__(self) -> None:
         if self.control_log_every < 0:
@@ -157,9 +162,12 @@ class SpaceAdapter:
         gripper_close: str = "low",
         gripper_commands: tuple[float, float, float] | None = None,
         gripper_threshold: float = 0.5,
+        frame_encoder: FrameEncoder | None = None,
     ) -> None:
         """The gripper dimension's modes: ``gripper_commands`` (open, hold, close) in env units,
-        or else its bounds with ``gripper_close`` naming the closing one (see LearnerConfig)."""
+        or else its bounds with ``gripper_close`` naming the closing one (see LearnerConfig).
+        With a ``frame_encoder`` the camera keys are encoded by it (frozen) into the state
+        vector, once per observation, and the agent sees no images."""
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ConfigError(f"the action space must be a 1-D Box, got {action_space}")
         if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
@@ -209,6 +217,21 @@ class SpaceAdapter:
             raise ConfigError(
                 f"the observation space must be a Box or a Dict of Boxes: {observation_space}"
             )
+        self.frame_encoder = frame_encoder
+        self.encoded_keys: list[str] = []
+        if frame_encoder is not None:
+            if not self.image_keys:
+                raise ConfigError("a frame encoder needs camera observations (uint8 HxWx3 keys)")
+            size = frame_encoder.config.image_size
+            for key in self.image_keys:
+                shape = observation_space.spaces[key].shape
+                if shape != (size, size, 3):
+                    raise ConfigError(
+                        f"camera {key!r} gives {shape} frames, the frame encoder takes "
+                        f"({size}, {size}, 3)"
+                    )
+            self.encoded_keys, self.image_keys = self.image_keys, []
+            self.obs_dim += len(self.encoded_keys) * frame_encoder.config.latent
 
     @property
     def cameras(self) -> int:
@@ -217,7 +240,11 @@ class SpaceAdapter:
     def state(self, obs) -> np.ndarray:
         if self.keys is None:
             return np.asarray(obs, np.float32).reshape(-1)
-        return np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in self.keys])
+        parts = [np.asarray(obs[k], np.float32).reshape(-1) for k in self.keys]
+        if self.encoded_keys:
+            frames = np.stack([np.asarray(obs[k]) for k in self.encoded_keys])
+            parts.append(self.frame_encoder.encode(frames).reshape(-1))
+        return np.concatenate(parts)
 
     def images(self, obs) -> np.ndarray | None:
         if not self.image_keys:
@@ -318,6 +345,7 @@ class MoRILearner:
             gripper_close=cfg.gripper_close,
             gripper_commands=cfg.gripper_commands,
             gripper_threshold=cfg.gripper_threshold,
+            frame_encoder=FrameEncoder.load(Path(cfg.frame_encoder)) if cfg.frame_encoder else None,
         )
         if self.spaces.cameras != cfg.agent.cameras:
             raise ConfigError(

@@ -1,6 +1,7 @@
 """A learned success classifier: the reward the paper trains from success and failure examples.
 
-A small MLP (state keys) or CNN + MLP (camera keys) on the observation, trained with binary
+A small MLP (state keys) or CNN + MLP (camera keys; or the camera keys through a frozen frame
+encoder, then the MLP) on the observation, trained with binary
 cross-entropy on balanced batches: half successes, half failures. Frames come from
 :mod:`mori.learning.demos` files: an observation reached with a positive reward is a success
 example, every observation before it a failure example.
@@ -34,6 +35,10 @@ class ClassifierConfig:
     threshold: float = 0.5
     """Probability above which a frame counts as a success."""
     seed: int = 0
+    frame_encoder: str = ""
+    """A frame encoder file (:mod:`mori.policies.frame_encoder`): ``image_*`` keys are encoded
+    by it, frozen, and join the state keys, instead of going through a CNN trained here (the
+    vision runs' classifier: cheap on a CPU)."""
 
 
 class _Net(nn.Module):
@@ -53,8 +58,16 @@ class SuccessClassifier:
 
     def __init__(self, config: ClassifierConfig | None = None) -> None:
         self.config = cfg = config or ClassifierConfig()
-        self.image_keys = tuple(k for k in cfg.keys if k.startswith("image_"))
+        image_keys = tuple(k for k in cfg.keys if k.startswith("image_"))
         self.state_keys = tuple(k for k in cfg.keys if not k.startswith("image_"))
+        self.encoder = None
+        self.encoded_keys: tuple[str, ...] = ()
+        if cfg.frame_encoder:
+            from mori.policies.frame_encoder import FrameEncoder
+
+            self.encoder = FrameEncoder.load(Path(cfg.frame_encoder))
+            self.encoded_keys, image_keys = image_keys, ()
+        self.image_keys = image_keys
         self.net = _Net(cfg.hidden, self.image_keys)
         self.params = None
         self.mean: np.ndarray | None = None
@@ -66,9 +79,14 @@ class SuccessClassifier:
         missing = [k for k in self.config.keys if k not in frames[0]]
         if missing:
             raise ConfigError(f"frames lack observation keys {missing}")
+        empty = [np.zeros(0, np.float32)]  # every key a camera
         state = np.stack(
-            [np.concatenate([np.ravel(f[k]) for k in self.state_keys]) for f in frames]
+            [np.concatenate([np.ravel(f[k]) for k in self.state_keys] or empty) for f in frames]
         ).astype(np.float32)
+        if self.encoded_keys:
+            encoded = [self.encoder.encode_many(np.stack([f[k] for f in frames])) for k in
+                       self.encoded_keys]  # fmt: skip
+            state = np.hstack([state, *encoded])
         images = [np.stack([f[k] for f in frames]) for k in self.image_keys]
         return state, images
 

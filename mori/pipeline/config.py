@@ -4,9 +4,11 @@ A preset has the sections ``[run]`` (:class:`RunSection`), ``[learner]``
 (:class:`mori.learning.learner.LearnerSettings`), ``[agent]``
 (:class:`mori.policies.agent.MoRIConfig`), ``[conrft]``
 (:class:`mori.policies.conrft.ConRFTConfig`, the baseline's own numbers), ``[human]``
-(:class:`mori.hil.sim_human.SimulatedHumanConfig`) and ``[intervention]``
-(:class:`mori.hil.intervention.InterventionConfig`). An unknown section or key is an error naming
-it. TOML has no null: ``"none"`` stands for Python's None where a field allows it.
+(:class:`mori.hil.sim_human.SimulatedHumanConfig`), ``[intervention]``
+(:class:`mori.hil.intervention.InterventionConfig`) and ``[encoder]``
+(:class:`mori.policies.frame_encoder.FrameEncoderConfig`, read with ``run.obs = "vision"``).
+An unknown section or key is an error naming it. TOML has no null: ``"none"`` stands for
+Python's None where a field allows it.
 """
 
 from __future__ import annotations
@@ -29,6 +31,11 @@ from mori.learning.learner import LearnerConfig, LearnerSettings
 from mori.pipeline.algorithms import Algorithm, algorithm
 from mori.policies.agent import MoRIConfig
 from mori.policies.conrft import ConRFTConfig
+from mori.policies.frame_encoder import FrameEncoderConfig
+
+OBSERVATIONS = ("state", "vision")
+ENCODER_FILE = "encoder.msgpack"
+"""A vision run's frame encoder, in its run folder."""
 
 
 @dataclass(frozen=True)
@@ -67,9 +74,29 @@ class RunSection:
     log_episodes: bool = True
     """One MCAP log per Stage II episode under the run's logs/."""
     runs_dir: str = "runs"
+    obs: str = "state"
+    """state: the robot's state and the task's privileged object state (simulation only);
+    vision: the robot's own state (TCP pose and velocity, gripper width, wrench) and the
+    ``cameras``' frames, no object state, as on a real arm (docs/vision.md)."""
+    cameras: tuple[str, ...] = ("wrist", "side", "overview")
+    """With ``obs = "vision"``: the cameras rendered (:data:`mori.envs.fr3_env.CAMERAS`)."""
+    encoder_episodes: int = 20
+    """With ``obs = "vision"``: scripted episodes rendered to pre-train the frame encoder (and a
+    quarter as many more, held out, that its probe scores)."""
 
     def __post_init__(self) -> None:
         algorithm(self.algo)  # an unknown name is an error naming the known ones
+        if self.obs not in OBSERVATIONS:
+            raise ConfigError(f"run.obs must be one of {', '.join(OBSERVATIONS)}, got {self.obs!r}")
+        from mori.envs.fr3_env import CAMERAS
+
+        unknown = sorted(set(self.cameras) - set(CAMERAS))
+        if unknown or (self.obs == "vision" and not self.cameras):
+            raise ConfigError(
+                f"run.cameras must name some of {', '.join(CAMERAS)}, got {list(self.cameras)}"
+            )
+        if self.encoder_episodes < 2:
+            raise ConfigError("run.encoder_episodes must be >= 2")
         if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
             raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
@@ -86,15 +113,35 @@ class TrainConfig:
     conrft: ConRFTConfig = field(default_factory=ConRFTConfig)
     human: SimulatedHumanConfig = field(default_factory=SimulatedHumanConfig)
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
+    encoder: FrameEncoderConfig = field(default_factory=FrameEncoderConfig)
 
     @property
     def algorithm(self) -> Algorithm:
         return algorithm(self.run.algo)
 
-    def learner_config(self) -> LearnerConfig:
+    @property
+    def vision(self) -> bool:
+        return self.run.obs == "vision"
+
+    def env_options(self) -> dict[str, Any]:
+        """:class:`mori.envs.fr3_env.Fr3Env`'s observation arguments for ``run.obs``."""
+        if not self.vision:
+            return {}
+        return {
+            "cameras": self.run.cameras,
+            "image_size": self.encoder.image_size,
+            "privileged": False,
+        }
+
+    def learner_config(self, run_dir: Path | None = None) -> LearnerConfig:
         """The learner's configuration as the run's algorithm runs it (its record's changes
-        to the agent and the learner), with the run's seed."""
+        to the agent and the learner), with the run's seed; a vision run's frame encoder is
+        the one in ``run_dir`` unless ``learner.frame_encoder`` names another."""
         agent, learner = self.algorithm.apply(self.agent, self.learner)
+        if self.vision and not learner.frame_encoder:
+            if run_dir is None:
+                raise ConfigError("a vision run's learner needs its run folder (its encoder)")
+            learner = dataclasses.replace(learner, frame_encoder=str(Path(run_dir) / ENCODER_FILE))
         return LearnerConfig.of(learner, agent, self.run.seed, self.conrft)
 
     def scaled(self, budget: float) -> TrainConfig:
@@ -152,6 +199,7 @@ def _section_type(name: str) -> type:
         "conrft": ConRFTConfig,
         "human": SimulatedHumanConfig,
         "intervention": InterventionConfig,
+        "encoder": FrameEncoderConfig,
     }[name]
 
 

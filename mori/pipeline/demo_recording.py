@@ -20,11 +20,13 @@ def record_demos(
     seed: int = 0,
     noise: float = 0.0,
     execution_noise: float = 0.0,
+    env_options: dict | None = None,
     progress: bool = False,
 ) -> dict:
     """``n`` successful scripted demonstrations; ``noise`` perturbs the expert's labels,
-    ``execution_noise`` only what is executed (DART)."""
-    env = Fr3Env(make_task(task))
+    ``execution_noise`` only what is executed (DART); ``env_options``: the environment's
+    observation arguments (a vision run's cameras, :meth:`TrainConfig.env_options`)."""
+    env = Fr3Env(make_task(task), **(env_options or {}))
     disturb = None
     if execution_noise > 0:
         disturb = ExecutionNoise(execution_noise, dims=env.action_space.shape[0] - 1)

@@ -61,6 +61,14 @@ def _episode_metrics(msg: EpisodeMsg) -> dict:
     }
 
 
+def _state_only(config: TrainConfig) -> None:
+    if config.vision:
+        raise ConfigError(
+            "the actor/learner split carries state observations: train a vision run in one "
+            "process (mori train without --split)"
+        )
+
+
 def serve_learner(
     config: TrainConfig,
     port: int,
@@ -78,6 +86,7 @@ def serve_learner(
     sends its final parameters. ``stop_when``, asked while no update is due, ends Stage II
     early (checkpoint saved, final parameters sent)."""
     check_buildable(config)
+    _state_only(config)
     r = config.run
     run_dir = prepare_run_dir(config, run_dir, resume)
     metrics = Metrics(run_dir / "metrics.jsonl")
@@ -180,6 +189,7 @@ def run_actor(
     (a learner process this one started) ends every wait as soon as it says False. Episodes
     are numbered on from the learner's count (a restarted actor gets scenes it has not run)."""
     check_buildable(config)
+    _state_only(config)
     r = config.run
     evaluating = actor_id == 1 if evaluate_policy is None else evaluate_policy
     run_dir = prepare_run_dir(config, run_dir, run_dir is not None and run_dir.exists())

@@ -31,7 +31,7 @@ from mori.learning.learner import EVAL_SEED, MoRILearner, failed_at, stage_name
 from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
 from mori.pipeline import config as run_config
 from mori.pipeline.algorithms import ALGORITHMS, EXPERTS
-from mori.pipeline.config import TrainConfig
+from mori.pipeline.config import ENCODER_FILE, TrainConfig
 from mori.pipeline.plots import pyplot, save_figure
 from mori.tasks import TASKS, make_task
 
@@ -45,6 +45,11 @@ def check_buildable(config: TrainConfig) -> None:
         raise ConfigError(f"unknown task {r.task!r}; known: {', '.join(TASKS)}")
     if r.arm != "sim":
         check_arm_url(r.arm, r.zenoh_config)  # a bad address fails here, before any work
+        if config.vision:
+            raise ConfigError(
+                "run.obs = vision needs camera frames the arm node does not publish yet: "
+                "vision runs are simulation-only (--arm sim)"
+            )
         if r.human and r.spacemouse_port == 0 and not r.zenoh_config:
             raise ConfigError(
                 f"--arm {r.arm}: the simulated human judges the in-process simulation; with "
@@ -81,7 +86,7 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
         task.max_steps = config.run.max_episode_steps
     try:
         base = (
-            Fr3Env(task)
+            Fr3Env(task, **config.env_options())
             if r.arm == "sim"
             # A deployment's one Zenoh file names every peer: the spacemouse's session
             # reaches the arm node too.
@@ -216,8 +221,10 @@ def _last_eval_boundary(history: list[dict], eval_every: int) -> int:
 
 
 def _train_seconds(history: list[dict]) -> float:
-    """Wall time spent in Stage I and Stage II episodes, over every (resumed) session."""
-    return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in ("stage1", "episode"))
+    """Wall time spent pre-training a vision run's frame encoder, in Stage I and in Stage II
+    episodes, over every (resumed) session."""
+    kinds = ("encoder", "stage1", "episode")
+    return sum(m.get("wall_s", 0.0) for m in history if m["kind"] in kinds)
 
 
 def progress_bar(
@@ -251,7 +258,8 @@ def train(
         run_dir = prepare_run_dir(config, run_dir, resume)
         metrics = Metrics(run_dir / "metrics.jsonl")
         ckpt_dir = run_dir / "checkpoints"
-        learner = MoRILearner(env, config.learner_config())
+        ensure_frame_encoder(config, run_dir, metrics, progress=progress)
+        learner = MoRILearner(env, config.learner_config(run_dir))
         history = metrics.read()
         train_s = _train_seconds(history) + restore_or_pretrain(
             learner, config, run_dir, metrics, resume=resume, progress=progress
@@ -417,6 +425,36 @@ def restore_or_pretrain(
     return wall
 
 
+def ensure_frame_encoder(
+    config: TrainConfig, run_dir: Path, metrics: Metrics, *, progress: bool = False
+) -> Path | None:
+    """A vision run's frame encoder (:mod:`mori.learning.frames`'s recipe), pre-trained into
+    the run folder before Stage I unless it is there already (a resumed run) or
+    ``learner.frame_encoder`` names one; None for a state run."""
+    if not config.vision:
+        return None
+    if config.learner.frame_encoder:
+        return Path(config.learner.frame_encoder)
+    path = Path(run_dir) / ENCODER_FILE
+    if path.exists():
+        return path
+    from mori.learning.frames import train_frame_encoder
+
+    t0 = time.perf_counter()
+    encoder = train_frame_encoder(
+        config.run.task,
+        cameras=config.run.cameras,
+        config=config.encoder,
+        episodes=config.run.encoder_episodes,
+        probe_episodes=max(1, config.run.encoder_episodes // 4),
+        seed=config.run.seed,
+        progress=progress,
+    )
+    encoder.save(path)
+    metrics.write("encoder", wall_s=time.perf_counter() - t0, **encoder.history)
+    return path
+
+
 def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> None:
     """D_demo for a new run: ``run.demos_file`` if given, else the task's scripted expert in
     the in-process simulation (also for ``--arm zenoh://``: the node simulates the same
@@ -439,6 +477,7 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
         seed=config.run.seed,
         noise=config.run.demo_noise,
         execution_noise=config.run.demo_execution_noise,
+        env_options=config.env_options(),
         progress=progress,
     )
     if result["episodes"] < config.run.demos:
@@ -578,7 +617,7 @@ def evaluate_run(
         raise ConfigError(f"--episodes must be at least 1, got {n}")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
-        learner = MoRILearner(env, config.learner_config())
+        learner = MoRILearner(env, config.learner_config(run_dir))
         ckpt = restore_for_eval(learner, Path(run_dir))
         if ckpt.name == POLICY:  # an exported run: its counts are in its own report
             trained = _exported_counts(Path(run_dir))
@@ -635,12 +674,14 @@ def export_run(run_dir: Path, out: Path) -> dict:
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and is not empty")
     with simulated_setup(config, human=False) as env:
-        learner = MoRILearner(env, config.learner_config())
+        learner = MoRILearner(env, config.learner_config(run_dir))
         ckpt = learner.restore(run_dir / "checkpoints")
         out.mkdir(parents=True, exist_ok=True)
         policy = learner.save_policy(out / POLICY)
     for name in EXPORTED:
         shutil.copyfile(run_dir / name, out / name)
+    if (run_dir / ENCODER_FILE).is_file():  # a vision run's policy reads frames through it
+        shutil.copyfile(run_dir / ENCODER_FILE, out / ENCODER_FILE)
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,
@@ -673,7 +714,7 @@ def assist_run(
     rows, alone_results, assisted_results = [], [], []
     with simulated_setup(config, human=True) as env:
         person = env.human
-        learner = MoRILearner(env, config.learner_config())
+        learner = MoRILearner(env, config.learner_config(run_dir))
         ckpt = restore_for_eval(learner, Path(run_dir))
         bar = progress_bar(2 * episodes, 0, progress, desc=f"alone / with {model}", unit="ep")
         for i in range(episodes):
@@ -751,7 +792,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
     with simulated_setup(config, human=True) as env:
         person = env.human
         person.watch_only = True
-        learner = MoRILearner(env, config.learner_config())
+        learner = MoRILearner(env, config.learner_config(run_dir))
         ckpt = restore_for_eval(learner, Path(run_dir))
         for i in range(episodes):
             before = dict(person.reasons)

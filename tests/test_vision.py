@@ -1,0 +1,167 @@
+"""The vision path: cameras and the robot's own state, no object state, through a frozen frame
+encoder pre-trained on rendered frames."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from mori.envs.fr3_env import Fr3Env
+from mori.errors import ConfigError
+from mori.learning.frames import FrameSet, probe
+from mori.learning.learner import SpaceAdapter
+from mori.pipeline import config as run_config
+from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params, pretrain
+from mori.tasks.drawer import DrawerTask
+from mori.tools.cli import main
+
+SIZE = 32
+
+
+def _squares(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of a grey background with a red 6x6 square at a random place, and its centre."""
+    rng = np.random.default_rng(seed)
+    frames = np.full((n, SIZE, SIZE, 3), 90, np.uint8)
+    centres = rng.uniform(3, SIZE - 3, (n, 2))
+    for f, (y, x) in zip(frames, centres.astype(int), strict=True):
+        f[y - 3 : y + 3, x - 3 : x + 3] = (230, 40, 40)
+    return frames, centres
+
+
+def _small(**kw) -> FrameEncoderConfig:
+    return FrameEncoderConfig(image_size=SIZE, latent=16, decoder_hidden=128, **kw)
+
+
+def test_pretraining_makes_an_encoding_that_holds_where_the_object_is():
+    frames, centres = _squares(600, seed=0)
+    test_frames, test_centres = _squares(200, seed=1)
+    config = _small(steps=600, batch_size=32, shift=2)
+    encoder = pretrain(frames, config)
+    untrained = FrameEncoder(config, init_params(config)["encoder"])
+
+    def sets(f, c):
+        return FrameSet(f[:, None], c, np.arange(len(f)))
+
+    train, held = sets(frames, centres), sets(test_frames, test_centres)
+    r2 = probe(encoder, train, held, steps=800)
+    r2_untrained = probe(untrained, train, held, steps=800)
+    # The reconstruction error falls, and an MLP reading the frozen encoding finds the square
+    # on frames it never saw, better than one reading the encoder before training.
+    losses = encoder.history["loss_every_100"]
+    assert losses[-1] < 0.5 * losses[0]
+    assert min(r2) > 0.9, r2
+    assert np.mean(r2) > np.mean(r2_untrained) + 0.1, (r2, r2_untrained)
+
+
+def test_an_encoder_file_round_trips_and_a_bad_one_is_refused(tmp_path):
+    config = _small(steps=0)
+    encoder = FrameEncoder(config, init_params(config)["encoder"], {"note": 1})
+    path = encoder.save(tmp_path / "enc.msgpack")
+    again = FrameEncoder.load(path)
+    frames, _ = _squares(3, seed=2)
+    np.testing.assert_array_equal(encoder.encode(frames), again.encode(frames))
+    assert again.config == config and again.history == {"note": 1}
+    with pytest.raises(ConfigError, match="takes"):
+        again.encode(frames[:, :16])  # the wrong size
+    with pytest.raises(ConfigError, match="takes"):
+        again.encode(frames.astype(np.float32))
+    (tmp_path / "bad.msgpack").write_bytes(b"\x00not msgpack")
+    with pytest.raises(ConfigError, match="not a frame encoder"):
+        FrameEncoder.load(tmp_path / "bad.msgpack")
+    with pytest.raises(ConfigError, match="no frame encoder"):
+        FrameEncoder.load(tmp_path / "missing.msgpack")
+    with pytest.raises(ConfigError, match="multiple of 8"):
+        FrameEncoderConfig(image_size=60)
+
+
+def test_the_vision_observation_is_the_robots_own_state_and_its_cameras():
+    env = Fr3Env(DrawerTask(), cameras=("wrist", "side"), image_size=SIZE, privileged=False)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert "object" not in obs and "object" not in env.observation_space.spaces
+        assert env.observation_space.contains(obs)
+        assert obs["image_side"].shape == (SIZE, SIZE, 3) and obs["image_side"].std() > 5
+        config = _small()
+        encoder = FrameEncoder(config, init_params(config)["encoder"])
+        spaces = SpaceAdapter(env.observation_space, env.action_space, -1, frame_encoder=encoder)
+        assert spaces.cameras == 0  # the agent sees numbers, not frames
+        proprio = ("tcp_pos", "tcp_quat", "tcp_vel", "gripper_width", "wrench")
+        assert spaces.obs_dim == 20 + 2 * config.latent
+        state = spaces.state(obs)
+        assert sorted(spaces.keys) == sorted(proprio)
+        assert sorted(spaces.encoded_keys) == ["image_side", "image_wrist"]
+        expected = np.concatenate(
+            [*(obs[k] for k in spaces.keys), *(encoder.encode(obs[k]) for k in spaces.encoded_keys)]
+        )
+        np.testing.assert_allclose(state, expected, atol=1e-5)  # one batch against one frame
+        big = FrameEncoder(FrameEncoderConfig(), init_params(FrameEncoderConfig())["encoder"])
+        with pytest.raises(ConfigError, match="frame encoder takes"):
+            SpaceAdapter(env.observation_space, env.action_space, -1, frame_encoder=big)
+        flat = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (3,), np.float32)})
+        with pytest.raises(ConfigError, match="needs camera"):
+            SpaceAdapter(flat, env.action_space, -1, frame_encoder=encoder)
+    finally:
+        env.close()
+
+
+def test_vision_settings_are_checked_and_name_what_is_wrong(tmp_path, capsys):
+    base = run_config.TrainConfig()
+    with pytest.raises(ConfigError, match=r"run\.obs"):
+        run_config.apply(base, {"run": {"obs": "pixels"}})
+    with pytest.raises(ConfigError, match=r"run\.cameras"):
+        run_config.apply(base, {"run": {"obs": "vision", "cameras": ["top"]}})
+    vision = run_config.apply(base, {"run": {"obs": "vision"}})
+    assert vision.env_options() == {
+        "cameras": ("wrist", "side", "overview"),
+        "image_size": 64,
+        "privileged": False,
+    }
+    assert vision.learner_config(tmp_path).frame_encoder == str(tmp_path / "encoder.msgpack")
+    with pytest.raises(ConfigError, match="run folder"):
+        vision.learner_config()
+    assert main(["train", "--set", "run.obs='vision'", "--arm", "zenoh://127.0.0.1:7447/fr3"])
+    assert "simulation-only" in capsys.readouterr().err
+
+
+VISION_TINY = [
+    "--set", "run.obs='vision'",
+    "--set", "run.encoder_episodes=2",
+    "--set", "encoder.steps=30",
+    "--set", "encoder.image_size=32",
+    "--set", "agent.hidden=[32, 32]",
+    "--set", "agent.gate_hidden=[16, 16]",
+    "--set", "run.demos=2",
+    "--set", "run.env_steps=60",
+    "--set", "run.eval_every=60",
+    "--set", "run.max_episode_steps=30",
+    "--set", "run.eval_episodes=1",
+    "--set", "run.final_eval_episodes=1",
+    "--set", "learner.offline_iterations=10",
+    "--set", "learner.batch_size=32",
+]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_vision_run_pretrains_its_encoder_trains_evaluates_and_exports(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    assert main(["train", *VISION_TINY, "--runs-dir", str(runs), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    run = next(runs.iterdir())
+    encoder = FrameEncoder.load(run / "encoder.msgpack")
+    assert encoder.config.image_size == 32 and encoder.history["task"] == "drawer"
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    kinds = [r["kind"] for r in records]
+    assert kinds.index("encoder") < kinds.index("stage1") < kinds.index("episode")
+    assert len(records[kinds.index("encoder")]["probe_r2"]) == DrawerTask().object_state_dim
+    # The demonstrations hold frames, not the object state the policy may not see.
+    with np.load(run / "demos.npz") as demos:
+        assert "obs/image_side" in demos and "obs/object" not in demos
+    assert report["env_steps"] >= 60
+    out = tmp_path / "kept"
+    assert main(["export", str(run), str(out)]) == 0
+    capsys.readouterr()
+    assert (out / "encoder.msgpack").is_file()
+    assert main(["eval", str(out), "--episodes", "1", "--json"]) == 0
+    evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert evaluated["checkpoint"] == "policy.msgpack"
