@@ -11,6 +11,7 @@ from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
 from mori.learning.frames import FrameSet, probe
 from mori.learning.learner import SpaceAdapter
+from mori.learning.reward import ClassifierConfig, SuccessClassifier
 from mori.pipeline import config as run_config
 from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params, pretrain
 from mori.tasks.drawer import DrawerTask
@@ -33,11 +34,17 @@ def _small(**kw) -> FrameEncoderConfig:
     return FrameEncoderConfig(image_size=SIZE, latent=16, decoder_hidden=128, **kw)
 
 
-def test_pretraining_makes_an_encoding_that_holds_where_the_object_is():
+@pytest.fixture(scope="module")
+def squares_encoder() -> FrameEncoder:
+    frames, _ = _squares(600, seed=0)
+    return pretrain(frames, _small(steps=600, batch_size=32, shift=2))
+
+
+def test_pretraining_makes_an_encoding_that_holds_where_the_object_is(squares_encoder):
     frames, centres = _squares(600, seed=0)
     test_frames, test_centres = _squares(200, seed=1)
-    config = _small(steps=600, batch_size=32, shift=2)
-    encoder = pretrain(frames, config)
+    encoder = squares_encoder
+    config = encoder.config
     untrained = FrameEncoder(config, init_params(config)["encoder"])
 
     def sets(f, c):
@@ -52,6 +59,28 @@ def test_pretraining_makes_an_encoding_that_holds_where_the_object_is():
     assert losses[-1] < 0.5 * losses[0]
     assert min(r2) > 0.9, r2
     assert np.mean(r2) > np.mean(r2_untrained) + 0.1, (r2, r2_untrained)
+
+
+def test_a_success_classifier_reads_frames_through_the_frozen_encoder(squares_encoder, tmp_path):
+    path = squares_encoder.save(tmp_path / "enc.msgpack")
+    frames, centres = _squares(600, seed=3)
+    test_frames, test_centres = _squares(200, seed=4)
+
+    def observations(f):
+        return [{"tcp_pos": np.zeros(3, np.float32), "image_cam": x} for x in f]
+
+    # "Success": the square in the right half of the frame, which no state key says.
+    config = ClassifierConfig(
+        keys=("tcp_pos", "image_cam"), steps=800, frame_encoder=str(path), hidden=(64, 64)
+    )
+    clf = SuccessClassifier(config)
+    clf.fit(observations(frames), (centres[:, 1] > SIZE / 2).astype(np.float32))
+    clf.save(tmp_path / "clf.npz")
+    again = SuccessClassifier.load(tmp_path / "clf.npz")
+    predicted = again.prob_batch(observations(test_frames)) > 0.5
+    far = np.abs(test_centres[:, 1] - SIZE / 2) > 2  # a pixel or two either side is a toss-up
+    assert np.mean(predicted[far] == (test_centres[far, 1] > SIZE / 2)) > 0.9
+    assert again.image_keys == () and again.encoded_keys == ("image_cam",)
 
 
 def test_an_encoder_file_round_trips_and_a_bad_one_is_refused(tmp_path):
