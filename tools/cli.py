@@ -15,6 +15,10 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+OBSERVATIONS = ["state", "vision"]
+"""run.obs's presets (mori.pipeline.config.OBSERVATIONS, which imports JAX: not at parse time)."""
+
+
 def _print_report(report: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(report))
@@ -614,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--calls", type=int, default=10, help="learner: timed calls")
     bench.add_argument(
         "--obs",
-        choices=["state", "vision"],
+        choices=OBSERVATIONS,
         default="state",
         help="env, learner: the observation preset (run.obs)",
     )
@@ -986,7 +990,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fit.add_argument(
         "--obs",
-        choices=["state", "vision"],
+        choices=OBSERVATIONS,
         default="state",
         help="--task rollouts: the observation preset (vision: cameras, no object state)",
     )
