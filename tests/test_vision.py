@@ -9,10 +9,10 @@ import pytest
 
 from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
-from mori.learning.frames import FrameSet, probe
 from mori.learning.learner import SpaceAdapter
 from mori.learning.reward import ClassifierConfig, SuccessClassifier
 from mori.pipeline import config as run_config
+from mori.pipeline.frames import FrameSet, probe
 from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params, pretrain
 from mori.tasks.drawer import DrawerTask
 from mori.tools.cli import main

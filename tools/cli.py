@@ -81,8 +81,8 @@ VISION_CLASSIFIER_KEYS = ("tcp_pos", "gripper_width")
 
 
 def _cmd_encoder_train(args: argparse.Namespace) -> int:
-    from mori.learning.frames import train_frame_encoder
     from mori.pipeline.config import RunSection, TrainConfig, apply_overrides
+    from mori.pipeline.frames import train_frame_encoder
 
     if args.set and any(not t.startswith("encoder.") for t in args.set):
         raise SystemExit("--set takes encoder.KEY=VALUE here")

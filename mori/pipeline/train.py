@@ -428,7 +428,7 @@ def restore_or_pretrain(
 def ensure_frame_encoder(
     config: TrainConfig, run_dir: Path, metrics: Metrics, *, progress: bool = False
 ) -> Path | None:
-    """A vision run's frame encoder (:mod:`mori.learning.frames`'s recipe), pre-trained into
+    """A vision run's frame encoder (:mod:`mori.pipeline.frames`'s recipe), pre-trained into
     the run folder before Stage I unless it is there already (a resumed run) or
     ``learner.frame_encoder`` names one; None for a state run."""
     if not config.vision:
@@ -438,7 +438,7 @@ def ensure_frame_encoder(
     path = Path(run_dir) / ENCODER_FILE
     if path.exists():
         return path
-    from mori.learning.frames import train_frame_encoder
+    from mori.pipeline.frames import train_frame_encoder
 
     t0 = time.perf_counter()
     encoder = train_frame_encoder(
