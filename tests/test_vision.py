@@ -194,3 +194,16 @@ def test_a_vision_run_pretrains_its_encoder_trains_evaluates_and_exports(tmp_pat
     assert main(["eval", str(out), "--episodes", "1", "--json"]) == 0
     evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluated["checkpoint"] == "policy.msgpack"
+
+
+def test_mori_encoder_train_writes_an_encoder_with_its_probe(tmp_path, capsys):
+    out = tmp_path / "enc.msgpack"
+    args = ["encoder", "train", "--task", "drawer", "--episodes", "2", "--probe-episodes", "1"]
+    small = ["--set", "encoder.steps=5", "--set", "encoder.image_size=32", "--cameras", "side"]
+    assert main([*args, *small, "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["cameras"] == ["side"] and report["steps"] == 5
+    assert len(report["probe_r2"]) == DrawerTask().object_state_dim
+    assert FrameEncoder.load(out).config.image_size == 32
+    with pytest.raises(SystemExit, match=r"encoder\.KEY"):
+        main([*args, "--set", "run.seed=1", "--out", str(out)])
