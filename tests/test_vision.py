@@ -124,6 +124,21 @@ def test_the_vision_observation_is_the_robots_own_state_and_its_cameras():
             [*(obs[k] for k in spaces.keys), *(encoder.encode(obs[k]) for k in spaces.encoded_keys)]
         )
         np.testing.assert_allclose(state, expected, atol=1e-5)  # one batch against one frame
+        # Each observation's frames are encoded once, however often its state is asked for
+        # (acted on, then stored as one transition's next and the next one's first).
+        calls = []
+        encode = encoder.encode
+        encoder.encode = lambda frames: calls.append(1) or encode(frames)
+        previous = obs
+        for _ in range(3):
+            obs, *_ = env.step(np.array([1, 0, 0, 0, 0, 0, 1], np.float32))  # the hand moves
+            spaces.state(obs), spaces.state(previous), spaces.state(obs)
+            previous = obs
+        assert len(calls) == 3
+        reused = {k: v.copy() for k, v in obs.items()}
+        reused["image_side"][:4] = 0  # the same buffer written again: a new frame
+        assert not np.allclose(spaces.state(reused), spaces.state(obs))
+        assert len(calls) == 4
         big = FrameEncoder(FrameEncoderConfig(), init_params(FrameEncoderConfig())["encoder"])
         with pytest.raises(ConfigError, match="frame encoder takes"):
             SpaceAdapter(env.observation_space, env.action_space, -1, frame_encoder=big)

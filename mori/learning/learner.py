@@ -232,6 +232,11 @@ class SpaceAdapter:
                     )
             self.encoded_keys, self.image_keys = self.image_keys, []
             self.obs_dim += len(self.encoded_keys) * frame_encoder.config.latent
+        self._recent: list[tuple[np.ndarray, np.ndarray]] = []
+        """The last few observations' frames (copies) and their encodings: an observation is
+        acted on and then stored twice (as a transition's next and the following one's first),
+        and is encoded once. Compared by content, not identity: an environment may reuse its
+        frame buffers."""
 
     @property
     def cameras(self) -> int:
@@ -242,9 +247,16 @@ class SpaceAdapter:
             return np.asarray(obs, np.float32).reshape(-1)
         parts = [np.asarray(obs[k], np.float32).reshape(-1) for k in self.keys]
         if self.encoded_keys:
-            frames = np.stack([np.asarray(obs[k]) for k in self.encoded_keys])
-            parts.append(self.frame_encoder.encode(frames).reshape(-1))
+            parts.append(self._encoded(np.stack([np.asarray(obs[k]) for k in self.encoded_keys])))
         return np.concatenate(parts)
+
+    def _encoded(self, frames: np.ndarray) -> np.ndarray:
+        for seen, encoding in self._recent:
+            if np.array_equal(seen, frames):
+                return encoding
+        encoding = self.frame_encoder.encode(frames).reshape(-1)
+        self._recent = [(frames, encoding), *self._recent[:2]]
+        return encoding
 
     def images(self, obs) -> np.ndarray | None:
         if not self.image_keys:
