@@ -141,6 +141,12 @@ class FrameEncoder:
     def __post_init__(self) -> None:
         module = ConvEncoder(self.config.features, self.config.latent)
         self._apply = jax.jit(lambda p, x: module.apply({"params": p}, x))
+        self._device_params = jax.device_put(self.params)  # once, not at every frame
+
+    @classmethod
+    def untrained(cls, config: FrameEncoderConfig) -> FrameEncoder:
+        """The encoder as initialised, before pre-training (the probe's baseline; benches)."""
+        return cls(config, jax.tree.map(np.asarray, init_params(config)["encoder"]))
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """(..., H, W, 3) uint8 -> (..., latent) float32."""
@@ -151,7 +157,7 @@ class FrameEncoder:
                 f"the frame encoder takes ({size}, {size}, 3) uint8 frames, got "
                 f"{frames.shape} {frames.dtype}"
             )
-        return np.asarray(self._apply(self.params, frames), np.float32)
+        return np.asarray(self._apply(self._device_params, frames), np.float32)
 
     def encode_many(self, frames: np.ndarray, chunk: int = 256) -> np.ndarray:
         """:meth:`encode` over a long (N, ..., H, W, 3) array, ``chunk`` at a time."""
@@ -185,12 +191,10 @@ class FrameEncoder:
         raw = meta["config"]
         config = FrameEncoderConfig(**{**raw, "features": tuple(raw["features"])})
         params = jax.tree.map(np.asarray, blob["params"])
-        expected = init_params(config)["encoder"]
-        shapes = jax.tree.map(np.shape, expected)
-        if (
-            jax.tree.structure(params) != jax.tree.structure(expected)
-            or jax.tree.map(np.shape, params) != shapes
-        ):
+        expected = jax.eval_shape(lambda: init_params(config))["encoder"]  # shapes only
+        if jax.tree.structure(params) != jax.tree.structure(expected) or jax.tree.map(
+            np.shape, params
+        ) != jax.tree.map(lambda a: a.shape, expected):
             raise ConfigError(f"{path}: the parameters do not fit its own configuration")
         return cls(config, params, json.loads(blob.get("history", "{}")))
 

@@ -45,7 +45,7 @@ def test_pretraining_makes_an_encoding_that_holds_where_the_object_is(squares_en
     test_frames, test_centres = _squares(200, seed=1)
     encoder = squares_encoder
     config = encoder.config
-    untrained = FrameEncoder(config, init_params(config)["encoder"])
+    untrained = FrameEncoder.untrained(config)
 
     def sets(f, c):
         return FrameSet(f[:, None], c, np.arange(len(f)))
@@ -112,7 +112,7 @@ def test_the_vision_observation_is_the_robots_own_state_and_its_cameras():
         assert env.observation_space.contains(obs)
         assert obs["image_side"].shape == (SIZE, SIZE, 3) and obs["image_side"].std() > 5
         config = _small()
-        encoder = FrameEncoder(config, init_params(config)["encoder"])
+        encoder = FrameEncoder.untrained(config)
         spaces = SpaceAdapter(env.observation_space, env.action_space, -1, frame_encoder=encoder)
         assert spaces.cameras == 0  # the agent sees numbers, not frames
         proprio = ("tcp_pos", "tcp_quat", "tcp_vel", "gripper_width", "wrench")
@@ -139,7 +139,7 @@ def test_the_vision_observation_is_the_robots_own_state_and_its_cameras():
         reused["image_side"][:4] = 0  # the same buffer written again: a new frame
         assert not np.allclose(spaces.state(reused), spaces.state(obs))
         assert len(calls) == 4
-        big = FrameEncoder(FrameEncoderConfig(), init_params(FrameEncoderConfig())["encoder"])
+        big = FrameEncoder.untrained(FrameEncoderConfig())
         with pytest.raises(ConfigError, match="frame encoder takes"):
             SpaceAdapter(env.observation_space, env.action_space, -1, frame_encoder=big)
         flat = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (3,), np.float32)})

@@ -69,6 +69,18 @@ def _matmul_gflop_per_s(n: int = 256, chain: int = 200, calls: int = 10) -> floa
     return calls * chain * 2 * n**3 / (time.perf_counter() - t0) / 1e9
 
 
+def _latency_us(call, samples: int, warm: int = 100) -> np.ndarray:
+    """Microseconds of each of ``samples`` calls of ``call()``, after ``warm`` untimed ones."""
+    for _ in range(warm):
+        call()
+    times = np.zeros(samples)
+    for i in range(samples):
+        t = time.perf_counter()
+        call()
+        times[i] = time.perf_counter() - t
+    return times * 1e6
+
+
 def run(
     *,
     scan: int = 10,
@@ -112,23 +124,12 @@ def run(
 
     policy = NumpyMoRIPolicy(state.params)
     obs = np.random.default_rng(seed).normal(size=obs_dim).astype(np.float32)
-    times = np.zeros(act_samples)
-    for _ in range(100):
-        policy(obs)
-    for i in range(act_samples):
-        t = time.perf_counter()
-        policy(obs)
-        times[i] = time.perf_counter() - t
-    jax_times = np.zeros(act_samples)
+    us = _latency_us(lambda: policy(obs), act_samples)
     obs_j = jax.numpy.asarray(obs)
     key = jax.random.PRNGKey(0)
-    for _ in range(100):
-        agent.act(state.params, obs_j, key).action.block_until_ready()
-    for i in range(act_samples):
-        t = time.perf_counter()
-        agent.act(state.params, obs_j, key).action.block_until_ready()
-        jax_times[i] = time.perf_counter() - t
-    us, jus = times * 1e6, jax_times * 1e6
+    jus = _latency_us(
+        lambda: agent.act(state.params, obs_j, key).action.block_until_ready(), act_samples
+    )
     one = jax.tree.map(lambda x: x[0], bc), jax.tree.map(lambda x: x[0], rl)
     cost = jax.jit(agent._online_update).lower(state, *one).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
@@ -152,11 +153,6 @@ def run(
     }
 
 
-PROPRIO_DIM = 20
-"""The vision observation's robot state: TCP position, quaternion and twist, gripper width and
-the external wrench (3 + 4 + 6 + 1 + 6)."""
-
-
 def run_vision(
     *,
     scan: int = 10,
@@ -171,46 +167,45 @@ def run_vision(
     trains per-camera CNNs through the critic instead (DrQ; one scanned update, timed once)."""
     import jax
 
+    from mori.envs.fr3_env import observation_space
     from mori.pipeline.config import RunSection
-    from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params
+    from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig
+    from mori.tasks import make_task
 
     cfg, cameras = FrameEncoderConfig(), len(RunSection().cameras)
+    # The robot's own numbers: the vision observation's non-camera keys.
+    robot = observation_space(make_task("drawer"), privileged=False)
+    proprio_dim = sum(int(np.prod(space.shape)) for space in robot.spaces.values())
     result = run(
         scan=scan,
         calls=calls,
         act_samples=act_samples,
         seed=seed,
-        obs_dim=PROPRIO_DIM + cameras * cfg.latent,
+        obs_dim=proprio_dim + cameras * cfg.latent,
     )
-    encoder = FrameEncoder(cfg, init_params(cfg)["encoder"])
+    encoder = FrameEncoder.untrained(cfg)
     frames = np.random.default_rng(seed).integers(
         0, 256, (cameras, cfg.image_size, cfg.image_size, 3), np.uint8
     )
-    for _ in range(20):
-        encoder.encode(frames)
-    times = np.zeros(500)
-    for i in range(len(times)):
-        t = time.perf_counter()
-        encoder.encode(frames)
-        times[i] = time.perf_counter() - t
+    times = _latency_us(lambda: encoder.encode(frames), 500, warm=20)
     result.update(
         obs="vision",
         cameras=cameras,
         image_size=cfg.image_size,
         latent=cfg.latent,
-        encode_us_p50=round(float(np.percentile(times * 1e6, 50)), 1),
-        encode_us_p99=round(float(np.percentile(times * 1e6, 99)), 1),
+        encode_us_p50=round(float(np.percentile(times, 50)), 1),
+        encode_us_p99=round(float(np.percentile(times, 99)), 1),
     )
     if end_to_end:
         from mori.policies.agent import MoRIAgent, MoRIConfig
 
         agent = MoRIAgent(
-            PROPRIO_DIM, ACTION_DIM, MoRIConfig(cameras=cameras, image_size=cfg.image_size)
+            proprio_dim, ACTION_DIM, MoRIConfig(cameras=cameras, image_size=cfg.image_size)
         )
         state = agent.init(jax.random.PRNGKey(seed))
         images = (cameras, cfg.image_size, cfg.image_size, 3)
-        bc = _batches(1, seed, PROPRIO_DIM, images)
-        rl = _batches(1, seed + 1, PROPRIO_DIM, images)
+        bc = _batches(1, seed, proprio_dim, images)
+        rl = _batches(1, seed + 1, proprio_dim, images)
         t0 = time.perf_counter()
         state, _ = agent.online_scan(state, bc, rl)
         jax.block_until_ready(state)

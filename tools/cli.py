@@ -119,11 +119,10 @@ def _cmd_reward_train(args: argparse.Namespace) -> int:
         import numpy as np
 
         from mori.envs.fr3_env import Fr3Env
-        from mori.pipeline.config import TrainConfig, apply
+        from mori.pipeline.config import TrainConfig
         from mori.tasks import make_task
 
-        options = apply(TrainConfig(), {"run": {"obs": args.obs}}, where="--obs").env_options()
-        env = Fr3Env(make_task(args.task), **options)
+        env = Fr3Env(make_task(args.task), **TrainConfig.of_obs(args.obs).env_options())
 
         def make_policy(seed: int):
             expert = env.task.expert(np.random.default_rng(seed))

@@ -38,9 +38,9 @@ def bench_env(
     scripted expert over seeded episodes (seeds ``seed``, ``seed + 1``, ...). With
     ``obs="vision"`` the steps render the vision preset's cameras, and ``render_ms`` is what
     one step's frames cost (all cameras), ``encode_ms`` what the frozen frame encoder adds."""
-    from mori.pipeline.config import TrainConfig, apply
+    from mori.pipeline.config import TrainConfig
 
-    config = apply(TrainConfig(), {"run": {"obs": obs}}, where="--obs")
+    config = TrainConfig.of_obs(obs)
     env = Fr3Env(make_task(task), **config.env_options())
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
@@ -78,9 +78,9 @@ def bench_env(
 
 def _frame_costs(env: Fr3Env, config) -> dict:
     """ms of one step's frames (every camera) and of encoding them, median of 50."""
-    from mori.policies.frame_encoder import FrameEncoder, init_params
+    from mori.policies.frame_encoder import FrameEncoder
 
-    encoder = FrameEncoder(config.encoder, init_params(config.encoder)["encoder"])
+    encoder = FrameEncoder.untrained(config.encoder)
     render, encode = [], []
     for _ in range(50):
         t0 = time.perf_counter()

@@ -84,8 +84,10 @@ class SuccessClassifier:
             [np.concatenate([np.ravel(f[k]) for k in self.state_keys] or empty) for f in frames]
         ).astype(np.float32)
         if self.encoded_keys:
-            encoded = [self.encoder.encode_many(np.stack([f[k] for f in frames])) for k in
-                       self.encoded_keys]  # fmt: skip
+            encoded = [
+                self.encoder.encode_many(np.stack([f[k] for f in frames]))
+                for k in self.encoded_keys
+            ]
             state = np.hstack([state, *encoded])
         images = [np.stack([f[k] for f in frames]) for k in self.image_keys]
         return state, images

@@ -133,6 +133,12 @@ class TrainConfig:
             "privileged": False,
         }
 
+    @classmethod
+    def of_obs(cls, obs: str) -> TrainConfig:
+        """The default configuration with ``run.obs = obs`` (checked: a bad name is an error
+        naming the known ones); benches and tools build their environment from it."""
+        return cls(run=RunSection(obs=obs))
+
     def learner_config(self, run_dir: Path | None = None) -> LearnerConfig:
         """The learner's configuration as the run's algorithm runs it (its record's changes
         to the agent and the learner), with the run's seed; a vision run's frame encoder is

@@ -21,7 +21,7 @@ import numpy as np
 from mori.envs.fr3_env import Fr3Env
 from mori.errors import ConfigError
 from mori.learning.demos import ExecutionNoise, record
-from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, init_params, pretrain
+from mori.policies.frame_encoder import FrameEncoder, FrameEncoderConfig, pretrain
 from mori.tasks import make_task
 
 FRAME_SEED = 50_000
@@ -160,9 +160,7 @@ def train_frame_encoder(
         probe_episodes=probe_episodes,
         probe_r2=probe(encoder, train, held) if len(held.frames) else None,
         probe_r2_untrained=(
-            probe(FrameEncoder(config, init_params(config)["encoder"]), train, held)
-            if len(held.frames)
-            else None
+            probe(FrameEncoder.untrained(config), train, held) if len(held.frames) else None
         ),
     )
     return encoder
