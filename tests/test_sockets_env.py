@@ -93,6 +93,29 @@ def test_success_detector_on_hand_made_states(env):
     assert not place({"plug2": (0.004, 0, 0), "plug3": (0, 0, 0)})  # one beside its socket
 
 
+def test_the_observation_gives_each_plug_relative_to_the_hand_and_to_its_socket(env):
+    task, m, d = env.task, env.driver.model, env.driver.data
+    obs, _ = env.reset(seed=3)
+    first, second = list(PLUGS)
+    a = task._qadr[first]
+    sx, sy = SOCKETS[first]
+    d.qpos[a : a + 3] = (sx + 0.0007, sy - 0.03, 0.2)  # 0.7 mm off in x, 3 cm off in y
+    mujoco.mj_forward(m, d)
+    view = env.view()
+    obj = task.object_state(view)
+    assert obj.shape == (task.object_state_dim,) == (16,)
+    tcp = view.tcp_pos
+    for k, name in enumerate((first, second)):
+        body = d.body(name).xpos  # the plug's frame as MuJoCo places it, not task.plug_pos
+        np.testing.assert_allclose(obj[8 * k : 8 * k + 3], body, atol=1e-9)
+        np.testing.assert_allclose(obj[8 * k + 3 : 8 * k + 6], body - tcp, atol=1e-9)
+    # The misalignment keeps its sign and size near the socket and saturates at 1 cm.
+    np.testing.assert_allclose(obj[6:8], (0.0007, -0.01), atol=1e-9)
+    # The second, still in its holder 32 cm to the socket's +y: x as it is, y saturated.
+    assert obj[14:16] == pytest.approx((d.body(second).xpos[0] - SOCKETS[second][0], 0.01))
+    assert obs["object"].shape == (16,)
+
+
 def test_reset_randomisation_covers_the_stated_ranges(env):
     offsets = []
     for seed in range(40):

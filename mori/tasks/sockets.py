@@ -49,6 +49,8 @@ HOLD_RADIUS = 0.03
 POSITION_ERROR = 0.01
 SEATED_TOL = 0.002
 ALIGN_TOL = 0.0015
+ALIGN_FEATURE_RANGE = 0.01
+"""Saturation of the misalignment in the observation, m."""
 
 
 def _plate_with_holes(body, prefix: str, half: float, holes, top: float, depth: float, rgba):
@@ -78,7 +80,9 @@ class SocketsTask(Task):
     name = "sockets"
     max_steps = 400
     workspace = WorkspaceBox(low=(0.3, -0.3, 0.02), high=(0.7, 0.3, 0.5))
-    object_state_dim = 2 * 3
+    object_state_dim = 2 * (3 + 3 + 2)
+    """Per plug (two-pin first): its position, its position relative to the TCP, and its
+    misalignment over its socket in the plane, saturated at +-ALIGN_FEATURE_RANGE."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         grey, white, blue = (0.5, 0.5, 0.5, 1.0), (0.9, 0.9, 0.85, 1.0), (0.2, 0.3, 0.8, 1.0)
@@ -141,7 +145,17 @@ class SocketsTask(Task):
         return bool(depth_ok and math.hypot(p[0] - sx, p[1] - sy) < ALIGN_TOL)
 
     def object_state(self, view: SimView) -> np.ndarray:
-        return np.concatenate([self.plug_pos(view.data, n) for n in PLUGS])
+        # The relative terms are what the grasp and the insertion act on: the observation's
+        # per-dimension normalisation scales absolute positions by the plugs' travel (decimetres),
+        # under which a 6 mm grasp offset or the 0.6 mm alignment is a rounding error; saturated,
+        # the misalignment keeps millimetre resolution where it matters.
+        parts = []
+        for name in PLUGS:
+            p = self.plug_pos(view.data, name)
+            misalignment = p[:2] - np.asarray(SOCKETS[name])
+            r = ALIGN_FEATURE_RANGE
+            parts += [p, p - view.tcp_pos, np.clip(misalignment, -r, r)]
+        return np.concatenate(parts)
 
     def success(self, view: SimView) -> bool:
         return all(self.seated(view.data, n) for n in PLUGS)
