@@ -59,6 +59,25 @@ def test_routing_of_stage_two():
     assert 3.0 not in bufs.success.obs[: len(bufs.success), 0]
 
 
+def test_unassisted_successes_keep_the_corrected_steps_out_of_d_success():
+    assisted = [_t(1.0, expert=1), _t(1.1, intervened=True), _t(1.2, expert=0, done=True)]
+    alone = [_t(2.0, expert=1), _t(2.1, expert=0, done=True)]
+    counts = {}
+    for keep in (True, False):
+        bufs = MoRIBuffers(
+            3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100,
+            assisted_successes=keep,
+        )  # fmt: skip
+        bufs.add_online_episode(assisted, success=True)
+        bufs.add_online_episode(alone, success=True)
+        counts[keep] = (len(bufs.demo), sorted(bufs.success.obs[: len(bufs.success), 0]))
+        assert len(bufs.replay) == 5 and bufs.autonomous_success_transitions == (4 if keep else 2)
+    # The paper's reading: the policy's steps around the takeover are imitated too (1.0 is the
+    # step the person stepped in after); unassisted: only the correction and the lone success.
+    assert counts[True] == (1, [1.0, 1.1, 1.2, 2.0, 2.1])
+    assert counts[False] == (1, [1.1, 2.0, 2.1])
+
+
 def test_batches_are_half_and_half():
     bufs = MoRIBuffers(3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100)
     bufs.add_demonstration([_t(-1.0)] * 5)

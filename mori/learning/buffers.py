@@ -210,7 +210,11 @@ class MoRIBuffers:
         success_capacity: int = 200_000,
         replay_capacity: int = 200_000,
         image_shape: tuple[int, ...] | None = None,
+        assisted_successes: bool = True,
     ) -> None:
+        self.assisted_successes = assisted_successes
+        """A success with interventions adds the policy's own steps to D_success (False: only
+        a success no person stepped into does)."""
         self.demo = ReplayBuffer(demo_capacity, obs_dim, action_dim, image_shape)
         self.success = ReplayBuffer(success_capacity, obs_dim, action_dim, image_shape)
         self.replay = ReplayBuffer(replay_capacity, obs_dim, action_dim, image_shape)
@@ -237,7 +241,10 @@ class MoRIBuffers:
         """Route an online episode: all of it to D_replay, its interventions to D_demo (and so
         D_success), and, if it succeeded, the policy's own steps to D_success. The human's
         steps that are not corrections (the device at rest while the switch holds) go to
-        D_replay only: they are what happened, not what to imitate."""
+        D_replay only: they are what happened, not what to imitate. Without
+        ``assisted_successes``, a success a person stepped into adds only its interventions."""
+        if success and not self.assisted_successes:
+            success = not any(t.expert == HUMAN for t in episode)
         for t in episode:
             uid = self._next_uid()
             self.replay.add(t, uid)

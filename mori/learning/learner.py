@@ -52,6 +52,10 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
     return run_seed * 1_000_003 + episode
 
 
+SUCCESS_STEPS = ("assisted", "unassisted")
+""":attr:`LearnerSettings.success_steps`."""
+
+
 @dataclass(frozen=True)
 class LearnerSettings:
     """How the learner runs the agent on an environment (a preset's ``[learner]`` section);
@@ -94,6 +98,11 @@ class LearnerSettings:
     """Standardise the state observation by D_demo's mean and std, fixed before Stage I."""
     obs_std_floor: float = 0.01
     """Smallest std the normaliser divides by (dimensions the demonstrations barely move)."""
+    success_steps: str = "assisted"
+    """Which successful online episodes give D_success the policy's own steps: assisted, every
+    one (the paper's reading: a success with a takeover adds the steps the person corrected,
+    which are the failure the person saw); unassisted, only episodes no person stepped into.
+    Interventions go to D_demo (and D_success) either way."""
     frame_encoder: str = ""
     """A pre-trained frame encoder file (:mod:`mori.policies.frame_encoder`, `mori encoder
     train`): camera frames are encoded by it, frozen, into the state; empty: frames go to the
@@ -118,6 +127,10 @@ class LearnerSettings:
             raise ConfigError("gripper_commands must be three numbers: open, hold, close")
         if not self.success_key:
             raise ConfigError("success_key must name an info key")
+        if self.success_steps not in SUCCESS_STEPS:
+            raise ConfigError(
+                f"success_steps must be {' or '.join(SUCCESS_STEPS)}, got {self.success_steps!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -375,7 +388,10 @@ class MoRILearner:
             space = env.observation_space.spaces[self.spaces.image_keys[0]]
             image_shape = (self.spaces.cameras, *space.shape)
         self.buffers = MoRIBuffers(
-            self.spaces.obs_dim, self.spaces.action_dim, image_shape=image_shape
+            self.spaces.obs_dim,
+            self.spaces.action_dim,
+            image_shape=image_shape,
+            assisted_successes=cfg.success_steps == "assisted",
         )
         self.rng = np.random.default_rng(cfg.seed)
         # Transition ids salted by the seed: each seed draws its own BC bootstrap resamples.
