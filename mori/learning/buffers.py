@@ -243,8 +243,8 @@ class MoRIBuffers:
         steps that are not corrections (the device at rest while the switch holds) go to
         D_replay only: they are what happened, not what to imitate. Without
         ``assisted_successes``, a success a person stepped into adds only its interventions."""
-        if success and not self.assisted_successes:
-            success = not any(t.expert == HUMAN for t in episode)
+        assisted = any(t.expert == HUMAN for t in episode)
+        own_steps_succeeded = success and (self.assisted_successes or not assisted)
         for t in episode:
             uid = self._next_uid()
             self.replay.add(t, uid)
@@ -252,7 +252,7 @@ class MoRIBuffers:
                 self.demo.add(t, uid)
                 self.success.add(t, uid)
                 self.intervention_transitions += 1
-            elif success and t.expert != HUMAN:
+            elif own_steps_succeeded and t.expert != HUMAN:
                 self.success.add(t, uid)
                 self.autonomous_success_transitions += 1
 

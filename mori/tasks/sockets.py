@@ -152,9 +152,8 @@ class SocketsTask(Task):
         parts = []
         for name in PLUGS:
             p = self.plug_pos(view.data, name)
-            misalignment = p[:2] - np.asarray(SOCKETS[name])
-            r = ALIGN_FEATURE_RANGE
-            parts += [p, p - view.tcp_pos, np.clip(misalignment, -r, r)]
+            misalignment = np.clip(p[:2] - SOCKETS[name], -ALIGN_FEATURE_RANGE, ALIGN_FEATURE_RANGE)
+            parts += [p, p - view.tcp_pos, misalignment]
         return np.concatenate(parts)
 
     def success(self, view: SimView) -> bool:
