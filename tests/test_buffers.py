@@ -78,6 +78,21 @@ def test_unassisted_successes_keep_the_corrected_steps_out_of_d_success():
     assert counts[False] == (1, [1.1, 2.0, 2.1])
 
 
+def test_corrections_kept_for_replay_alone_are_not_imitated():
+    episode = [_t(1.0, expert=1), _t(1.1, intervened=True), _t(1.2, expert=0, done=True)]
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100,
+        imitate_corrections=False,
+    )  # fmt: skip
+    bufs.add_demonstration([_t(-1.0)] * 2)
+    bufs.add_online_episode(episode, success=True)
+    assert len(bufs.replay) == 3 and len(bufs.demo) == 2
+    # The success's own steps still go to D_success (assisted, the default); the correction not.
+    assert sorted(bufs.success.obs[: len(bufs.success), 0]) == [-1.0, -1.0, 1.0, 1.2]
+    # It is still a person's step in the demo ratio: (2 demonstration + 1 correction) / 3.
+    assert bufs.ratios()["demo_ratio"] == 1.0
+
+
 def test_batches_are_half_and_half():
     bufs = MoRIBuffers(3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100)
     bufs.add_demonstration([_t(-1.0)] * 5)

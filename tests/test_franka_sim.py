@@ -300,27 +300,35 @@ def _track_circle(arm, node_pid: int) -> Circle:
     return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu, send_gap, refused)
 
 
+CIRCLES = 3
+"""Circles the tracking test may run: one the machine broke is measured once more."""
+
+
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     proc, port = node
     with _enabled_arm(port) as arm:
-        for attempt in (1, 2):
+        broken = []  # the circles the machine broke, as they ended
+        for _ in range(CIRCLES):
             c = _track_circle(arm, proc.pid)
             if c.mode == "fault":
                 # 20 command cycles lost in a row: on this 2-core VM the three Python processes
                 # of the loop (server, node, client) are sometimes descheduled that long.
                 reason = _fault_reason(arm)
                 assert "communication_constraints_violation" in reason, (
-                    f"the node left tracking at {c.t:.1f} s: {reason}"
+                    f"the node left tracking at {c.t:.1f} s: {reason}; {c}"
                 )
                 assert arm.command("enable").ok
             elif c.node_result:
                 break
-            if attempt == 1:
-                warnings.warn(f"first circle: {c}; tracking once more", stacklevel=1)
+            broken.append(str(c))
+            warnings.warn(f"circle {len(broken)}: {c}; tracking once more", stacklevel=1)
         assert c.cpu_per_cycle < NODE_CPU_PER_CYCLE, f"the node is too slow: {c}"
         if c.mode == "fault" or not c.node_result:  # a fault here is the machine's (above)
-            pytest.skip(f"this machine took the loop's CPU twice; second circle: {c}")
-        assert c.mode == "tracking", f"the node left tracking at {c.t:.1f} s: {_fault_reason(arm)}"
+            pytest.skip(f"this machine took the loop's CPU {CIRCLES} times: {broken}")
+        assert c.mode == "tracking", (
+            f"the node left tracking at {c.t:.1f} s: {_fault_reason(arm)}; {c}; "
+            f"circles the machine broke before: {broken}"
+        )
         assert arm.status.counter("accepted") > 400
         # Tracking lags a moving target by tens of ms; it stays within 1 cm.
         assert c.max_error < 0.01, f"tracking error over 1 cm: {c}"

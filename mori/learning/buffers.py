@@ -211,10 +211,14 @@ class MoRIBuffers:
         replay_capacity: int = 200_000,
         image_shape: tuple[int, ...] | None = None,
         assisted_successes: bool = True,
+        imitate_corrections: bool = True,
     ) -> None:
         self.assisted_successes = assisted_successes
         """A success with interventions adds the policy's own steps to D_success (False: only
         a success no person stepped into does)."""
+        self.imitate_corrections = imitate_corrections
+        """Interventions go to D_demo and D_success, imitated (the paper); False: to D_replay
+        only, for the critic, a probe of what a person's corrections teach the BC expert."""
         self.demo = ReplayBuffer(demo_capacity, obs_dim, action_dim, image_shape)
         self.success = ReplayBuffer(success_capacity, obs_dim, action_dim, image_shape)
         self.replay = ReplayBuffer(replay_capacity, obs_dim, action_dim, image_shape)
@@ -242,13 +246,16 @@ class MoRIBuffers:
         D_success), and, if it succeeded, the policy's own steps to D_success. The human's
         steps that are not corrections (the device at rest while the switch holds) go to
         D_replay only: they are what happened, not what to imitate. Without
-        ``assisted_successes``, a success a person stepped into adds only its interventions."""
+        ``assisted_successes``, a success a person stepped into adds only its interventions;
+        without ``imitate_corrections``, interventions too stay in D_replay alone."""
         assisted = any(t.expert == HUMAN for t in episode)
         own_steps_succeeded = success and (self.assisted_successes or not assisted)
         for t in episode:
             uid = self._next_uid()
             self.replay.add(t, uid)
-            if t.intervened:
+            if t.intervened and not self.imitate_corrections:
+                self.intervention_transitions += 1
+            elif t.intervened:
                 self.demo.add(t, uid)
                 self.success.add(t, uid)
                 self.intervention_transitions += 1

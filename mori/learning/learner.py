@@ -54,6 +54,8 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
 
 SUCCESS_STEPS = ("assisted", "unassisted")
 """:attr:`LearnerSettings.success_steps`."""
+CORRECTIONS = ("imitate", "replay")
+""":attr:`LearnerSettings.corrections`."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,10 @@ class LearnerSettings:
     one (the paper's reading: a success with a takeover adds the steps the person corrected,
     which are the failure the person saw); unassisted, only episodes no person stepped into.
     Interventions go to D_demo (and D_success) either way."""
+    corrections: str = "imitate"
+    """Where a person's corrections go: imitate, to D_demo and D_success as well as D_replay
+    (the paper: the BC expert imitates them); replay, to D_replay alone (the critic still
+    learns from them), a probe of whether a person's corrections take the BC expert down."""
     frame_encoder: str = ""
     """A pre-trained frame encoder file (:mod:`mori.policies.frame_encoder`, `mori encoder
     train`): camera frames are encoded by it, frozen, into the state; empty: frames go to the
@@ -130,6 +136,10 @@ class LearnerSettings:
         if self.success_steps not in SUCCESS_STEPS:
             raise ConfigError(
                 f"success_steps must be {' or '.join(SUCCESS_STEPS)}, got {self.success_steps!r}"
+            )
+        if self.corrections not in CORRECTIONS:
+            raise ConfigError(
+                f"corrections must be {' or '.join(CORRECTIONS)}, got {self.corrections!r}"
             )
 
 
@@ -392,6 +402,7 @@ class MoRILearner:
             self.spaces.action_dim,
             image_shape=image_shape,
             assisted_successes=cfg.success_steps == "assisted",
+            imitate_corrections=cfg.corrections == "imitate",
         )
         self.rng = np.random.default_rng(cfg.seed)
         # Transition ids salted by the seed: each seed draws its own BC bootstrap resamples.
