@@ -120,6 +120,13 @@ class MoRIConfig:
     steps otherwise teach a head that never closes); none, eq. 4's plain mean."""
     dqn_epsilon: float = 0.1
     """epsilon-greedy exploration of the DQN gripper when acting stochastically."""
+    sample_gripper: bool = True
+    """A stochastic action samples the DBC gripper's mode from its classifier (as every result
+    so far); False: takes its most likely mode, as a deterministic action does. The DBC learns
+    by imitation alone, so a sampled mode explores nothing it learns from, and a rare mode
+    sampled under a held object lets it go: the simulated person's judge saw the wrong gripper
+    command 12 times per successful towel_box episode sampled (docs/results.md, "The judge
+    and the sampled gripper")."""
     algorithm: str = "mori"
     """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`), which
     reads the fields above that the two share (networks' widths, critic, optimiser,
@@ -266,8 +273,10 @@ class MoRIAgent(ActorCritic):
             explore = jax.random.bernoulli(k_e, self.config.dqn_epsilon, logits.shape[:-1])
             uniform = jax.random.randint(k_m, logits.shape[:-1], 0, logits.shape[-1])
             grip = jnp.where(explore, uniform, jnp.argmax(logits, axis=-1))
-        else:
+        elif self.config.sample_gripper:
             grip = jax.random.categorical(k_g, logits, axis=-1)
+        else:
+            grip = jnp.argmax(logits, axis=-1)
         weights = self.gate.apply({"params": params["gate"]}, feat)
         action, expert = hard_switch(weights, bc_action, rl_action)
         both = jnp.stack([bc_action, rl_action])

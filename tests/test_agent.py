@@ -235,6 +235,28 @@ def test_the_dqn_gripper_learns_which_mode_pays_and_tracks_its_target():
     assert other == pytest.approx(agent.config.dqn_epsilon * 2 / 3, abs=0.03)
 
 
+def test_a_stochastic_action_takes_the_dbc_grippers_likeliest_mode_unless_told_to_sample():
+    obs = jnp.asarray(np.random.default_rng(5).normal(size=(2000, OBS)), jnp.float32)
+    modes = {}
+    for sample in (False, True):
+        config = MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16), sample_gripper=sample)
+        agent = MoRIAgent(OBS, ACT, config)
+        params = agent.init(jax.random.PRNGKey(3)).params
+        # The classifier's own argmax, from its module: the reference.
+        feat = agent.features(params["encoder"], agent._normalized(params, obs), None)
+        logits = np.asarray(agent.gripper.apply({"params": params["gripper"]}, feat))
+        likeliest = np.argmax(logits, -1)
+        p = np.exp(logits - logits.max(-1, keepdims=True))
+        p_likeliest = np.max(p / p.sum(-1, keepdims=True), -1)
+        out = agent.act(params, obs, jax.random.PRNGKey(4), deterministic=False)
+        modes[sample] = np.asarray(out.gripper)
+        # The arm still explores either way.
+        assert not np.allclose(out.action, agent.act(params, obs, jax.random.PRNGKey(4)).action)
+    assert np.array_equal(modes[False], likeliest)
+    # Sampled, a mode leaves the argmax with the probability the classifier gives the others.
+    assert np.mean(modes[True] != likeliest) == pytest.approx(np.mean(1 - p_likeliest), abs=0.035)
+
+
 def test_the_predictive_bc_variance_learns_where_the_demonstrations_disagree():
     """Each state is demonstrated twice: with one action where obs[0] < 0, with +0.5 and -0.5
     where obs[0] > 0. The BC mean is 0 in both; its expected squared error, re-derived, is 0

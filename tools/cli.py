@@ -380,13 +380,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return 0
     if args.watch:
         episodes = 10 if args.episodes is None else args.episodes
-        report = pipeline.watch_run(args.run, episodes, overrides=args.set)
+        report = pipeline.watch_run(
+            args.run, episodes, overrides=args.set, deterministic=not args.stochastic
+        )
         if not args.json:
             report.pop("episodes")
         _print_report(report, args.json)
         return 0
     if args.set:
         raise ConfigError("--set goes with --watch or --human (it changes the person)")
+    if args.stochastic:
+        raise ConfigError("--stochastic goes with --watch (every evaluation runs both modes)")
     report = pipeline.evaluate_run(
         args.run, args.episodes, expert=args.expert, progress=not args.json
     )
@@ -811,6 +815,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the policy acts alone while the simulated human only judges it: the takeovers "
         "it would have made per episode, and why (default 10 episodes)",
+    )
+    ev.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="--watch the stochastic policy, as it acts in training (default: deterministic)",
     )
     ev.add_argument(
         "--human",

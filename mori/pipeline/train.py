@@ -779,10 +779,17 @@ def assist_run(
     }
 
 
-def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None = None) -> dict:
-    """`mori eval RUN --watch`: the run's deterministic policy acts alone while the simulated
-    human only judges it; per episode, the takeovers it would have made and why. ``overrides``
-    (``--set`` texts) change the run's config first, e.g. a human threshold to measure."""
+def watch_run(
+    run_dir: Path,
+    episodes: int = 10,
+    *,
+    overrides: list[str] | None = None,
+    deterministic: bool = True,
+) -> dict:
+    """`mori eval RUN --watch`: the run's policy (deterministic, or stochastic as it acts in
+    training) acts alone while the simulated human only judges it; per episode, the takeovers
+    it would have made and why. ``overrides`` (``--set`` texts) change the run's config first,
+    e.g. a human threshold to measure."""
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     config = run_config.apply_overrides(load_run(run_dir), overrides)
@@ -799,7 +806,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
             # The evaluation's episode seeds, so the successes match `mori eval`.
             r = learner.run_episode(
                 train=False,
-                deterministic=True,
+                deterministic=deterministic,
                 seed=EVAL_SEED + i,
                 force_expert=config.algorithm.forced_expert,
             )
@@ -816,6 +823,7 @@ def watch_run(run_dir: Path, episodes: int = 10, *, overrides: list[str] | None 
     return {
         "run": str(run_dir),
         "checkpoint": ckpt.name,
+        "deterministic": deterministic,
         "success_rate": float(np.mean([r["success"] for r in rows])),
         "would_take_over_per_episode": per_episode(rows),
         "in_successes": per_episode([r for r in rows if r["success"]]),
