@@ -352,11 +352,13 @@ def test_a_stalled_loop_raises_the_reflex_and_the_node_recovers(peer, node):
             _fresh(arm)  # the arm may have settled while the node was in the fault
             p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
             lost1, t1 = _lost_cycles(arm), time.monotonic()
-            for k in range(25):  # moving again: 2.5 cm along x
-                arm.send_target(p0 + [0.001 * (k + 1), 0, 0], q0)
+            for k in range(35):  # moving again: 2.5 cm along x, then holding the end target
+                arm.send_target(p0 + [0.001 * min(k + 1, 25), 0, 0], q0)
                 time.sleep(0.02)
-            time.sleep(0.05)
-            _fresh(arm)
+            # The target's stream goes on until the mode is read: the node holds 0.2 s after
+            # the last one, and a loaded machine can take that long between two calls here.
+            arm.send_target(p0 + [0.025, 0, 0], q0)
+            arm.poll()
             if arm.mode != "fault":
                 break
             # A second reflex while moving: on this 2-core VM the loop's processes are
