@@ -124,9 +124,9 @@ class MoRIConfig:
     """A stochastic action samples the DBC gripper's mode from its classifier (as every result
     so far); False: takes its most likely mode, as a deterministic action does. The DBC learns
     by imitation alone, so a sampled mode explores nothing it learns from, and a rare mode
-    sampled under a held object lets it go: the simulated person's judge saw the wrong gripper
-    command 12 times per successful towel_box episode sampled (docs/results.md, "The judge
-    and the sampled gripper")."""
+    sampled under a held object lets it go: acting alone, a towel_box policy lost 2 of 6
+    episodes to it, 0 of 6 with the likeliest mode (docs/results.md, "The judge and the sampled
+    gripper"); in training that alone did not stop Stage II's fall."""
     algorithm: str = "mori"
     """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`), which
     reads the fields above that the two share (networks' widths, critic, optimiser,
