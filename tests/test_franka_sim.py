@@ -167,6 +167,13 @@ result out of bounds is the machine's, not the node's: measured once more (the c
 skipped with the count, never passed. At or below it the bounds must hold."""
 
 
+SLOW_ROBOT = 0.9
+"""A simulated robot whose clock ran below this share of wall time was itself starved of CPU
+(its 1 kHz is the machine's to give). With the whole suite pinned to one busy core an 11 s
+circle took 13.3 s of wall time and ended 1.5 cm off with no cycle lost; the robot's clock was
+not recorded then, which is why it is now."""
+
+
 NODE_CPU_PER_CYCLE = 0.6e-3
 """The CPU time the node's process may use per robot cycle it answers, s. Measured 0.18-0.20
 ms in a circle on this VM (both peers, three training runs on the cores; 0.18 ms under a
@@ -223,6 +230,8 @@ class Circle:
     """The longest time between two of the client's targets, s (the node holds after 0.2 s)."""
     refused: dict[str, int]
     """The node's refusals meanwhile, by reason (none zero)."""
+    robot_seconds: float
+    """The robot's own clock meanwhile, s (a simulated robot starved of CPU runs behind)."""
 
     @property
     def cpu_per_cycle(self) -> float:
@@ -238,7 +247,8 @@ class Circle:
         return (
             f"{self.lost} robot cycles missed in {self.seconds:.1f} s, node CPU "
             f"{self.cpu_per_cycle * 1e3:.2f} ms per cycle, client's longest gap "
-            f"{self.send_gap * 1e3:.0f} ms ({self.mode}, {error}, refused {self.refused})"
+            f"{self.send_gap * 1e3:.0f} ms, robot clock {self.robot_seconds:.1f} s ({self.mode}, "
+            f"{error}, refused {self.refused})"
         )
 
     @property
@@ -254,7 +264,9 @@ class Circle:
         """The machine, not the node, broke the loop: it took the node's CPU (robot cycles
         lost), or the client's, past the node's hold timeout (then holding is right), or
         delayed the targets on the way that long."""
-        return _starved(self.lost, self.seconds) or self.send_gap > 0.15 or self.late_delivery
+        slow_robot = self.robot_seconds < SLOW_ROBOT * self.seconds
+        starved_node = _starved(self.lost, self.seconds)
+        return starved_node or slow_robot or self.send_gap > 0.15 or self.late_delivery
 
     @property
     def node_result(self) -> bool:
@@ -280,6 +292,7 @@ def _track_circle(arm, node_pid: int) -> Circle:
 
     _wait(tracking)
     before, t0, cpu0 = _counters(arm), time.monotonic(), _cpu_seconds(node_pid)
+    robot_t0 = arm.state.time
     errors, send_gap, sent_at = [], 0.0, time.monotonic()
     for k in range(550):
         t = 0.02 * k
@@ -297,7 +310,8 @@ def _track_circle(arm, node_pid: int) -> Circle:
     cpu = _cpu_seconds(node_pid) - cpu0
     lost = after["lost_cycles"] - before["lost_cycles"]
     refused = {k: after[k] - before[k] for k in REFUSALS if after[k] > before[k]}
-    return Circle(arm.mode, t, errors, lost, time.monotonic() - t0, cpu, send_gap, refused)
+    seconds, robot_seconds = time.monotonic() - t0, arm.state.time - robot_t0
+    return Circle(arm.mode, t, errors, lost, seconds, cpu, send_gap, refused, robot_seconds)
 
 
 CIRCLES = 3
