@@ -167,13 +167,6 @@ result out of bounds is the machine's, not the node's: measured once more (the c
 skipped with the count, never passed. At or below it the bounds must hold."""
 
 
-SLOW_ROBOT = 0.9
-"""A simulated robot whose clock ran below this share of wall time was itself starved of CPU
-(its 1 kHz is the machine's to give). With the whole suite pinned to one busy core an 11 s
-circle took 13.3 s of wall time and ended 1.5 cm off with no cycle lost; the robot's clock was
-not recorded then, which is why it is now."""
-
-
 NODE_CPU_PER_CYCLE = 0.6e-3
 """The CPU time the node's process may use per robot cycle it answers, s. Measured 0.18-0.20
 ms in a circle on this VM (both peers, three training runs on the cores; 0.18 ms under a
@@ -231,7 +224,9 @@ class Circle:
     refused: dict[str, int]
     """The node's refusals meanwhile, by reason (none zero)."""
     robot_seconds: float
-    """The robot's own clock meanwhile, s (a simulated robot starved of CPU runs behind)."""
+    """The robot's own clock meanwhile, s. Reported, not judged: a simulated robot runs behind
+    wall time even on a machine left to it (franka-sim 0.59-0.68 of it in a circle, franky-sim
+    0.81-0.82, on the 2-core development VM), so no share of it marks a starved one."""
 
     @property
     def cpu_per_cycle(self) -> float:
@@ -264,9 +259,7 @@ class Circle:
         """The machine, not the node, broke the loop: it took the node's CPU (robot cycles
         lost), or the client's, past the node's hold timeout (then holding is right), or
         delayed the targets on the way that long."""
-        slow_robot = self.robot_seconds < SLOW_ROBOT * self.seconds
-        starved_node = _starved(self.lost, self.seconds)
-        return starved_node or slow_robot or self.send_gap > 0.15 or self.late_delivery
+        return _starved(self.lost, self.seconds) or self.send_gap > 0.15 or self.late_delivery
 
     @property
     def node_result(self) -> bool:

@@ -369,6 +369,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ConfigError("--watch and --human judge the run's own policy; no --expert")
     if args.watch and args.human:
         raise ConfigError("--watch (the judge only) or --human MODEL (a person acts), not both")
+    if args.stochastic and not args.watch:
+        raise ConfigError("--stochastic goes with --watch (every evaluation runs both modes)")
     if args.human:
         episodes = 10 if args.episodes is None else args.episodes
         report = pipeline.assist_run(
@@ -389,8 +391,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return 0
     if args.set:
         raise ConfigError("--set goes with --watch or --human (it changes the person)")
-    if args.stochastic:
-        raise ConfigError("--stochastic goes with --watch (every evaluation runs both modes)")
     report = pipeline.evaluate_run(
         args.run, args.episodes, expert=args.expert, progress=not args.json
     )

@@ -253,12 +253,11 @@ class MoRIBuffers:
         for t in episode:
             uid = self._next_uid()
             self.replay.add(t, uid)
-            if t.intervened and not self.imitate_corrections:
+            if t.intervened:
                 self.intervention_transitions += 1
-            elif t.intervened:
-                self.demo.add(t, uid)
-                self.success.add(t, uid)
-                self.intervention_transitions += 1
+                if self.imitate_corrections:
+                    self.demo.add(t, uid)
+                    self.success.add(t, uid)
             elif own_steps_succeeded and t.expert != HUMAN:
                 self.success.add(t, uid)
                 self.autonomous_success_transitions += 1

@@ -104,7 +104,7 @@ class LearnerSettings:
     """Which successful online episodes give D_success the policy's own steps: assisted, every
     one (the paper's reading: a success with a takeover adds the steps the person corrected,
     which are the failure the person saw); unassisted, only episodes no person stepped into.
-    Interventions go to D_demo (and D_success) either way."""
+    Interventions go where ``corrections`` says either way."""
     corrections: str = "imitate"
     """Where a person's corrections go: imitate, to D_demo and D_success as well as D_replay
     (the paper: the BC expert imitates them); replay, to D_replay alone (the critic still
