@@ -217,19 +217,44 @@ class _LateGripper:
         return action
 
 
-@pytest.mark.parametrize("gripper_steps", [1, 2])
-def test_a_gripper_one_step_late_is_a_takeover_only_for_a_person_with_no_patience(gripper_steps):
+@pytest.mark.parametrize("gripper_steps", [1, 3])
+def test_a_gripper_one_step_late_is_no_takeover_even_for_a_person_with_no_patience(gripper_steps):
+    # Closing on the block and opening over the drawer, each a step after the expert: the
+    # fingers never move against the expert, only later than it.
     config = SimulatedHumanConfig(gripper_steps=gripper_steps)
     with watched_env("drawer", config) as (env, human, _):
         human.watch_only = True
         env.reset(seed=2)
         policy = _LateGripper(env.unwrapped.task.expert(np.random.default_rng(7)))
         assert run_policy(env, policy)[-1]["is_success"]
-        # Closing on the block and opening over the drawer: each a step late.
-        if gripper_steps == 1:
-            assert human.reasons["gripper"] >= 2
-        else:
-            assert human.reasons["gripper"] == 0
+        assert human.reasons["gripper"] == 0
+
+
+@pytest.mark.parametrize("gripper_steps", [1, 3])
+def test_fingers_opening_under_a_held_object_are_a_takeover_after_gripper_steps(gripper_steps):
+    with watched_env("drawer", SimulatedHumanConfig(gripper_steps=gripper_steps)) as (
+        env,
+        human,
+        _,
+    ):
+        env.reset(seed=0)
+        view = env.unwrapped.view()
+        hold, release = np.zeros(7), np.zeros(7)
+        hold[6], release[6] = -1.0, 1.0
+
+        def judged(width_change: float) -> list[str]:
+            """The judge's verdicts on six steps of the policy opening where the expert holds,
+            the fingers moving ``width_change`` m a step."""
+            human._drift = human._wrong_gripper = 0
+            human._width_change = width_change
+            return [human._should_take_over(view, hold, release) for _ in range(6)]
+
+        opening = judged(2 * human.config.gripper_moved)
+        assert opening.index("gripper") == gripper_steps - 1
+        # The command alone, the fingers where they were (stalled, or already open): nothing.
+        assert "gripper" not in judged(0.0)
+        # The fingers closing while the command says open is not the policy's doing either.
+        assert "gripper" not in judged(-2 * human.config.gripper_moved)
 
 
 def test_at_the_floor_the_person_lets_the_policy_go_where_the_expert_goes():
@@ -250,6 +275,9 @@ def test_at_the_floor_the_person_lets_the_policy_go_where_the_expert_goes():
 
         assert judged(down, down) == ""  # down onto the towel, as the expert does
         assert judged(down, harder) == "workspace"  # into the wall harder than the expert
+        # Pressing a little where the expert holds still (closing its fingers on the towel).
+        assert judged(np.zeros(7), 0.9 * down * human.config.min_move / 0.4) == ""
+        assert judged(np.zeros(7), down) == "workspace"
         assert judged(up, down) == "workspace"  # into the wall where the expert leaves it
         assert judged(up, up) == ""
 

@@ -11,15 +11,18 @@ who does something about what the judge sees. The judge fires when:
   while the expert would do something else (move, or open or close the gripper);
 - **drifting**: for ``drift_steps`` consecutive steps the policy's commanded translation
   points away from the expert's (cosine below ``drift_cos``, both moves non-trivial);
-- **the wrong gripper command**: for ``gripper_steps`` consecutive steps the policy opens the
-  gripper where the expert holds it closed (it would drop the object), or closes it where the
-  expert opens it;
+- **the fingers moving the wrong way**: for ``gripper_steps`` consecutive steps the policy
+  commands the gripper against the expert and the fingers move its way (by more than
+  ``gripper_moved`` a step): they open where the expert holds them closed (the object would
+  drop), or close where the expert opens them. A person sees the fingers, not the command: a
+  command that leaves them as they are (closing a step later than the expert, letting go a
+  step later) is lateness, which the stuck rule judges if it lasts;
 - **tilting**: the hand points more than ``max_tilt`` away from straight down (every task
   here works from above);
 - **leaving the workspace**: the TCP is within ``workspace_margin`` of the task's workspace
-  box and the policy pushes outward, unless the expert heads the same way and the policy
-  pushes no harder (by ``min_move``): the towel tasks pick from a floor just above the lower
-  wall.
+  box and the policy pushes outward harder than the expert does, by more than ``min_move``:
+  the towel tasks pick from a floor just above the lower wall, where the expert itself goes
+  and a policy closing its fingers there presses a little.
 
 The person notices a failure with the probability their attention gives (falling over the
 session), steps in if their budget allows (safety failures always), after a reaction latency;
@@ -86,9 +89,18 @@ class SimulatedHumanConfig:
     in 10 of 10 drawer episodes heads against the expert for 3 steps 1.4 times an episode on
     its way (a person lets that go), for 5 steps once in 10 episodes; in the failing episodes
     of an RL-expert run at 20k the longest such stretch was 7 to 11 steps."""
-    drift_cos: float = 0.0
-    gripper_steps: int = 1
-    """Consecutive steps of the wrong gripper command before the person steps in."""
+    drift_cos: float = -0.5
+    """The policy's move heads away from the expert's: more than 120 degrees apart. With 0
+    (more than 90, the default before 2026-12-23) a move across the expert's counted, as the
+    towel_box policy's lift where the expert heads straight on to the next pick does
+    (docs/interventions.md, "Calibrating the judge")."""
+    gripper_steps: int = 3
+    """Consecutive steps of the fingers moving the wrong way before the person steps in: 0.3
+    s, a glance. Calibrated on the Stage I policies of towel_box and the drawer: at 1 (the
+    default before 2026-12-23), counting commands, the judge flagged 5.5-6.6 gripper events
+    in every episode those policies went on to win (docs/interventions.md)."""
+    gripper_moved: float = 0.0005
+    """m the fingers must move in a step (the policy's way) for a wrong command to count."""
     min_move: float = 0.25
     """Action units (norm of the translation part) below which a move is not judged."""
     workspace_margin: float = 0.01
@@ -107,6 +119,8 @@ class SimulatedHumanConfig:
             raise ConfigError(
                 "stuck_steps, drift_steps, gripper_steps and release_phases must be >= 1"
             )
+        if not -1.0 <= self.drift_cos <= 1.0 or not self.gripper_moved >= 0.0:
+            raise ConfigError("drift_cos must be in [-1, 1] and gripper_moved >= 0")
         if self.max_takeover_steps < self.min_takeover_steps:
             raise ConfigError("max_takeover_steps must be >= min_takeover_steps")
         if not isinstance(self.behaviour, dict):
@@ -206,6 +220,8 @@ class SimulatedHuman:
         self._tcp_history: list[np.ndarray] = []
         self._drift = 0
         self._wrong_gripper = 0
+        self._width: float | None = None
+        self._width_change = 0.0
         self.active = False
         self._taken_at_phase = 0
         self._takeover_steps = 0
@@ -238,8 +254,10 @@ class SimulatedHuman:
             self._drift = self._drift + 1 if cos < cfg.drift_cos else 0
         else:
             self._drift = 0
-        # Opening where the expert holds (a dropped object), or closing where it would open.
-        wrong_gripper = expert_action[6] * proposal[6] <= -0.25
+        # Opening where the expert holds (a dropped object), or closing where it would open,
+        # and the fingers moving that way (over the last step, as a person sees them).
+        moved = self._width_change * np.sign(proposal[6]) > cfg.gripper_moved
+        wrong_gripper = expert_action[6] * proposal[6] <= -0.25 and moved
         self._wrong_gripper = self._wrong_gripper + 1 if wrong_gripper else 0
         if self._drift >= cfg.drift_steps:
             return "drift"
@@ -248,15 +266,12 @@ class SimulatedHuman:
         # The approach axis (TCP z) against world -z: every task here works from above.
         if -view.tcp_rot[2, 2] < np.cos(cfg.max_tilt):
             return "tilt"
-        # At a wall of the workspace, pushing into it, unless the expert heads into it as well
-        # and the policy pushes no harder (by min_move): the towel tasks pick from a floor just
-        # above the lower wall, where the expert itself goes.
+        # At a wall of the workspace, pushing into it harder than the expert (by min_move): the
+        # towel tasks pick from a floor just above the lower wall, where the expert itself goes.
         lo, hi = self._workspace
         p, harder = view.tcp_pos, policy_move - expert_move
-        along_lo = (expert_move < 0) & (harder >= -cfg.min_move)
-        along_hi = (expert_move > 0) & (harder <= cfg.min_move)
-        near_lo = (p - lo < cfg.workspace_margin) & (policy_move < 0) & ~along_lo
-        near_hi = (hi - p < cfg.workspace_margin) & (policy_move > 0) & ~along_hi
+        near_lo = (p - lo < cfg.workspace_margin) & (policy_move < 0) & (harder < -cfg.min_move)
+        near_hi = (hi - p < cfg.workspace_margin) & (policy_move > 0) & (harder > cfg.min_move)
         return "workspace" if np.any(near_lo | near_hi) else ""
 
     def decide(self, env, proposal: np.ndarray) -> np.ndarray | None:
@@ -292,6 +307,9 @@ class SimulatedHuman:
         phase = getattr(self._expert, "phase", 0)
         self._tcp_history.append(view.tcp_pos.copy())
         del self._tcp_history[: -cfg.stuck_steps - 2]
+        width = float(view.gripper_width)
+        self._width_change = 0.0 if self._width is None else width - self._width
+        self._width = width
         if self.active:
             if not self.teleop:  # teleoperating, the person never lets go
                 self._takeover_steps += 1
