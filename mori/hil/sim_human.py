@@ -97,8 +97,8 @@ class SimulatedHumanConfig:
     gripper_steps: int = 3
     """Consecutive steps of the fingers moving the wrong way before the person steps in: 0.3
     s, a glance. Calibrated on the Stage I policies of towel_box and the drawer: at 1 (the
-    default before 2026-12-23), counting commands, the judge flagged 5.5-6.6 gripper events
-    in every episode those policies went on to win (docs/interventions.md)."""
+    default before 2026-12-23), counting commands, the judge flagged 4.7-6.5 gripper events
+    per episode those policies went on to win, 1.0-1.4 since (docs/interventions.md)."""
     gripper_moved: float = 0.0005
     """m the fingers must move in a step (the policy's way) for a wrong command to count."""
     min_move: float = 0.25
