@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import flax.serialization
 import jax
@@ -23,6 +24,7 @@ from mori.learning.checkpoint import latest_checkpoint
 from mori.learning.episode_log import read_log
 from mori.pipeline import config as run_config
 from mori.pipeline import experiments
+from mori.tasks import make_task
 from mori.tasks.drawer import DrawerTask
 from mori.tools.cli import build_parser, main, resolve_train_config
 
@@ -483,3 +485,23 @@ def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path):
     with ThreadPoolExecutor(4) as pool:
         folders = list(pool.map(lambda _: new_run_dir(config), range(8)))
     assert len(set(folders)) == 8 and all(f.is_dir() for f in folders)
+
+
+KEPT = sorted((Path(__file__).resolve().parents[1] / "kept").glob("*/policy.msgpack"))
+
+
+@pytest.mark.parametrize("policy", KEPT, ids=[p.parent.name for p in KEPT])
+def test_a_kept_policy_loads_into_this_version_and_acts(policy, capsys):
+    """The policies kept in the repository (kept/) still fit today's agent: a change to the
+    networks that would orphan them fails here, not on a user's `mori eval`."""
+    kept = policy.parent
+    report = json.loads((kept / "report.json").read_text())
+    assert main(["eval", str(kept), "--episodes", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["checkpoint"] == "policy.msgpack" and result["env_steps"] == report["env_steps"]
+    config = run_config.load(kept / "config.toml")
+    horizon = config.run.max_episode_steps or make_task(config.run.task).max_steps
+    for mode in ("deterministic", "stochastic"):
+        (episode,) = result[mode]["results"]
+        assert 0 < episode["length"] <= horizon
+        assert 0.0 <= result[mode]["rl_ratio"] <= 1.0
