@@ -22,9 +22,10 @@ from mori.errors import ConfigError
 from mori.hil.sim_human import RELEASES
 from mori.learning.checkpoint import latest_checkpoint
 from mori.learning.episode_log import read_log
+from mori.learning.learner import MoRILearner
 from mori.pipeline import config as run_config
 from mori.pipeline import experiments
-from mori.tasks import make_task
+from mori.pipeline.train import restore_for_eval, simulated_setup
 from mori.tasks.drawer import DrawerTask
 from mori.tools.cli import build_parser, main, resolve_train_config
 
@@ -491,17 +492,20 @@ KEPT = sorted((Path(__file__).resolve().parents[1] / "kept").glob("*/policy.msgp
 
 
 @pytest.mark.parametrize("policy", KEPT, ids=[p.parent.name for p in KEPT])
-def test_a_kept_policy_loads_into_this_version_and_acts(policy, capsys):
+def test_a_kept_policy_loads_into_this_version_and_acts(policy):
     """The policies kept in the repository (kept/) still fit today's agent: a change to the
     networks that would orphan them fails here, not on a user's `mori eval`."""
     kept = policy.parent
-    report = json.loads((kept / "report.json").read_text())
-    assert main(["eval", str(kept), "--episodes", "1", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert result["checkpoint"] == "policy.msgpack" and result["env_steps"] == report["env_steps"]
     config = run_config.load(kept / "config.toml")
-    horizon = config.run.max_episode_steps or make_task(config.run.task).max_steps
-    for mode in ("deterministic", "stochastic"):
-        (episode,) = result[mode]["results"]
-        assert 0 < episode["length"] <= horizon
-        assert 0.0 <= result[mode]["rl_ratio"] <= 1.0
+    with simulated_setup(config, human=False) as env:
+        learner = MoRILearner(env, config.learner_config(kept))
+        assert restore_for_eval(learner, kept) == policy
+        obs, _ = env.reset(seed=10_000)
+        for deterministic in (True,) * 20 + (False,) * 20:
+            action, expert, _ = learner.policy_action(obs, deterministic=deterministic)
+            assert np.all(np.isfinite(action)) and env.action_space.contains(action)
+            assert expert in (0, 1)
+            obs, _, terminated, truncated, _ = env.step(action)
+            assert not truncated
+            if terminated:
+                break
