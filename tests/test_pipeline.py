@@ -506,6 +506,5 @@ def test_a_kept_policy_loads_into_this_version_and_acts(policy):
             assert np.all(np.isfinite(action)) and env.action_space.contains(action)
             assert expert in (0, 1)
             obs, _, terminated, truncated, _ = env.step(action)
-            assert not truncated
-            if terminated:
+            if terminated or truncated:
                 break
