@@ -230,3 +230,60 @@ def test_killing_the_client_makes_the_node_hold_then_stop_on_time(node):
     finally:
         proc.wait()
         _close(session, watcher)
+
+
+def test_the_loop_collects_its_garbage_without_a_full_collection_of_the_heap():
+    """A full collection of a big heap mid-loop is a stall (78-81 ms in the node's loop with
+    its start-up objects, a communication reflex on the FR3): the node freezes what it started
+    with and collects only what the loop made, each ``COLLECT_EVERY_TICKS``."""
+    import gc
+
+    from mori.control.trajectory import WorkspaceBox
+    from mori.node.arm_node import ArmNode, SimBackend
+
+    heap = [{"i": i} for i in range(300_000)]  # a process's start-up objects, tracked
+    session = open_session(listen=free_port())
+    backend = SimBackend(WorkspaceBox())
+    node = ArmNode(backend, session)
+    tick, made = backend.tick, []
+
+    def tick_making_a_cycle():
+        cycle = []
+        cycle.append(cycle)  # garbage only the collector frees
+        made.append(1)
+        return tick()
+
+    backend.tick = tick_making_a_cycle
+    durations, freed = [], []
+
+    def timed(phase, info):  # the loop's collections: the collector's schedule is off there
+        if gc.isenabled():
+            return
+        if phase == "start":
+            durations.append(time.perf_counter())
+        else:
+            durations[-1] = time.perf_counter() - durations[-1]
+            freed.append(info["collected"])
+
+    try:
+        # The heap alone, as the collector's own schedule would meet it mid-loop.
+        t = time.perf_counter()
+        gc.collect()
+        full_s = time.perf_counter() - t
+        gc.callbacks.append(timed)
+        try:
+            node.run(duration_s=2.5)
+        finally:
+            gc.callbacks.remove(timed)
+    finally:
+        node.close()
+        session.close()
+    in_loop, frees = durations, freed
+    assert gc.isenabled()  # on again after the loop
+    assert len(in_loop) == -(-node.ticks // ArmNode.COLLECT_EVERY_TICKS)
+    # Each collection in the loop is a small part of the full one (0.04-0.15 ms against
+    # 78-81 ms measured in the node; a 300,000-object heap: ~30 ms here) and of the 20 ms
+    # a reflex needs.
+    assert max(in_loop) < min(0.2 * full_s, 5e-3), (in_loop, full_s)
+    assert sum(frees) >= len(made) - ArmNode.COLLECT_EVERY_TICKS  # the loop's cycles freed
+    assert len(heap) == 300_000

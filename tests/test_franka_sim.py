@@ -269,21 +269,24 @@ class Circle:
         return not self.starved
 
 
-def _track_circle(arm, node_pid: int) -> Circle:
-    """One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz.
+def _track_circle(arm, node_pid: int, start: np.ndarray) -> Circle:
+    """One period (10 s) of a 4 cm circle in the y-z plane at 0.1 Hz, targets at 50 Hz, from
+    ``start`` (the TCP position, base frame; the arm is brought there first).
 
     The circle advances per target sent, not by the clock: a client scheduled late sends the
     next point of the circle, not a jump (the node's tracking is what is measured)."""
     _fresh(arm)
-    p0, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+    p_now, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
+    approach = iter(np.linspace(p_now, start, 1 + int(np.linalg.norm(start - p_now) / 1e-3)))
+    p0 = start.copy()
 
     def tracking() -> bool:  # the node tracks from its first target (after a recovery, later)
-        arm.send_target(p0, q0)
+        arm.send_target(next(approach, p0), q0)  # back to the start at 5 cm/s
         time.sleep(0.02)
         arm.poll()
-        return arm.mode == "tracking"
+        return arm.mode == "tracking" and np.linalg.norm(arm.tcp_pos - p0) < 3e-3
 
-    _wait(tracking)
+    _wait(tracking, timeout=10.0)
     before, t0, cpu0 = _counters(arm), time.monotonic(), _cpu_seconds(node_pid)
     robot_t0 = arm.state.time
     errors, send_gap, sent_at = [], 0.0, time.monotonic()
@@ -314,9 +317,14 @@ CIRCLES = 3
 def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
     proc, port = node
     with _enabled_arm(port) as arm:
+        # Every circle starts where the first did: one a reflex cut short left the arm up to
+        # 8 cm higher, and a circle from there rose out of the node's workspace box (CI's
+        # failure: holding at 4.7 s, 10 targets refused for the workspace).
+        _fresh(arm)
+        start = arm.tcp_pos.copy()
         broken = []  # the circles the machine broke, as they ended
         for _ in range(CIRCLES):
-            c = _track_circle(arm, proc.pid)
+            c = _track_circle(arm, proc.pid, start)
             if c.mode == "fault":
                 # 20 command cycles lost in a row: on this 2-core VM the three Python processes
                 # of the loop (server, node, client) are sometimes descheduled that long.

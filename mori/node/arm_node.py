@@ -33,6 +33,7 @@ once (and stop on time).
 
 from __future__ import annotations
 
+import gc
 import secrets
 import sys
 import time
@@ -47,6 +48,7 @@ import zenoh
 from gymnasium.utils import seeding
 
 from mori.control.controller import CartesianController, ControllerConfig
+from mori.control.loop import realtime_section
 from mori.control.model import Fr3Model
 from mori.control.rotations import rotation_to_quat_xyzw
 from mori.control.trajectory import WorkspaceBox
@@ -300,9 +302,20 @@ class ArmNode:
         if self.ticks % max(1, round(1000 / self.config.status_hz)) == 0:
             self._publish_status(now)
 
+    COLLECT_EVERY_TICKS = 1000
+    """Ticks between two garbage collections in the loop. The collector's own schedule ran a
+    full collection of the start-up's objects mid-motion: 78-81 ms without a tick on the
+    2-core development VM, a communication reflex on the FR3 (franka-sim) in nearly every
+    first circle of test_franka_sim. Frozen at start (``realtime_section``), a collection
+    sees only what the loop made since: 0.04-0.15 ms, measured there."""
+
     def run(self, duration_s: float | None = None) -> dict:
         """The paced 1 kHz loop until ``duration_s`` (forever if None) or KeyboardInterrupt;
         the period percentiles are over its last ``PERIOD_WINDOW`` ticks."""
+        with realtime_section():
+            return self._run(duration_s)
+
+    def _run(self, duration_s: float | None) -> dict:
         spin = self.config.pacing == "spin"
         # A robot that paces the loop itself (its readOnce blocks until the next state).
         robot_paced = self.backend.paced
@@ -311,6 +324,8 @@ class ArmNode:
         last = t0
         try:
             while duration_s is None or time.monotonic() - t0 < duration_s:
+                if self.ticks % self.COLLECT_EVERY_TICKS == 0:
+                    gc.collect()  # the cycles the loop made (a node runs for hours)
                 deadline += self.backend.dt
                 now = time.monotonic()
                 if robot_paced:
