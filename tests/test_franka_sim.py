@@ -327,7 +327,9 @@ def test_the_node_tracks_a_target_sequence_without_a_reflex(node):
             c = _track_circle(arm, proc.pid, start)
             if c.mode == "fault":
                 # 20 command cycles lost in a row: on this 2-core VM the three Python processes
-                # of the loop (server, node, client) are sometimes descheduled that long.
+                # of the loop (server, node, client) are sometimes descheduled that long. (In
+                # nearly every first circle until f77128e it was the node's own garbage
+                # collector, 80 ms: docs/arm-node.md.)
                 reason = _fault_reason(arm)
                 assert "communication_constraints_violation" in reason, (
                     f"the node left tracking at {c.t:.1f} s: {reason}; {c}"
