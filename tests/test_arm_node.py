@@ -278,12 +278,11 @@ def test_the_loop_collects_its_garbage_without_a_full_collection_of_the_heap():
     finally:
         node.close()
         session.close()
-    in_loop, frees = durations, freed
+    del heap  # alive through the loop, as a process's start-up objects are
     assert gc.isenabled()  # on again after the loop
-    assert len(in_loop) == -(-node.ticks // ArmNode.COLLECT_EVERY_TICKS)
+    assert len(durations) == -(-node.ticks // ArmNode.COLLECT_EVERY_TICKS)
     # Each collection in the loop is a small part of the full one (0.04-0.15 ms against
-    # 78-81 ms measured in the node; a 300,000-object heap: ~30 ms here) and of the 20 ms
-    # a reflex needs.
-    assert max(in_loop) < min(0.2 * full_s, 5e-3), (in_loop, full_s)
-    assert sum(frees) >= len(made) - ArmNode.COLLECT_EVERY_TICKS  # the loop's cycles freed
-    assert len(heap) == 300_000
+    # 78-81 ms measured in the node; this 300,000-object heap with the node's imports: 60-61 ms
+    # on the 2-core development VM) and of the 20 ms a reflex needs.
+    assert max(durations) < min(0.2 * full_s, 5e-3), (durations, full_s)
+    assert sum(freed) >= len(made) - ArmNode.COLLECT_EVERY_TICKS  # the loop's cycles freed

@@ -277,8 +277,8 @@ def _track_circle(arm, node_pid: int, start: np.ndarray) -> Circle:
     next point of the circle, not a jump (the node's tracking is what is measured)."""
     _fresh(arm)
     p_now, q0 = arm.tcp_pos.copy(), arm.state.tcp_quat
-    approach = iter(np.linspace(p_now, start, 1 + int(np.linalg.norm(start - p_now) / 1e-3)))
-    p0 = start.copy()
+    p0 = start
+    approach = iter(np.linspace(p_now, p0, 1 + int(np.linalg.norm(p0 - p_now) / 1e-3)))
 
     def tracking() -> bool:  # the node tracks from its first target (after a recovery, later)
         arm.send_target(next(approach, p0), q0)  # back to the start at 5 cm/s
