@@ -68,11 +68,14 @@ def test_bench_learner_reports_its_keys(capsys):
     assert out["updates_per_s"] > 0 and out["act_us_p99"] > 0 and out["jit_s"] > 0
     assert out["sac_updates_per_s"] > 0 and out["cores"] >= 1
     assert out["last_metrics_finite"] and out["matmul_gflop_per_s"] > 0
-    # Floor: the 5 BC heads alone, 2 flops per multiply-add: per sample the forward and the
-    # weight gradients each 40 x 256 + 256 x 256 + 256 x 6 = 77,312 multiply-adds, the input
-    # gradients of layers 2 and 3 67,072 (the features are detached), so 2 x 5 x 256 x 221,696
-    # = 0.5675 GFLOP; every other head adds to it.
-    assert 0.5675 < out["update_gflop"] < 3.0
+    # Floor: the critic's TD step and the BC step alone, matmuls only, 2 flops per
+    # multiply-add, per sample. Each of the 2 critics (46 inputs): target and online forward
+    # and weight gradients 46 x 256 + 256 x 256 + 256 x 1 = 77,568 each, input gradients of
+    # layers 2 and 3 65,792; the actor's a' 40 x 256 + 256 x 256 + 256 x 12 = 78,848. The BC
+    # ensemble (one torso, 5 x 6 outputs): forward and weight gradients 83,456 each, input
+    # gradients of layers 2 and 3 73,216. (2 x 298,496 + 78,848 + 240,128) x 2 x 256
+    # = 0.4690 GFLOP; the SAC, DBC and gate steps add to it.
+    assert 0.4690 < out["update_gflop"] < 3.0
 
 
 def test_bench_env_record_and_reward(capsys, tmp_path):

@@ -11,7 +11,11 @@
 - update_gflop: XLA's count of the floating-point work in one full update, and
   matmul_gflop_per_s: what this process's cores do of dense 256 x 256 float32 matmuls, so that
   update_gflop x updates_per_s / matmul_gflop_per_s says how near the update runs to the
-  machine's own ceiling (the networks, the batch and the ratio fixed).
+  machine's own ceiling (the networks, the batch and the ratio fixed);
+- with ``parts``, part_ms: milliseconds per update of each head's step run alone (critic TD
+  step, SAC actor and temperature, BC ensemble, DBC gripper, gate with its own BC forward) and
+  of the full update, medians of interleaved rounds, so that a change to one head shows where
+  its time went.
 """
 
 from __future__ import annotations
@@ -81,6 +85,51 @@ def _latency_us(call, samples: int, warm: int = 100) -> np.ndarray:
     return times * 1e6
 
 
+def _part_ms(agent, state, bc, rl, rounds: int = 5, calls: int = 5) -> dict[str, float]:
+    """Milliseconds per update of each head's step alone and of the full update, each scanned
+    over the stacked batches; the median of ``rounds`` interleaved rounds of ``calls`` calls
+    (interleaved, so that a slow phase of the machine weighs on every part alike)."""
+    import jax
+
+    def critic(s, b, r):
+        rng, k = jax.random.split(s.rng)
+        return agent._critic_step(s.replace(rng=rng), agent._normalized_batch(s, r), k)
+
+    def sac(s, b, r):
+        rng, k = jax.random.split(s.rng)
+        r = agent._normalized_batch(s, r)
+        return agent._sac_step(s.replace(rng=rng), r, agent.features(s.params["encoder"], r.obs), k)
+
+    def bc_step(s, b, r):
+        b = agent._normalized_batch(s, b)
+        s, step = agent._bc_step(s, b, agent.features(s.params["encoder"], b.obs))
+        return s, step.metrics
+
+    def dbc(s, b, r):
+        b = agent._normalized_batch(s, b)
+        return agent._dbc_step(s, b, agent.features(s.params["encoder"], b.obs))
+
+    def gate(s, b, r):
+        b = agent._normalized_batch(s, b)
+        return agent._gate_step(s, agent.features(s.params["encoder"], b.obs))
+
+    parts = {"critic": critic, "sac": sac, "bc": bc_step, "dbc": dbc, "gate": gate}
+    scanned = {name: jax.jit(agent._scan(f)) for name, f in parts.items()}
+    scanned["full"] = agent.online_scan
+    for f in scanned.values():
+        jax.block_until_ready(f(state, bc, rl))
+    n = jax.tree.leaves(bc)[0].shape[0]
+    times: dict[str, list[float]] = {name: [] for name in scanned}
+    for _ in range(rounds):
+        for name, f in scanned.items():
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                out = f(state, bc, rl)
+            jax.block_until_ready(out)
+            times[name].append((time.perf_counter() - t0) / (calls * n) * 1e3)
+    return {name: round(float(np.median(t)), 2) for name, t in times.items()}
+
+
 def run(
     *,
     scan: int = 10,
@@ -88,6 +137,7 @@ def run(
     act_samples: int = 3000,
     seed: int = 0,
     obs_dim: int = OBS_DIM,
+    parts: bool = False,
 ) -> dict:
     import jax
 
@@ -133,7 +183,7 @@ def run(
     one = jax.tree.map(lambda x: x[0], bc), jax.tree.map(lambda x: x[0], rl)
     cost = jax.jit(agent._online_update).lower(state, *one).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    return {
+    result = {
         "updates_per_s": round(updates_per_s, 1),
         "sac_updates_per_s": round(sac_per_s, 1),
         "cores": len(os.sched_getaffinity(0)),
@@ -151,6 +201,9 @@ def run(
         "hidden": list(agent.config.hidden),
         "last_metrics_finite": bool(all(np.isfinite(float(v)) for v in metrics.values())),
     }
+    if parts:
+        result["part_ms"] = _part_ms(agent, state, bc, rl)
+    return result
 
 
 def run_vision(

@@ -179,7 +179,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 scan=args.scan, calls=args.calls, seed=args.seed, end_to_end=args.end_to_end
             )
         else:
-            result = bench_learner.run(scan=args.scan, calls=args.calls, seed=args.seed)
+            result = bench_learner.run(
+                scan=args.scan, calls=args.calls, seed=args.seed, parts=args.parts
+            )
     elif args.what == "train":
         from mori.tools import bench_train
 
@@ -624,6 +626,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=OBSERVATIONS,
         default="state",
         help="env, learner: the observation preset (run.obs)",
+    )
+    bench.add_argument(
+        "--parts",
+        action="store_true",
+        help="learner: also time each head's step alone (part_ms, ms per update)",
     )
     bench.add_argument(
         "--end-to-end",
