@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mori.learning.buffers import HUMAN, MoRIBuffers, ReplayBuffer, Transition
+from mori.learning.buffers import HUMAN, MoRIBuffers, ReplayBuffer, Transition, lagged_labels
 
 
 def _t(i: float, *, intervened=False, expert=HUMAN, done=False) -> Transition:
@@ -140,3 +140,59 @@ def test_a_checkpoint_from_before_labels_loads_with_the_executed_action_as_label
     again.load_state_dict(old)
     np.testing.assert_array_equal(again.label[:3], buf.action[:3])
     np.testing.assert_array_equal(buf.label[:3], -0.5)  # a label given is kept apart
+
+
+def test_lagged_labels_pair_each_state_with_the_delayed_hands_answer_to_it():
+    # A person's hand as a delayed proportional controller on a rate-controlled point:
+    # u_t = K (goal - x_{t-d}), x_{t+1} = x_t + u_t. Imitating (x_t, u_t) copies an answer to an
+    # older state; relabelled, each imitated pair is the law on its own state: u = K (goal - x).
+    gain, delay, goal = 0.35, 2, 1.0
+    xs, us = [0.0] * (delay + 1), []
+    for _ in range(12):
+        us.append(gain * (goal - xs[-1 - delay]))
+        xs.append(xs[-1] + us[-1])
+    xs = xs[delay:]  # x_0 .. x_12, the first delay + 1 states at rest
+    person = [
+        Transition(
+            obs=np.array([xs[t], 0.0, 0.0], np.float32),
+            action=np.array([us[t], 0.0], np.float32),
+            reward=0.0,
+            next_obs=np.array([xs[t + 1], 0.0, 0.0], np.float32),
+            done=False,
+            intervened=True,
+        )
+        for t in range(len(us))
+    ]
+    episode = [_t(-1.0, expert=0), *person, _t(9.0, expert=1, done=True)]
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100,
+        correction_lag_steps=delay,
+    )  # fmt: skip
+    bufs.add_online_episode(episode, success=False)
+    n = len(bufs.demo)
+    # The takeover's last `delay` steps have no answer inside it: left out of imitation only.
+    assert n == len(person) - delay and len(bufs.replay) == len(episode)
+    assert bufs.intervention_transitions == len(person)
+    x, label = bufs.demo.obs[:n, 0], bufs.demo.label[:n, 0]
+    np.testing.assert_allclose(label, gain * (goal - x), rtol=0, atol=1e-6)
+    # The executed actions stay what they were (the critic learns from what happened).
+    np.testing.assert_allclose(bufs.demo.action[:n, 0], us[:n], atol=1e-7)
+    # Without the lag the same pairs break the law: the executed push overshoots the goal.
+    plain = MoRIBuffers(3, 2, demo_capacity=100, success_capacity=100, replay_capacity=100)
+    plain.add_online_episode(episode, success=False)
+    x0, label0 = plain.demo.obs[: len(person), 0], plain.demo.label[: len(person), 0]
+    assert np.max(np.abs(label0 - gain * (goal - x0))) > 0.1
+
+
+def test_lagged_labels_stop_at_the_end_of_a_takeover():
+    # Two takeovers; the second's answers would fall after the person let go.
+    episode = [
+        _t(0.0, intervened=True), _t(0.1, expert=HUMAN), _t(0.2, intervened=True),
+        _t(0.3, expert=0), _t(0.4, intervened=True), _t(0.5, intervened=True), _t(0.6, expert=1),
+    ]  # fmt: skip
+    labels = [None if x is None else round(float(x[0]), 3) for x in lagged_labels(episode, 2)]
+    # The person at rest (0.1) is the same takeover: 0.0 answers with 0.2's push.
+    assert labels == [0.2, 0.1, None, 0.3, None, None, 0.6]
+    assert [round(float(x[0]), 3) for x in lagged_labels(episode, 0)] == [
+        0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6
+    ]  # fmt: skip

@@ -194,6 +194,30 @@ class ReplayBuffer:
         self.size, self.cursor, self.added = size, cursor, added
 
 
+def lagged_labels(episode: list[Transition], lag: int) -> list[np.ndarray | None]:
+    """What BC imitates at each step of ``episode`` when a person's action answers what they
+    saw ``lag`` steps before (their perception-action delay): at a correction, the person's
+    executed action ``lag`` steps later, while the same takeover goes on (the person's steps
+    with the device at rest count); None where the takeover ends sooner (the answer to that
+    state was never given: not imitated). Other steps, and every step with ``lag == 0``, keep
+    their own label (or executed action).
+
+    Imitating the executed action as it is pairs each state with the answer to an older
+    one: a delayed proportional hand, copied onto the present state, overshoots."""
+    own = [t.action if t.label is None else t.label for t in episode]
+    if lag == 0:
+        return own
+    out: list[np.ndarray | None] = list(own)
+    for i, t in enumerate(episode):
+        if not t.intervened:
+            continue
+        j = i + lag
+        # The same takeover: the person's steps, holding the device still included.
+        inside = j < len(episode) and all(u.expert == HUMAN for u in episode[i + 1 : j + 1])
+        out[i] = episode[j].action if inside else None
+    return out
+
+
 def concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
@@ -212,7 +236,14 @@ class MoRIBuffers:
         image_shape: tuple[int, ...] | None = None,
         assisted_successes: bool = True,
         imitate_corrections: bool = True,
+        correction_lag_steps: int = 0,
     ) -> None:
+        if correction_lag_steps < 0:
+            raise ConfigError("correction_lag_steps must be >= 0")
+        self.correction_lag_steps = correction_lag_steps
+        """A person's action answers what they saw this many steps before: an imitated
+        correction is labelled with the person's action that many steps later in the same
+        takeover (0: its own action, the paper's reading); see :func:`lagged_labels`."""
         self.assisted_successes = assisted_successes
         """A success with interventions adds the policy's own steps to D_success (False: only
         a success no person stepped into does)."""
@@ -250,14 +281,16 @@ class MoRIBuffers:
         without ``imitate_corrections``, interventions too stay in D_replay alone."""
         assisted = any(t.expert == HUMAN for t in episode)
         own_steps_succeeded = success and (self.assisted_successes or not assisted)
-        for t in episode:
+        labels = lagged_labels(episode, self.correction_lag_steps)
+        for t, label in zip(episode, labels, strict=True):
             uid = self._next_uid()
             self.replay.add(t, uid)
             if t.intervened:
                 self.intervention_transitions += 1
-                if self.imitate_corrections:
-                    self.demo.add(t, uid)
-                    self.success.add(t, uid)
+                if self.imitate_corrections and label is not None:
+                    imitated = t if label is t.action else dataclasses.replace(t, label=label)
+                    self.demo.add(imitated, uid)
+                    self.success.add(imitated, uid)
             elif own_steps_succeeded and t.expert != HUMAN:
                 self.success.add(t, uid)
                 self.autonomous_success_transitions += 1

@@ -109,6 +109,12 @@ class LearnerSettings:
     """Where a person's corrections go: imitate, to D_demo and D_success as well as D_replay
     (the paper: the BC expert imitates them); replay, to D_replay alone (the critic still
     learns from them), a probe of whether a person's corrections take the BC expert down."""
+    correction_lag_steps: int = 0
+    """A person's correction answers what they saw this many policy steps before (their
+    perception-action delay, about 0.2 s for a trained operator): BC imitates, at each
+    corrected step, the person's action this many steps later in the same takeover, and not
+    the last steps of a takeover, whose answers were never given (the critic still learns
+    from every executed step). 0: the executed action (the paper's reading)."""
     frame_encoder: str = ""
     """A pre-trained frame encoder file (:mod:`mori.policies.frame_encoder`, `mori encoder
     train`): camera frames are encoded by it, frozen, into the state; empty: frames go to the
@@ -137,6 +143,8 @@ class LearnerSettings:
             raise ConfigError(
                 f"success_steps must be {' or '.join(SUCCESS_STEPS)}, got {self.success_steps!r}"
             )
+        if self.correction_lag_steps < 0:
+            raise ConfigError("correction_lag_steps must be >= 0")
         if self.corrections not in CORRECTIONS:
             raise ConfigError(
                 f"corrections must be {' or '.join(CORRECTIONS)}, got {self.corrections!r}"
@@ -403,6 +411,7 @@ class MoRILearner:
             image_shape=image_shape,
             assisted_successes=cfg.success_steps == "assisted",
             imitate_corrections=cfg.corrections == "imitate",
+            correction_lag_steps=cfg.correction_lag_steps,
         )
         self.rng = np.random.default_rng(cfg.seed)
         # Transition ids salted by the seed: each seed draws its own BC bootstrap resamples.
