@@ -151,7 +151,7 @@ def test_lagged_labels_pair_each_state_with_the_delayed_hands_answer_to_it():
     for _ in range(12):
         us.append(gain * (goal - xs[-1 - delay]))
         xs.append(xs[-1] + us[-1])
-    xs = xs[delay:]  # x_0 .. x_12, the first delay + 1 states at rest
+    xs = xs[delay:]  # x_0 .. x_12; the hand was at rest at 0 before x_0
     person = [
         Transition(
             obs=np.array([xs[t], 0.0, 0.0], np.float32),
