@@ -95,23 +95,27 @@ def _part_ms(agent, state, bc, rl, rounds: int = 5, calls: int = 5) -> dict[str,
         rng, k = jax.random.split(s.rng)
         return agent._critic_step(s.replace(rng=rng), agent._normalized_batch(s, r), k)
 
+    # Each head's step on the features the full update gives it (agent._online_update).
     def sac(s, b, r):
-        rng, k = jax.random.split(s.rng)
+        rng, k_f, k = jax.random.split(s.rng, 3)
         r = agent._normalized_batch(s, r)
-        return agent._sac_step(s.replace(rng=rng), r, agent.features(s.params["encoder"], r.obs), k)
+        return agent._sac_step(s.replace(rng=rng), r, agent._detached_features(s, r, k_f), k)
 
     def bc_step(s, b, r):
+        rng, k_f = jax.random.split(s.rng)
         b = agent._normalized_batch(s, b)
-        s, step = agent._bc_step(s, b, agent.features(s.params["encoder"], b.obs))
+        s, step = agent._bc_step(s.replace(rng=rng), b, agent._detached_features(s, b, k_f))
         return s, step.metrics
 
     def dbc(s, b, r):
+        rng, k_f = jax.random.split(s.rng)
         b = agent._normalized_batch(s, b)
-        return agent._dbc_step(s, b, agent.features(s.params["encoder"], b.obs))
+        return agent._dbc_step(s.replace(rng=rng), b, agent._detached_features(s, b, k_f))
 
     def gate(s, b, r):
+        rng, k_f = jax.random.split(s.rng)
         b = agent._normalized_batch(s, b)
-        return agent._gate_step(s, agent.features(s.params["encoder"], b.obs))
+        return agent._gate_step(s.replace(rng=rng), agent._detached_features(s, b, k_f))
 
     parts = {"critic": critic, "sac": sac, "bc": bc_step, "dbc": dbc, "gate": gate}
     scanned = {name: jax.jit(agent._scan(f)) for name, f in parts.items()}

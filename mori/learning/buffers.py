@@ -288,7 +288,7 @@ class MoRIBuffers:
             if t.intervened:
                 self.intervention_transitions += 1
                 if self.imitate_corrections and label is not None:
-                    imitated = t if label is t.action else dataclasses.replace(t, label=label)
+                    imitated = dataclasses.replace(t, label=label)
                     self.demo.add(imitated, uid)
                     self.success.add(imitated, uid)
             elif own_steps_succeeded and t.expert != HUMAN:
