@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from mori.errors import ConfigError
@@ -127,6 +128,14 @@ class MoRIConfig:
     sampled under a held object lets it go: acting alone, a towel_box policy lost 2 of 6
     episodes to it, 0 of 6 with the likeliest mode (docs/results.md, "The judge and the sampled
     gripper"); in training that alone did not stop Stage II's fall."""
+    imitation_ignores: tuple[int, ...] = ()
+    """Dimensions of the state observation the imitation experts (the BC heads, their
+    ``bc_var`` head and the DBC gripper) do not read: zeroed, after normalisation, in what they
+    see; the critic, the RL expert and the gate read everything. Set by the learner from
+    ``learner.imitation_ignores`` (observation keys). A cloned policy that reads the hand's
+    velocity learns to go on doing what it was doing, which predicts a smooth demonstrator's
+    next action well and steers badly (the copycat problem of behaviour cloning:
+    docs/learner.md)."""
     algorithm: str = "mori"
     """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`), which
     reads the fields above that the two share (networks' widths, critic, optimiser,
@@ -159,6 +168,8 @@ class MoRIConfig:
             raise ConfigError("agent: cameras >= 0, image_size >= 8 and image_shift >= 0")
         if self.critic_ensemble < 2:
             raise ConfigError("critic_ensemble must be >= 2 for clipped double-Q")
+        if any(d < 0 for d in self.imitation_ignores):
+            raise ConfigError("imitation_ignores must be observation dimensions (>= 0)")
         if self.bc_heads < 2:
             raise ConfigError("bc_heads must be >= 2 to measure the BC expert's spread")
         if not 0 < self.bc_bootstrap <= 1:
@@ -226,6 +237,11 @@ class MoRIAgent(ActorCritic):
         self.bc_var = ResidualVariance(cfg.gate_hidden)
         self.predictive = cfg.bc_variance == "predictive"
         self.heads = HEADS + (PREDICTIVE_HEADS if self.predictive else ())
+        if any(d >= obs_dim for d in cfg.imitation_ignores):
+            raise ConfigError(
+                f"imitation_ignores names dimensions {sorted(cfg.imitation_ignores)} of a "
+                f"{obs_dim}-dimensional observation"
+            )
         super().__init__(obs_dim, action_dim, cfg)
 
     # -- initialisation --
@@ -246,6 +262,21 @@ class MoRIAgent(ActorCritic):
 
     # -- forward passes --
 
+    def _imitation_view(self, feat: jax.Array) -> jax.Array:
+        """``feat`` as the imitation experts read it: the ignored dimensions zeroed (the
+        demonstrations' mean, after normalisation)."""
+        ignored = self.config.imitation_ignores
+        if not ignored:
+            return feat
+        keep = np.ones(feat.shape[-1], np.float32)
+        keep[list(ignored)] = 0.0
+        return feat * keep
+
+    def _gripper_view(self, feat: jax.Array) -> jax.Array:
+        """What the gripper head reads: the imitation view for DBC, everything for the DQN
+        ablation (which learns by TD, as the critic does)."""
+        return feat if self.config.gripper_learner == "dqn" else self._imitation_view(feat)
+
     def _policy_sample(self, actor_params, feat, rng):
         mean, log_std = self.actor.apply({"params": actor_params}, feat)
         u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
@@ -257,7 +288,8 @@ class MoRIAgent(ActorCritic):
     def _act(self, params, obs, rng, images=None, *, deterministic: bool = True) -> ActOutput:
         """The MoRI action for observations (..., obs_dim): eq. 8 plus the DBC gripper mode."""
         feat = self.features(params["encoder"], self._normalized(params, obs), images)
-        heads = self.bc.apply({"params": params["bc"]}, feat)
+        feat_il = self._imitation_view(feat)
+        heads = self.bc.apply({"params": params["bc"]}, feat_il)
         bc_action = jnp.mean(heads, axis=0)
         mean, log_std = self.actor.apply({"params": params["actor"]}, feat)
         k_a, k_g = jax.random.split(rng)
@@ -265,7 +297,7 @@ class MoRIAgent(ActorCritic):
             rl_action = jnp.tanh(mean)
         else:
             rl_action = jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(k_a, mean.shape))
-        logits = self.gripper.apply({"params": params["gripper"]}, feat)
+        logits = self.gripper.apply({"params": params["gripper"]}, self._gripper_view(feat))
         if deterministic:
             grip = jnp.argmax(logits, axis=-1)
         elif self.config.gripper_learner == "dqn":  # epsilon-greedy on the modes' Q-values
@@ -291,7 +323,7 @@ class MoRIAgent(ActorCritic):
             weights=weights,
             bc_action=bc_action,
             rl_action=rl_action,
-            sigma_bc=self._sigma_bc(heads, self._bc_log_var(params, feat)),
+            sigma_bc=self._sigma_bc(heads, self._bc_log_var(params, feat_il)),
             sigma_rl=sigma_rl_of(mean, log_std),
             q_bc=q[0],
             q_rl=q[1],
@@ -317,6 +349,7 @@ class MoRIAgent(ActorCritic):
         if batch.uid is None:
             raise ConfigError("the BC step needs the batch's transition ids (Batch.uid)")
         mask = bootstrap_mask(batch.uid, cfg.bc_heads, cfg.bc_bootstrap)
+        feat = self._imitation_view(feat)
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)
@@ -345,6 +378,7 @@ class MoRIAgent(ActorCritic):
         weight = None
         if self.config.gripper_class_weighting == "balanced":
             weight = losses.balanced_class_weights(batch.gripper)
+        feat = self._imitation_view(feat)
 
         def loss_fn(gripper_params):
             logits = self.gripper.apply({"params": gripper_params}, feat)
@@ -399,7 +433,7 @@ class MoRIAgent(ActorCritic):
         cfg = self.config
         p = state.params
         alpha = jnp.exp(p["log_alpha"])
-        bc_action = jnp.mean(self.bc.apply({"params": p["bc"]}, feat), axis=0)
+        bc_action = jnp.mean(self.bc.apply({"params": p["bc"]}, self._imitation_view(feat)), axis=0)
 
         def loss_fn(actor_params):
             a, log_prob, mean, _ = self._policy_sample(actor_params, feat, rng)
@@ -429,8 +463,9 @@ class MoRIAgent(ActorCritic):
         cfg = self.config
         p = state.params
         if s_bc is None:
-            heads = self.bc.apply({"params": p["bc"]}, feat)
-            s_bc = self._sigma_bc(heads, self._bc_log_var(p, feat))
+            feat_il = self._imitation_view(feat)
+            heads = self.bc.apply({"params": p["bc"]}, feat_il)
+            s_bc = self._sigma_bc(heads, self._bc_log_var(p, feat_il))
         mean, log_std = self.actor.apply({"params": p["actor"]}, feat)
         s_bc = jax.lax.stop_gradient(s_bc)
         s_rl = jax.lax.stop_gradient(sigma_rl_of(mean, log_std))

@@ -126,7 +126,11 @@ class NumpyAction:
 class NumpyMoRIPolicy:
     """Deterministic MoRI action at batch 1 from a parameter tree of :class:`MoRIAgent`."""
 
-    def __init__(self, params: dict, *, compiled: bool = True) -> None:
+    def __init__(
+        self, params: dict, *, compiled: bool = True, imitation_ignores: tuple[int, ...] = ()
+    ) -> None:
+        """``imitation_ignores``: the agent's :attr:`MoRIConfig.imitation_ignores` (zeroed in
+        what the BC heads and the DBC gripper read)."""
         p = _np(params)
         if p.get("encoder"):
             raise ValueError("NumpyMoRIPolicy serves state observations only (no cameras)")
@@ -153,6 +157,8 @@ class NumpyMoRIPolicy:
         self.compiled = compiled
         self.obs_mean = p["obs_norm"]["mean"].astype(np.float32)
         self.obs_inv_std = (1.0 / p["obs_norm"]["std"]).astype(np.float32)
+        self.imitation_keep = np.ones_like(self.obs_mean)
+        self.imitation_keep[list(imitation_ignores)] = 0.0
         if compiled:  # compile (or load from the cache) both branches now, not in a tick
             for k in (0, 1):
                 self(np.zeros(self.obs_mean.shape[0], np.float32), force_expert=k)
@@ -163,10 +169,11 @@ class NumpyMoRIPolicy:
         # Two-way softmax: w_bc = sigmoid(l_bc - l_rl); eq. 8's hard switch.
         w_bc = 1.0 / (1.0 + math.exp(float(logits[1]) - float(logits[0])))
         use_bc = w_bc > 1.0 - w_bc if force_expert is None else force_expert == 0
+        obs_il = obs * self.imitation_keep
         if use_bc:
-            out = np.tanh(self.bc(obs)).reshape(self.heads, self.action_dim)
+            out = np.tanh(self.bc(obs_il)).reshape(self.heads, self.action_dim)
             action = out.sum(axis=0) / self.heads
         else:
             action = np.tanh(self.actor(obs))
-        grip = int(np.argmax(self.gripper(obs)))
+        grip = int(np.argmax(self.gripper(obs_il)))
         return NumpyAction(action, grip, 0 if use_bc else 1, w_bc, 1.0 - w_bc)

@@ -309,3 +309,54 @@ def test_the_configs_refuse_values_no_run_could_use():
     with pytest.raises(ConfigError, match="must divide"):
         LearnerConfig(batch_size=256, agent=MoRIConfig(utd=3))
     LearnerConfig(batch_size=256, agent=MoRIConfig(utd=4))  # 4 minibatches of 64
+
+
+IGNORED = (2, 3, 7)
+
+
+def test_imitation_experts_do_not_read_ignored_dimensions():
+    """With imitation_ignores, the BC heads and the DBC gripper give the same answers whatever
+    those dimensions hold, learn nothing through them (their first-layer weights for them get
+    no gradient), while the critic, the RL expert and the gate still read them."""
+    agent = MoRIAgent(
+        OBS, ACT, MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16), imitation_ignores=IGNORED)
+    )
+    state = agent.init(jax.random.PRNGKey(5))
+    state, _ = agent.offline_update(state, _batch(9))
+    obs = np.random.default_rng(3).normal(size=(8, OBS)).astype(np.float32)
+    moved = obs.copy()
+    moved[:, IGNORED] += np.float32(3.0)
+    a = agent.act(state.params, jnp.asarray(obs), jax.random.PRNGKey(0))
+    b = agent.act(state.params, jnp.asarray(moved), jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(a.bc_action, b.bc_action)
+    np.testing.assert_array_equal(a.sigma_bc, b.sigma_bc)
+    np.testing.assert_array_equal(a.gripper, b.gripper)
+    assert np.max(np.abs(np.asarray(a.rl_action) - np.asarray(b.rl_action))) > 1e-3
+    assert np.max(np.abs(np.asarray(a.weights) - np.asarray(b.weights))) > 1e-4
+    # A Stage II step: the rows of the BC and gripper first layers for ignored inputs stay put.
+    new, _ = agent.online_update(state, _batch(10), _batch(11))
+    for head in ("bc", "gripper"):
+        k_old = np.asarray(state.params[head]["MLP_0"]["Dense_0"]["kernel"])
+        k_new = np.asarray(new.params[head]["MLP_0"]["Dense_0"]["kernel"])
+        np.testing.assert_array_equal(k_old[list(IGNORED)], k_new[list(IGNORED)])
+        kept = [i for i in range(OBS) if i not in IGNORED]
+        assert not np.array_equal(k_old[kept], k_new[kept]), head
+    k_old = np.asarray(state.params["actor"]["MLP_0"]["Dense_0"]["kernel"])
+    k_new = np.asarray(new.params["actor"]["MLP_0"]["Dense_0"]["kernel"])
+    assert not np.array_equal(k_old[list(IGNORED)], k_new[list(IGNORED)])
+    # The NumPy policy serves the same action, given the same dimensions.
+    policy = NumpyMoRIPolicy(new.params, imitation_ignores=IGNORED)
+    for i in range(8):
+        ref = agent.act(new.params, jnp.asarray(moved[i]), jax.random.PRNGKey(0))
+        for k in (BC, RL):
+            mine = policy(moved[i], force_expert=k)
+            want = ref.bc_action if k == BC else ref.rl_action
+            np.testing.assert_allclose(mine.action, want, atol=1e-5)
+            assert mine.gripper == int(ref.gripper)
+
+
+def test_imitation_ignores_must_lie_in_the_observation():
+    with pytest.raises(ConfigError):
+        MoRIAgent(OBS, ACT, MoRIConfig(imitation_ignores=(OBS,)))
+    with pytest.raises(ConfigError):
+        MoRIConfig(imitation_ignores=(-1,))

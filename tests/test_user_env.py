@@ -1,6 +1,8 @@
 """A user's own gymnasium environment: its gripper either way round, its success key, a gripper
 expert that learns a single close event, and evaluations episode by episode."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,3 +120,30 @@ def test_the_gripper_expert_learns_a_single_close_event_with_balanced_modes():
         recall[weighting], false_close[weighting] = np.mean(r), np.mean(f)
     assert recall["balanced"] > recall["none"] + 0.1
     assert false_close["balanced"] < 0.06
+
+
+def test_imitation_ignores_names_observation_keys():
+    """learner.imitation_ignores: the named keys' places in the flattened state (found here
+    by marking the key's values) become the agent's ignored dimensions."""
+    from mori.envs.fr3_env import Fr3Env
+    from mori.tasks import make_task
+
+    env = Fr3Env(make_task("drawer"))
+    learner = MoRILearner(env, LearnerConfig(agent=SMALL, imitation_ignores=("tcp_vel", "wrench")))
+    obs = {k: np.zeros(s.shape, s.dtype) for k, s in env.observation_space.spaces.items()}
+    obs["tcp_vel"] = np.arange(1, 7, dtype=np.float32)
+    obs["wrench"] = np.arange(11, 17, dtype=np.float32)
+    flat = learner.spaces.state(obs)
+    marked = tuple(int(i) for i in np.flatnonzero(flat))
+    assert len(marked) == 12
+    assert learner.agent.config.imitation_ignores == marked
+    with pytest.raises(ConfigError, match="not state keys"):
+        MoRILearner(env, LearnerConfig(agent=SMALL, imitation_ignores=("tcp_velocity",)))
+    with pytest.raises(ConfigError, match="not state keys"):  # a Box observation has no keys
+        MoRILearner(PointMassGrasp(), LearnerConfig(agent=SMALL, imitation_ignores=("x",)))
+    with pytest.raises(ConfigError, match="twice"):
+        LearnerConfig(imitation_ignores=("wrench", "wrench"))
+    conrft = dataclasses.replace(SMALL, algorithm="conrft")
+    with pytest.raises(ConfigError, match="MoRI agent"):
+        MoRILearner(env, LearnerConfig(agent=conrft, imitation_ignores=("wrench",)))
+    env.close()

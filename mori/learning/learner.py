@@ -115,6 +115,11 @@ class LearnerSettings:
     corrected step, the person's action this many steps later in the same takeover, and not
     the last steps of a takeover, whose answers were never given (the critic still learns
     from every executed step). 0: the executed action (the paper's reading)."""
+    imitation_ignores: tuple[str, ...] = ()
+    """Observation keys the imitation experts (BC and the DBC gripper) do not read; the critic,
+    the RL expert and the gate read every key (:attr:`MoRIConfig.imitation_ignores`). E.g.
+    ``["tcp_vel"]``: a BC expert that reads the hand's velocity can copy the demonstrator's
+    last motion instead of answering the scene (docs/learner.md)."""
     frame_encoder: str = ""
     """A pre-trained frame encoder file (:mod:`mori.policies.frame_encoder`, `mori encoder
     train`): camera frames are encoded by it, frozen, into the state; empty: frames go to the
@@ -145,6 +150,10 @@ class LearnerSettings:
             )
         if self.correction_lag_steps < 0:
             raise ConfigError("correction_lag_steps must be >= 0")
+        if len(set(self.imitation_ignores)) != len(self.imitation_ignores):
+            raise ConfigError(
+                f"imitation_ignores names a key twice: {list(self.imitation_ignores)}"
+            )
         if self.corrections not in CORRECTIONS:
             raise ConfigError(
                 f"corrections must be {' or '.join(CORRECTIONS)}, got {self.corrections!r}"
@@ -228,6 +237,8 @@ class SpaceAdapter:
                     f"gripper commands {self.gripper.commands.tolist()} lie outside the gripper "
                     f"dimension's bounds [{lo}, {hi}]"
                 )
+        self.key_slices: dict[str, slice] = {}
+        """Where each state key lies in the flattened state vector."""
         if isinstance(observation_space, gym.spaces.Box):
             self.keys: list[str] | None = None
             self.image_keys: list[str] = []
@@ -242,6 +253,7 @@ class SpaceAdapter:
                     self.image_keys.append(key)
                 else:
                     self.keys.append(key)
+                    self.key_slices[key] = slice(dim, dim + int(np.prod(space.shape)))
                     dim += int(np.prod(space.shape))
             self.obs_dim = dim
         else:
@@ -272,6 +284,16 @@ class SpaceAdapter:
     @property
     def cameras(self) -> int:
         return len(self.image_keys)
+
+    def dims_of(self, keys: Iterable[str]) -> tuple[int, ...]:
+        """The state vector's dimensions that hold observation ``keys`` (state keys of a Dict
+        observation), sorted."""
+        keys = list(keys)
+        unknown = [k for k in keys if k not in self.key_slices]
+        if unknown:
+            known = ", ".join(self.key_slices) or "none: the observation is not a Dict"
+            raise ConfigError(f"observation keys {unknown} are not state keys (they are: {known})")
+        return tuple(sorted(d for k in keys for d in range(self.obs_dim)[self.key_slices[k]]))
 
     def state(self, obs) -> np.ndarray:
         if self.keys is None:
@@ -397,8 +419,18 @@ class MoRILearner:
             )
         key = cfg.success_key
         self.success_fn = success_fn or (lambda r, t, info: default_success(r, t, info, key))
+        agent_config = cfg.agent
+        if cfg.imitation_ignores:
+            if cfg.agent.algorithm != "mori":
+                raise ConfigError(
+                    f"imitation_ignores is read by the MoRI agent, not {cfg.agent.algorithm}"
+                )
+            dims = self.spaces.dims_of(cfg.imitation_ignores)
+            agent_config = dataclasses.replace(
+                cfg.agent, imitation_ignores=tuple(sorted({*cfg.agent.imitation_ignores, *dims}))
+            )
         self.agent = shared_agent(
-            self.spaces.obs_dim, len(self.spaces.arm_idx), cfg.agent, cfg.conrft
+            self.spaces.obs_dim, len(self.spaces.arm_idx), agent_config, cfg.conrft
         )
         self.state: AgentState = self.agent.init(jax.random.PRNGKey(cfg.seed))
         image_shape = None
