@@ -11,6 +11,7 @@ from carry import CarryEnv, demonstrator
 from pointmass import PointMassGrasp
 
 from mori.errors import ConfigError
+from mori.learning.buffers import HUMAN, Transition
 from mori.learning.demos import record
 from mori.learning.learner import LearnerConfig, MoRILearner
 from mori.policies.agent import MoRIConfig
@@ -147,3 +148,70 @@ def test_imitation_ignores_names_observation_keys():
     with pytest.raises(ConfigError, match="MoRI agent"):
         MoRILearner(env, LearnerConfig(agent=conrft, imitation_ignores=("wrench",)))
     env.close()
+
+
+def _step(g: float, *, intervened: bool, expert: int) -> Transition:
+    a = np.array([0.1, -0.2, g], np.float32)
+    z = np.zeros(5, np.float32)
+    return Transition(z, a, 0.0, z, False, intervened=intervened, expert=expert)
+
+
+def test_a_persons_hold_is_imitated_as_the_command_it_keeps():
+    """imitated_hold = latched: a person's step that held the gripper is labelled with the last
+    open or close executed before it (by the policy or the person); the executed actions, the
+    arm's labels and the policy's steps are untouched; a hold before any command stays a hold."""
+    learner = MoRILearner(PointMassGrasp(), LearnerConfig(agent=SMALL, imitated_hold="latched"))
+    sp = learner.spaces
+    episode = [
+        _step(0.0, intervened=True, expert=HUMAN),  # hold, nothing latched yet
+        _step(-1.0, intervened=False, expert=0),  # the policy closes
+        _step(0.0, intervened=True, expert=HUMAN),  # the person holds: keeps "close"
+        _step(0.0, intervened=False, expert=HUMAN),  # device at rest: latched, not imitated
+        _step(1.0, intervened=True, expert=HUMAN),  # the person opens
+        _step(0.0, intervened=True, expert=HUMAN),  # holds: keeps "open"
+        _step(0.0, intervened=False, expert=1),  # the policy holds: its own label
+    ]
+    out = sp.with_latched_holds(episode)
+    labels = np.stack([t.action if t.label is None else t.label for t in out])
+    assert sp.gripper_modes(labels).tolist() == [HOLD, CLOSE, CLOSE, CLOSE, OPEN, OPEN, HOLD]
+    for before, after in zip(episode, out, strict=True):
+        np.testing.assert_array_equal(before.action, after.action)
+    np.testing.assert_array_equal(labels[:, :2], np.stack([t.action[:2] for t in episode]))
+    # Routed by the learner: D_demo imitates the latched commands.
+    learner.add_online_episode(episode, success=False)
+    demo = learner.buffers.demo
+    assert sp.gripper_modes(demo.label[: demo.size]).tolist() == [HOLD, CLOSE, OPEN, OPEN]
+    # With a lag, the later step's latched label is what a correction imitates: step 2 takes
+    # step 3's (the device at rest, close latched), step 4 step 5's; steps 0 and 5 are the last
+    # of their takeovers (the policy acts next) and are not imitated.
+    lagged = MoRILearner(
+        PointMassGrasp(),
+        LearnerConfig(agent=SMALL, imitated_hold="latched", correction_lag_steps=1),
+    )
+    lagged.add_online_episode(episode, success=False)
+    d = lagged.buffers.demo
+    assert sp.gripper_modes(d.label[: d.size]).tolist() == [CLOSE, OPEN]
+    with pytest.raises(ConfigError, match="imitated_hold"):
+        LearnerConfig(imitated_hold="close")
+
+
+def test_on_the_fr3_a_hold_acts_as_its_latched_command():
+    """What makes the latched label faithful: on the FR3 tasks' gripper, holding after a close
+    moves the fingers exactly as sending close again does."""
+    from mori.envs.fr3_env import Fr3Env
+    from mori.tasks import make_task
+
+    widths = []
+    for later in (0.0, -1.0):  # hold, or close again
+        env = Fr3Env(make_task("drawer"))
+        env.reset(seed=3)
+        w = []
+        for k in range(8):
+            a = np.zeros(7, np.float32)
+            a[6] = -1.0 if k < 2 else later
+            obs, *_ = env.step(a)
+            w.append(float(obs["gripper_width"][0]))
+        widths.append(w)
+        env.close()
+    assert widths[0][-1] < widths[0][1]  # the fingers went on closing through the holds
+    np.testing.assert_array_equal(widths[0], widths[1])

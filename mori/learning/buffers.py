@@ -200,7 +200,8 @@ def lagged_labels(episode: list[Transition], lag: int) -> list[np.ndarray | None
     executed action ``lag`` steps later, while the same takeover goes on (the person's steps
     with the device at rest count); None where the takeover ends sooner (the answer to that
     state was never given: not imitated). Other steps, and every step with ``lag == 0``, keep
-    their own label (or executed action).
+    their own label (or executed action). The later step counts with its own label where it
+    has one (a person's hold labelled with the command it kept).
 
     Imitating the executed action as it is pairs each state with the answer to an older
     one: a delayed proportional hand, copied onto the present state, overshoots."""
@@ -214,7 +215,7 @@ def lagged_labels(episode: list[Transition], lag: int) -> list[np.ndarray | None
         j = i + lag
         # The same takeover: the person's steps, holding the device still included.
         inside = j < len(episode) and all(u.expert == HUMAN for u in episode[i + 1 : j + 1])
-        out[i] = episode[j].action if inside else None
+        out[i] = own[j] if inside else None
     return out
 
 

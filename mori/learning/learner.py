@@ -55,6 +55,7 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
 SUCCESS_STEPS = ("assisted", "unassisted")
 """:attr:`LearnerSettings.success_steps`."""
 CORRECTIONS = ("imitate", "replay")
+IMITATED_HOLDS = ("hold", "latched")
 """:attr:`LearnerSettings.corrections`."""
 
 
@@ -115,6 +116,13 @@ class LearnerSettings:
     corrected step, the person's action this many steps later in the same takeover, and not
     the last steps of a takeover, whose answers were never given (the critic still learns
     from every executed step). 0: the executed action (the paper's reading)."""
+    imitated_hold: str = "hold"
+    """What BC's gripper expert imitates where a person's correction held the gripper (no
+    button pressed): hold, the hold itself (the paper's three modes); latched, the open or
+    close command the hold keeps, the last one executed before it in the episode (the FR3
+    tasks' gripper holds by re-sending its last command, so the two act alike). A person
+    holds at most steps of a takeover while the demonstrations never do, and the DBC's
+    balanced class weights then give those holds a third of its loss (docs/learner.md)."""
     imitation_ignores: tuple[str, ...] = ()
     """Observation keys the imitation experts (BC and the DBC gripper) do not read; the critic,
     the RL expert and the gate read every key (:attr:`MoRIConfig.imitation_ignores`). E.g.
@@ -150,6 +158,10 @@ class LearnerSettings:
             )
         if self.correction_lag_steps < 0:
             raise ConfigError("correction_lag_steps must be >= 0")
+        if self.imitated_hold not in IMITATED_HOLDS:
+            raise ConfigError(
+                f"imitated_hold must be {' or '.join(IMITATED_HOLDS)}, got {self.imitated_hold!r}"
+            )
         if len(set(self.imitation_ignores)) != len(self.imitation_ignores):
             raise ConfigError(
                 f"imitation_ignores names a key twice: {list(self.imitation_ignores)}"
@@ -330,10 +342,34 @@ class SpaceAdapter:
         a = np.zeros(self.action_dim, np.float32)
         a[self.arm_idx] = arm
         if self.gripper is not None:
-            g = self.gripper_index
-            command = self.gripper.command(gripper_mode)
-            a[g] = 2.0 * (command - self.low[g]) / (self.high[g] - self.low[g]) - 1.0
+            a[self.gripper_index] = self.normalized_gripper(gripper_mode)
         return a
+
+    def normalized_gripper(self, gripper_mode: int) -> float:
+        """The gripper dimension's normalised value that commands ``gripper_mode``."""
+        g = self.gripper_index
+        command = self.gripper.command(gripper_mode)
+        return 2.0 * (command - self.low[g]) / (self.high[g] - self.low[g]) - 1.0
+
+    def with_latched_holds(self, episode: list[Transition]) -> list[Transition]:
+        """``episode`` with each of the person's steps that held the gripper labelled with the
+        command the hold kept: the last open or close executed before it in the episode (by
+        anyone). Only corrections are imitated; a step with the device at rest is labelled too,
+        for a lagged correction that imitates it. A hold before any command keeps its label;
+        the executed actions are untouched."""
+        if self.gripper is None or not episode:
+            return episode
+        modes = self.gripper_modes(np.stack([t.action for t in episode]))
+        out, latched = [], None
+        for t, mode in zip(episode, modes, strict=True):
+            if t.expert == HUMAN and mode == HOLD and latched is not None:
+                label = np.array(t.action if t.label is None else t.label, np.float32)
+                label[self.gripper_index] = self.normalized_gripper(latched)
+                t = dataclasses.replace(t, label=label)
+            if mode != HOLD:
+                latched = int(mode)
+            out.append(t)
+        return out
 
     def gripper_modes(self, normalized_actions: np.ndarray) -> np.ndarray:
         """The gripper modes (N,) of normalised full actions (N, action_dim); HOLD without a
@@ -724,7 +760,7 @@ class MoRILearner:
             if telemetry is not None:
                 telemetry(None)
         if train:
-            episode = with_mc_returns(transitions, self.config.agent.discount)
+            episode = self._routed(transitions)
             with self.buffer_lock:
                 self.buffers.add_online_episode(episode, success)
                 self.counters["episodes"] += 1
@@ -741,13 +777,18 @@ class MoRILearner:
             stage,
         )
 
+    def _routed(self, transitions: list[Transition]) -> list[Transition]:
+        """An online episode as the buffers take it: returns to go, and holds latched."""
+        episode = with_mc_returns(transitions, self.config.agent.discount)
+        if self.config.imitated_hold == "latched":
+            episode = self.spaces.with_latched_holds(episode)
+        return episode
+
     def add_online_episode(self, transitions: list[Transition], success: bool) -> int:
         """A Stage II episode run elsewhere (an actor process, :mod:`mori.learning.actor_learner`)
         into the buffers, counted as ``run_episode(train=True)`` counts its own; returns the
         updates it makes due (``updates_per_step`` per step), for the caller to run."""
-        self.buffers.add_online_episode(
-            with_mc_returns(transitions, self.config.agent.discount), success
-        )
+        self.buffers.add_online_episode(self._routed(transitions), success)
         self.counters["episodes"] += 1
         self.counters["env_steps"] += len(transitions)
         self._pending_updates += self.config.updates_per_step * len(transitions)
