@@ -55,8 +55,9 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
 SUCCESS_STEPS = ("assisted", "unassisted")
 """:attr:`LearnerSettings.success_steps`."""
 CORRECTIONS = ("imitate", "replay")
-IMITATED_HOLDS = ("hold", "latched")
 """:attr:`LearnerSettings.corrections`."""
+IMITATED_HOLDS = ("hold", "latched")
+""":attr:`LearnerSettings.imitated_hold`."""
 
 
 @dataclass(frozen=True)
@@ -120,9 +121,9 @@ class LearnerSettings:
     """What BC's gripper expert imitates where a person's correction held the gripper (no
     button pressed): hold, the hold itself (the paper's three modes); latched, the open or
     close command the hold keeps, the last one executed before it in the episode (the FR3
-    tasks' gripper holds by re-sending its last command, so the two act alike). A person
-    holds at most steps of a takeover while the demonstrations never do, and the DBC's
-    balanced class weights then give those holds a third of its loss (docs/learner.md)."""
+    tasks' gripper holds by re-sending its last command, so the two act alike). Most of a
+    person's steps in a takeover hold, the demonstrations never do, and the DBC's balanced
+    class weights then give those holds a third of its loss (docs/learner.md)."""
     imitation_ignores: tuple[str, ...] = ()
     """Observation keys the imitation experts (BC and the DBC gripper) do not read; the critic,
     the RL expert and the gate read every key (:attr:`MoRIConfig.imitation_ignores`). E.g.
