@@ -272,11 +272,6 @@ class MoRIAgent(ActorCritic):
         keep[list(ignored)] = 0.0
         return feat * keep
 
-    def _gripper_view(self, feat: jax.Array) -> jax.Array:
-        """What the gripper head reads: the imitation view for DBC, everything for the DQN
-        ablation (which learns by TD, as the critic does)."""
-        return feat if self.config.gripper_learner == "dqn" else self._imitation_view(feat)
-
     def _policy_sample(self, actor_params, feat, rng):
         mean, log_std = self.actor.apply({"params": actor_params}, feat)
         u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
@@ -297,7 +292,10 @@ class MoRIAgent(ActorCritic):
             rl_action = jnp.tanh(mean)
         else:
             rl_action = jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(k_a, mean.shape))
-        logits = self.gripper.apply({"params": params["gripper"]}, self._gripper_view(feat))
+        # DBC imitates, so reads the imitation view; the DQN ablation learns by TD, as the
+        # critic does, and reads everything.
+        grip_feat = feat if self.config.gripper_learner == "dqn" else feat_il
+        logits = self.gripper.apply({"params": params["gripper"]}, grip_feat)
         if deterministic:
             grip = jnp.argmax(logits, axis=-1)
         elif self.config.gripper_learner == "dqn":  # epsilon-greedy on the modes' Q-values
