@@ -51,6 +51,9 @@ class Batch:
     uid: jax.Array | None = None
     """(B,) uint32 transition ids, which fix each transition's BC bootstrap membership
     (required by the BC step)."""
+    corrected: jax.Array | None = None
+    """(B,) 1.0 where the transition is a person's correction, 0.0 elsewhere (read by the BC
+    step's Q-filter of corrections)."""
 
     @property
     def bc_target(self) -> jax.Array:

@@ -61,6 +61,8 @@ PREDICTIVE_HEADS = ("bc_var",)
 """Heads that exist only with ``bc_variance = "predictive"``."""
 BC, RL = 0, 1
 """Expert indices (the gate's output order)."""
+BC_Q_FILTERS = ("none", "corrections", "all")
+""":attr:`MoRIConfig.bc_q_filter`."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,13 @@ class MoRIConfig:
     velocity learns to go on doing what it was doing, which predicts a smooth demonstrator's
     next action well and steers badly (the copycat problem of behaviour cloning:
     docs/learner.md)."""
+    bc_q_filter: str = "none"
+    """Which D_bc pairs BC imitates only where the critic prefers their label to the BC
+    expert's own action, Q(s, a) >= Q(s, pi_bc(s)) (the Q-filter of Nair et al., 2018): none,
+    every pair (eq. 1 as it is); corrections, a person's corrections (demonstrations and the
+    policy's own successes always count); all, every pair. A person's correction that the
+    critic rates below what BC would do there is a hand that answers the scene worse than
+    the demonstrations' controller, and eq. 1 would average the two."""
     algorithm: str = "mori"
     """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`), which
     reads the fields above that the two share (networks' widths, critic, optimiser,
@@ -193,6 +202,12 @@ class MoRIConfig:
             )
         if self.algorithm not in ("mori", "conrft"):
             raise ConfigError(f"algorithm must be mori or conrft, got {self.algorithm!r}")
+        if self.bc_q_filter not in BC_Q_FILTERS:
+            raise ConfigError(
+                f"bc_q_filter must be {' or '.join(BC_Q_FILTERS)}, got {self.bc_q_filter!r}"
+            )
+        if self.bc_q_filter != "none" and self.algorithm != "mori":
+            raise ConfigError(f"bc_q_filter is read by the MoRI agent, not {self.algorithm}")
 
 
 @flax.struct.dataclass
@@ -347,7 +362,11 @@ class MoRIAgent(ActorCritic):
         if batch.uid is None:
             raise ConfigError("the BC step needs the batch's transition ids (Batch.uid)")
         mask = bootstrap_mask(batch.uid, cfg.bc_heads, cfg.bc_bootstrap)
-        feat = self._imitation_view(feat)
+        feat_all, feat = feat, self._imitation_view(feat)
+        metrics = {}
+        if cfg.bc_q_filter != "none":
+            keep, metrics["bc_q_kept"] = self._q_filter(state.params, batch, feat_all, feat)
+            mask = mask * keep
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)
@@ -355,7 +374,7 @@ class MoRIAgent(ActorCritic):
 
         (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
         state = self._apply(state, "bc", grads)
-        metrics = {"bc_loss": loss}
+        metrics["bc_loss"] = loss
         log_var = None
         if self.predictive:  # the squared error of the executed (mean) action, per dimension
             error = jnp.mean((jnp.mean(heads, axis=0) - batch.bc_target) ** 2, axis=-1)
@@ -371,6 +390,25 @@ class MoRIAgent(ActorCritic):
             metrics["bc_var_loss"] = v_loss
         # sigma_bc before this step, from the forward passes above, for the gate to reuse.
         return state, BCStep(metrics, self._sigma_bc(heads, log_var))
+
+    def _q_filter(self, params, batch: Batch, feat, feat_il) -> tuple[jax.Array, jax.Array]:
+        """(B,) weights of the batch's pairs in eq. 1 under :attr:`MoRIConfig.bc_q_filter`,
+        and the share of the filtered pairs kept. The critic reads ``feat``, BC ``feat_il``."""
+        both = jnp.stack(
+            [batch.bc_target, jnp.mean(self.bc.apply({"params": params["bc"]}, feat_il), axis=0)]
+        )
+        critic = self.critic.apply(
+            {"params": params["critic"]}, jnp.broadcast_to(feat, (2, *feat.shape)), both
+        )
+        q = jnp.min(critic, axis=0)  # clipped double-Q of the label, of BC's action
+        better = losses.q_filter(q[0], q[1])
+        if self.config.bc_q_filter == "all":
+            return better, jnp.mean(better)
+        if batch.corrected is None:
+            raise ConfigError("bc_q_filter = corrections needs the batch's Batch.corrected")
+        filtered = batch.corrected > 0
+        kept = jnp.sum(jnp.where(filtered, better, 0.0)) / jnp.maximum(jnp.sum(filtered), 1)
+        return jnp.where(filtered, better, 1.0), kept
 
     def _dbc_step(self, state: AgentState, batch: Batch, feat) -> tuple[AgentState, dict]:
         weight = None

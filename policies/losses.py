@@ -24,6 +24,13 @@ def bc_loss(pred: jax.Array, action: jax.Array, mask: jax.Array | None = None) -
     return jnp.sum(sq * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def q_filter(q_label: jax.Array, q_policy: jax.Array) -> jax.Array:
+    """The Q-filter of imitation (Nair et al., 2018): 1.0 where the critic values the label
+    action at least as much as the BC expert's own action, Q(s, a) >= Q(s, pi_bc(s)), else 0.0;
+    a weight of each pair in eq. 1, with no gradient."""
+    return jax.lax.stop_gradient((q_label >= q_policy).astype(jnp.float32))
+
+
 def residual_variance_loss(log_var: jax.Array, squared_error: jax.Array) -> jax.Array:
     """Gaussian negative log-likelihood of the BC expert's errors, up to constants:
     E[e / v + log v] over (s, e), v = exp(log_var(s)); its minimiser is v(s) = E[e | s]."""

@@ -360,3 +360,56 @@ def test_imitation_ignores_must_lie_in_the_observation():
         MoRIAgent(OBS, ACT, MoRIConfig(imitation_ignores=(OBS,)))
     with pytest.raises(ConfigError):
         MoRIConfig(imitation_ignores=(-1,))
+
+
+def _rows(batch: Batch, rows: np.ndarray) -> Batch:
+    return jax.tree.map(lambda x: x[rows], batch)
+
+
+@pytest.mark.parametrize("mode", ["corrections", "all"])
+def test_q_filter_imitates_only_the_labels_the_critic_prefers(mode):
+    """bc_q_filter (Nair et al., 2018): a filtered pair whose label the clipped double-Q values
+    below the BC expert's own action counts for nothing in eq. 1, which is the same BC step as
+    on the batch without those rows; with ``corrections`` only a person's corrections are
+    filtered. The preference is re-derived here from the critic and BC heads themselves."""
+    small = dict(hidden=(32, 32), gate_hidden=(16, 16))
+    plain = MoRIAgent(OBS, ACT, MoRIConfig(**small))
+    filtered = MoRIAgent(OBS, ACT, MoRIConfig(**small, bc_q_filter=mode))
+    state = plain.init(jax.random.PRNGKey(7))
+    for i in range(3):  # a critic and BC expert that disagree with the labels in places
+        state, _ = plain.offline_update(state, _batch(20 + i))
+    batch = _batch(30).replace(corrected=jnp.asarray(np.arange(B) % 2, jnp.float32))
+    feat = batch.obs
+    p = state.params
+    bc_action = jnp.mean(plain.bc.apply({"params": p["bc"]}, feat), axis=0)
+    q_label = jnp.min(plain.critic.apply({"params": p["critic"]}, feat, batch.action), axis=0)
+    q_bc = jnp.min(plain.critic.apply({"params": p["critic"]}, feat, bc_action), axis=0)
+    worse = np.asarray(q_label < q_bc)
+    corrected = np.asarray(batch.corrected) > 0
+    dropped = worse & corrected if mode == "corrections" else worse
+    assert dropped.sum() >= 2 and (~dropped).sum() >= 2
+    if mode == "corrections":
+        assert (worse & ~corrected).any()  # an uncorrected pair the filter had to keep
+
+    new, out = jax.jit(filtered._bc_step)(state, batch, feat)
+    keep = np.flatnonzero(~dropped)
+    want, _ = jax.jit(plain._bc_step)(state, _rows(batch, keep), feat[keep])
+    for a, b in zip(
+        jax.tree.leaves(new.params["bc"]), jax.tree.leaves(want.params["bc"]), strict=True
+    ):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    unfiltered, _ = jax.jit(plain._bc_step)(state, batch, feat)
+    assert not _same(unfiltered.params["bc"], new.params["bc"])
+    total = corrected.sum() if mode == "corrections" else B
+    assert float(out.metrics["bc_q_kept"]) == pytest.approx(1 - dropped.sum() / total)
+
+
+def test_q_filter_is_checked():
+    with pytest.raises(ConfigError, match="bc_q_filter"):
+        MoRIConfig(bc_q_filter="some")
+    with pytest.raises(ConfigError, match="bc_q_filter"):
+        MoRIConfig(bc_q_filter="all", algorithm="conrft")
+    agent = MoRIAgent(OBS, ACT, MoRIConfig(hidden=(32, 32), bc_q_filter="corrections"))
+    state = agent.init(jax.random.PRNGKey(0))
+    with pytest.raises(ConfigError, match="corrected"):
+        agent._bc_step(state, _batch(1), _batch(1).obs)

@@ -215,3 +215,25 @@ def test_on_the_fr3_a_hold_acts_as_its_latched_command():
         env.close()
     assert widths[0][-1] < widths[0][1]  # the fingers went on closing through the holds
     np.testing.assert_array_equal(widths[0], widths[1])
+
+
+def test_a_batch_knows_which_of_its_pairs_are_a_persons_corrections():
+    """What the BC step's Q-filter of corrections reads: ``Batch.corrected`` is 1 exactly on the
+    rows that were a person's correction, however the batch's halves were drawn."""
+    learner = MoRILearner(PointMassGrasp(), LearnerConfig(agent=SMALL))
+    offline = [dataclasses.replace(_step(1.0, intervened=False, expert=HUMAN), reward=0.5)]
+    learner.buffers.add_demonstration(offline)
+    episode = [
+        _step(-1.0, intervened=True, expert=HUMAN),
+        _step(0.0, intervened=False, expert=HUMAN),  # device at rest: D_replay only
+        _step(1.0, intervened=False, expert=0),
+    ]
+    learner.add_online_episode(episode, success=True)
+    rng = np.random.default_rng(0)
+    for sample in (learner.buffers.sample_bc, learner.buffers.sample_rl):
+        d = sample(rng, 64)
+        batch = learner._batch(d)
+        # The correction is the only row whose executed gripper command was -1 (close).
+        want = (d["action"][:, -1] == -1.0).astype(np.float32)
+        assert want.any() and not want.all()
+        np.testing.assert_array_equal(np.asarray(batch.corrected), want)

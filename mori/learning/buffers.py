@@ -133,6 +133,7 @@ class ReplayBuffer:
             "done": self.done[idx],
             "mc_return": self.mc_return[idx],
             "uid": self.uid[idx],
+            "intervened": self.intervened[idx],
         }
         if self.images is not None:
             out["images"] = self.images[idx]

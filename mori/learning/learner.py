@@ -567,6 +567,7 @@ class MoRILearner:
             next_images=d.get("next_images"),
             mc_return=d["mc_return"],
             uid=d["uid"] ^ self._uid_salt,
+            corrected=d["intervened"].astype(np.float32),
         )
 
     def _stacked(self, sampler, n: int) -> Batch:
