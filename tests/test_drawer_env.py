@@ -155,6 +155,25 @@ def test_the_expert_reads_a_held_block_and_a_hooked_bar_off_the_scene(env):
     assert expert.phase == 0  # behind the bar of a shut drawer: its own hook test decides
 
 
+def test_fingers_closed_on_nothing_under_the_block_open_and_grasp_again(env):
+    """A state a policy handed over in (found hanging a run, 2026-12-24): the hand under the
+    block's centre, in its column, fingers closed on nothing. Closing there is not holding it:
+    the expert opens its fingers over the block and grasps again, and never cycles between
+    "close" and "re-grasp" within one state."""
+    on_table = np.array([0.62, 0.05, 0.14 + BLOCK_HALF])
+    view = _place(env, on_table, drawer.DRAWER_OPEN)
+    under = on_table - (0.004, 0.0, drawer.CARRY_RADIUS + 0.005)
+    closed_under = replace(view, tcp_pos=under, gripper_width=0.01)
+    for phase in (3, 4, 5):
+        expert = env.task.expert(np.random.default_rng(0))
+        expert.phase = phase
+        action = expert(closed_under)
+        assert expert.phase == 3 and action[-1] == 1.0  # opening, over the block
+    # With the fingers open again, the same place closes on the block.
+    expert(replace(closed_under, tcp_pos=on_table + (0.004, 0.0, -0.005), gripper_width=0.08))
+    assert expert.phase == 4
+
+
 def test_reset_randomisation_covers_the_stated_ranges(env):
     xs, ys, yaws = [], [], []
     for seed in range(60):

@@ -63,6 +63,8 @@ GRIPPED_WIDTH = 2 * BLOCK_HALF + 0.006
 """Finger opening below which the closing fingers hold the block, m."""
 CARRY_RADIUS = 0.03
 """Distance from the TCP within which a held block is still in the hand, m."""
+PHASE_HOPS = 24
+"""Most phase changes the expert makes for one state (twice its 12 phases)."""
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -302,7 +304,7 @@ class DrawerExpert(ScriptedExpert):
         drop_x = CABINET_FRONT_X - opening + 0.07
         grasp_z = block_p[2] - 0.01  # below where the fingers rest: never a standstill
         close, open_ = -1.0, 1.0
-        while True:
+        for _ in range(PHASE_HOPS):
             ph = self.phase
             if ph == 0:  # over the gap behind the bar and down into it, fingers closed
                 # Coming from the robot's side the hand passes over the bar: a shortfall counts
@@ -344,14 +346,17 @@ class DrawerExpert(ScriptedExpert):
                     grasp_z, block_p[2] + PREGRASP_Z, max(err, 0.1 * yaw_err), 0.006, 0.03
                 )
                 # Close from the block's top down: a region the hand passes through at speed,
-                # not a point where it would have to stop.
-                if err < 0.01 and tcp[2] < block_p[2] + BLOCK_HALF:
+                # not a point where it would have to stop; with the fingers open around it.
+                opened = view.gripper_width >= GRIPPED_WIDTH
+                if err < 0.01 and tcp[2] < block_p[2] + BLOCK_HALF and opened:
                     self.phase = 4
                     continue
                 return self._toward(view, (block_p[0], block_p[1], z), self.yaw, open_)
             if ph == 4:  # close on it, still pressing down to the grasp height
                 if view.gripper_width < GRIPPED_WIDTH:
-                    self.phase = 5
+                    # Closed: on the block (carry it), or on nothing (open, and again).
+                    held = np.linalg.norm(block_p - tcp) <= CARRY_RADIUS
+                    self.phase = 5 if held else 3
                     continue
                 return self._toward(view, (block_p[0], block_p[1], grasp_z), self.yaw, close)
             if ph in (5, 6) and np.linalg.norm(block_p - tcp) > CARRY_RADIUS:
@@ -397,3 +402,6 @@ class DrawerExpert(ScriptedExpert):
                 continue
             # retreat
             return self._toward(view, (push_x - 0.05, 0.0, bar[2] + 0.1), 0.0, close)
+        # Each phase's exit test contradicts the entry tests of the phases that lead back to
+        # it, so a state moves through each phase at most once; a cycle is a bug to report.
+        raise RuntimeError(f"DrawerExpert: the phases cycle in one state (at phase {ph})")
