@@ -145,6 +145,12 @@ class MoRIConfig:
     policy's own successes always count); all, every pair. A person's correction that the
     critic rates below what BC would do there is a hand that answers the scene worse than
     the demonstrations' controller, and eq. 1 would average the two."""
+    bc_min_correction: float = 0.0
+    """A person's correction whose arm action has no component of at least this (normalised
+    units; the hand still on the device while a button is down, waiting on the fingers) is
+    left out of BC's loss (eq. 1); the DBC still imitates its button, the critic still learns
+    from it. A person stops to watch the fingers close where the demonstrations close on the
+    move, and a BC expert fit to both stalls there. 0: every correction is imitated."""
     algorithm: str = "mori"
     """mori: this agent; conrft: the ConRFT baseline (:mod:`mori.policies.conrft`), which
     reads the fields above that the two share (networks' widths, critic, optimiser,
@@ -208,6 +214,10 @@ class MoRIConfig:
             )
         if self.bc_q_filter != "none" and self.algorithm != "mori":
             raise ConfigError(f"bc_q_filter is read by the MoRI agent, not {self.algorithm}")
+        if not 0.0 <= self.bc_min_correction <= 1.0:
+            raise ConfigError("bc_min_correction must be in [0, 1] (normalised action units)")
+        if self.bc_min_correction > 0 and self.algorithm != "mori":
+            raise ConfigError(f"bc_min_correction is read by the MoRI agent, not {self.algorithm}")
 
 
 @flax.struct.dataclass
@@ -367,6 +377,13 @@ class MoRIAgent(ActorCritic):
         if cfg.bc_q_filter != "none":
             keep, metrics["bc_q_kept"] = self._q_filter(state.params, batch, feat_all, feat)
             mask = mask * keep
+        if cfg.bc_min_correction > 0:
+            if batch.corrected is None:
+                raise ConfigError("bc_min_correction needs the batch's Batch.corrected")
+            moving = jnp.max(jnp.abs(batch.bc_target), axis=-1) >= cfg.bc_min_correction
+            still = (batch.corrected > 0) & ~moving
+            mask = mask * jnp.where(still, 0.0, 1.0)
+            metrics["bc_still_share"] = jnp.mean(still)
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)

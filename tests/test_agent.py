@@ -413,3 +413,37 @@ def test_q_filter_is_checked():
     state = agent.init(jax.random.PRNGKey(0))
     with pytest.raises(ConfigError, match="corrected"):
         agent._bc_step(state, _batch(1), _batch(1).obs)
+
+
+def test_a_persons_still_corrections_are_not_imitated_by_bc_but_their_buttons_are():
+    """bc_min_correction: a correction whose arm label has no component of at least the bound
+    (the hand still, a button down) counts for nothing in eq. 1, the same BC step as without
+    those rows; a still pair that is no correction (a demonstration) still counts; the DBC
+    gripper and the critic learn from every row as before."""
+    small = dict(hidden=(32, 32), gate_hidden=(16, 16))
+    plain = MoRIAgent(OBS, ACT, MoRIConfig(**small))
+    skipping = MoRIAgent(OBS, ACT, MoRIConfig(**small, bc_min_correction=0.05))
+    state = plain.init(jax.random.PRNGKey(3))
+    batch = _batch(40)
+    action = np.asarray(batch.action).copy()
+    action[:8] *= 0.04  # rows 0-7 still, the even ones corrections
+    corrected = (np.arange(B) % 2 == 0).astype(np.float32)
+    batch = batch.replace(action=jnp.asarray(action), corrected=jnp.asarray(corrected))
+    feat = batch.obs
+    dropped = (np.arange(B) < 8) & (corrected > 0)
+    new, out = jax.jit(skipping._bc_step)(state, batch, feat)
+    keep = np.flatnonzero(~dropped)
+    want, _ = jax.jit(plain._bc_step)(state, _rows(batch, keep), feat[keep])
+    for a, b in zip(
+        jax.tree.leaves(new.params["bc"]), jax.tree.leaves(want.params["bc"]), strict=True
+    ):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    assert float(out.metrics["bc_still_share"]) == pytest.approx(dropped.mean())
+    # A whole Stage II update: BC differs, the gripper and the critic do not.
+    a, _ = skipping.online_update(state, batch, _batch(41))
+    b, _ = plain.online_update(state, batch, _batch(41))
+    assert not _same(a.params["bc"], b.params["bc"])
+    assert _same(a.params["gripper"], b.params["gripper"])
+    assert _same(a.params["critic"], b.params["critic"])
+    with pytest.raises(ConfigError, match="bc_min_correction"):
+        MoRIConfig(bc_min_correction=1.5)
