@@ -21,7 +21,7 @@ from mori.hil.human_model import (
     lognormal_latency,
 )
 from mori.hil.intervention import InterventionConfig, twist_to_action
-from mori.hil.sim_human import SimulatedHumanConfig, action_message
+from mori.hil.sim_human import HandAgreement, SimulatedHumanConfig, action_message
 from mori.pipeline import config as run_config
 from mori.tasks.base import ACTION_TRANSLATION, R_DOWN, Aim, SimView
 
@@ -263,3 +263,27 @@ def test_a_teleoperating_person_lifts_only_what_the_fingers_have_closed_on():
         assert len(moving) >= 5  # they closed on the handle and the block, opened between
         pushed = [k for k in moving if k + 2 < len(moves) and moves[k + 2] > 0]
         assert not pushed, f"pushed while the fingers moved: steps {pushed}"
+        # What a learner imitating this person is taught, against the demonstrations: the
+        # hand heads where the expert does, slower (a proportional hand against the expert's
+        # full steps), and stands still while the fingers close on the block (phase 4), where
+        # the expert presses on down.
+        agree = human.stats()["hand_vs_expert"]
+        approach, grasp = agree["3"], agree["4"]
+        assert approach["cosine"] > 0.4  # toward the expert's aim, with its delay and noise
+        assert approach["hand_speed"] < 0.75 * approach["expert_speed"]
+        assert grasp["still"] > 0.5 and grasp["expert_speed"] > 0.2
+        assert sum(row["steps"] for row in agree.values()) == human.steps_driven
+
+
+def test_the_hands_agreement_with_the_expert_is_averaged_by_phase():
+    agree = HandAgreement()
+    expert = np.array([1.0, 0.0, 0.0, 0, 0, 0, -1.0])
+    agree.add(3, np.array([0.5, 0.5, 0.0, 0, 0, 0, 0.0]), expert)  # 45 degrees off, holds
+    agree.add(3, np.array([0.0, 0.0, 0.0, 0, 0, 0, -1.0]), expert)  # still, closes
+    agree.add(5, expert, expert)
+    out = agree.summary()
+    assert out["3"] == pytest.approx(
+        {"steps": 2, "still": 0.5, "hand_speed": 0.25, "expert_speed": 1.0,
+         "cosine": math.sqrt(0.5), "gripper_agrees": 0.5}
+    )  # fmt: skip
+    assert out["5"]["cosine"] == pytest.approx(1.0) and out["5"]["gripper_agrees"] == 1.0

@@ -161,6 +161,46 @@ def step_seconds(env) -> float:
     return ticks * driver.dt if ticks and driver is not None else 0.1
 
 
+STILL = 0.05
+"""An action with no arm component this large leaves the arm still (normalised units)."""
+
+
+class HandAgreement:
+    """How the person's driven actions compare with the scripted expert's in the same states,
+    by the expert's phase: what a learner that imitates the person is taught against what the
+    demonstrations teach. Per phase: steps driven, the share with the arm still, the mean
+    largest translation component of the hand's and the expert's action, their mean cosine
+    (where both translate) and the share in the same gripper mode."""
+
+    FIELDS = ("steps", "still", "hand_speed", "expert_speed", "cosine", "gripper_agrees")
+
+    def __init__(self) -> None:
+        self._sums: dict[int, np.ndarray] = {}
+        self._cos_n: dict[int, int] = {}
+
+    def add(self, phase: int, hand: np.ndarray, expert: np.ndarray) -> None:
+        h, e = np.asarray(hand, float), np.asarray(expert, float)
+        sums = self._sums.setdefault(phase, np.zeros(len(self.FIELDS)))
+        norms = np.linalg.norm(h[:3]) * np.linalg.norm(e[:3])
+        cos = float(h[:3] @ e[:3]) / norms if norms > 1e-12 else 0.0
+        self._cos_n[phase] = self._cos_n.get(phase, 0) + int(norms > 1e-12)
+        same_mode = command_to_mode(h[6]) == command_to_mode(e[6])
+        still = np.max(np.abs(h[:6])) < STILL
+        sums += (1.0, still, np.max(np.abs(h[:3])), np.max(np.abs(e[:3])), cos, same_mode)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for phase in sorted(self._sums):
+            sums, n = self._sums[phase], self._sums[phase][0]
+            row = {"steps": int(n)}
+            for k, v in zip(self.FIELDS[1:], sums[1:], strict=True):
+                row[k] = float(v / (self._cos_n[phase] if k == "cosine" else n))
+            if not self._cos_n[phase]:
+                row["cosine"] = None
+            out[str(phase)] = row
+        return out
+
+
 class SimulatedHuman:
     """Decides, per step, whether to intervene, and publishes the spacemouse stream."""
 
@@ -193,6 +233,8 @@ class SimulatedHuman:
         phases, or one with an early release), given up after ``max_takeover_steps`` with no
         phase advanced, or the hand held still long enough for the intervention to end."""
         self.steps_driven = 0
+        self.hand_agreement = HandAgreement()
+        """The driven steps' actions against the expert's, by its phase."""
         self.episodes = -1
         self.session_steps = 0
         """Steps watched over the person's lifetime (the session's time on duty)."""
@@ -401,9 +443,12 @@ class SimulatedHuman:
     def _drive(self, view, expert, expert_action: np.ndarray, hold: bool = False) -> np.ndarray:
         """The hand's action toward the expert's aim (``hold``: the hand still, the gripper
         as ``expert_action`` wants it)."""
+        phase = getattr(expert, "phase", 0)
         if self.behaviour.replay_expert:
+            self.hand_agreement.add(phase, expert_action, expert_action)
             return expert_action
         action = self._hand.command(view, expert.aim, expert_action, hold=hold)
+        self.hand_agreement.add(phase, action, expert_action)
         resting = np.all(np.abs(action[:6]) <= self.intervention.deadband) and action[6] == 0
         self._idle_steps = self._idle_steps + 1 if resting else 0
         return action
@@ -425,6 +470,7 @@ class SimulatedHuman:
             "declined": self.declined,
             "releases": dict(self.releases),
             "steps_driven": self.steps_driven,
+            "hand_vs_expert": self.hand_agreement.summary(),
             "steps_watched": self.session_steps,
             "latency_s": {
                 "mean": float(lat.mean()) if lat.size else None,

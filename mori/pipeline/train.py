@@ -775,6 +775,7 @@ def assist_run(
         "releases": ends,
         "recovered_share": (ends["recovered"] + ends["early"]) / n_ends if n_ends else None,
         "behaviour": dataclasses.asdict(config.human.person),
+        "hand_vs_expert": stats["hand_vs_expert"],
         "per_episode": rows,
     }
 
