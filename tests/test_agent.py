@@ -366,6 +366,22 @@ def _rows(batch: Batch, rows: np.ndarray) -> Batch:
     return jax.tree.map(lambda x: x[rows], batch)
 
 
+def _bc_step_as_if_dropped(agent, plain, state, batch, dropped: np.ndarray) -> dict:
+    """``agent``'s BC step equals ``plain``'s on the batch without the ``dropped`` rows (a row
+    of weight 0 in eq. 1 is a row that is not there); the step's metrics."""
+    feat = batch.obs
+    new, out = jax.jit(agent._bc_step)(state, batch, feat)
+    keep = np.flatnonzero(~dropped)
+    want, _ = jax.jit(plain._bc_step)(state, _rows(batch, keep), feat[keep])
+    for a, b in zip(
+        jax.tree.leaves(new.params["bc"]), jax.tree.leaves(want.params["bc"]), strict=True
+    ):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+    unfiltered, _ = jax.jit(plain._bc_step)(state, batch, feat)
+    assert not _same(unfiltered.params["bc"], new.params["bc"])
+    return out.metrics
+
+
 @pytest.mark.parametrize("mode", ["corrections", "all"])
 def test_q_filter_imitates_only_the_labels_the_critic_prefers(mode):
     """bc_q_filter (Nair et al., 2018): a filtered pair whose label the clipped double-Q values
@@ -391,17 +407,9 @@ def test_q_filter_imitates_only_the_labels_the_critic_prefers(mode):
     if mode == "corrections":
         assert (worse & ~corrected).any()  # an uncorrected pair the filter had to keep
 
-    new, out = jax.jit(filtered._bc_step)(state, batch, feat)
-    keep = np.flatnonzero(~dropped)
-    want, _ = jax.jit(plain._bc_step)(state, _rows(batch, keep), feat[keep])
-    for a, b in zip(
-        jax.tree.leaves(new.params["bc"]), jax.tree.leaves(want.params["bc"]), strict=True
-    ):
-        np.testing.assert_allclose(a, b, atol=2e-6)
-    unfiltered, _ = jax.jit(plain._bc_step)(state, batch, feat)
-    assert not _same(unfiltered.params["bc"], new.params["bc"])
+    metrics = _bc_step_as_if_dropped(filtered, plain, state, batch, dropped)
     total = corrected.sum() if mode == "corrections" else B
-    assert float(out.metrics["bc_q_kept"]) == pytest.approx(1 - dropped.sum() / total)
+    assert float(metrics["bc_q_kept"]) == pytest.approx(1 - dropped.sum() / total)
 
 
 def test_q_filter_is_checked():
@@ -429,16 +437,9 @@ def test_a_persons_still_corrections_are_not_imitated_by_bc_but_their_buttons_ar
     action[:8] *= 0.04  # rows 0-7 still, the even ones corrections
     corrected = (np.arange(B) % 2 == 0).astype(np.float32)
     batch = batch.replace(action=jnp.asarray(action), corrected=jnp.asarray(corrected))
-    feat = batch.obs
     dropped = (np.arange(B) < 8) & (corrected > 0)
-    new, out = jax.jit(skipping._bc_step)(state, batch, feat)
-    keep = np.flatnonzero(~dropped)
-    want, _ = jax.jit(plain._bc_step)(state, _rows(batch, keep), feat[keep])
-    for a, b in zip(
-        jax.tree.leaves(new.params["bc"]), jax.tree.leaves(want.params["bc"]), strict=True
-    ):
-        np.testing.assert_allclose(a, b, atol=2e-6)
-    assert float(out.metrics["bc_still_share"]) == pytest.approx(dropped.mean())
+    metrics = _bc_step_as_if_dropped(skipping, plain, state, batch, dropped)
+    assert float(metrics["bc_still_share"]) == pytest.approx(dropped.mean())
     # A whole Stage II update: BC differs, the gripper and the critic do not.
     a, _ = skipping.online_update(state, batch, _batch(41))
     b, _ = plain.online_update(state, batch, _batch(41))
