@@ -53,7 +53,7 @@ class Batch:
     (required by the BC step)."""
     corrected: jax.Array | None = None
     """(B,) 1.0 where the transition is a person's correction, 0.0 elsewhere (read by the BC
-    step's Q-filter of corrections)."""
+    step where it treats corrections apart: ``bc_q_filter``, ``bc_min_correction``)."""
 
     @property
     def bc_target(self) -> jax.Array:
