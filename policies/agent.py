@@ -373,25 +373,20 @@ class MoRIAgent(ActorCritic):
             raise ConfigError("the BC step needs the batch's transition ids (Batch.uid)")
         mask = bootstrap_mask(batch.uid, cfg.bc_heads, cfg.bc_bootstrap)
         feat_all, feat = feat, self._imitation_view(feat)
-        metrics = {}
-        if cfg.bc_q_filter != "none":
-            keep, metrics["bc_q_kept"] = self._q_filter(state.params, batch, feat_all, feat)
-            mask = mask * keep
-        if cfg.bc_min_correction > 0:
-            if batch.corrected is None:
-                raise ConfigError("bc_min_correction needs the batch's Batch.corrected")
-            moving = jnp.max(jnp.abs(batch.bc_target), axis=-1) >= cfg.bc_min_correction
-            still = (batch.corrected > 0) & ~moving
-            mask = mask * jnp.where(still, 0.0, 1.0)
-            metrics["bc_still_share"] = jnp.mean(still)
 
         def loss_fn(bc_params):
             heads = self.bc.apply({"params": bc_params}, feat)
-            return losses.bc_loss(heads, batch.bc_target, mask), heads
+            # The options' weights judge BC's action before this step: the same forward pass.
+            bc_action = jax.lax.stop_gradient(jnp.mean(heads, axis=0))
+            weight, parts = self._imitation_weights(state.params, batch, feat_all, bc_action)
+            pairs = mask if weight is None else mask * weight
+            return losses.bc_loss(heads, batch.bc_target, pairs), (heads, parts)
 
-        (loss, heads), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["bc"])
+        (loss, (heads, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params["bc"]
+        )
         state = self._apply(state, "bc", grads)
-        metrics["bc_loss"] = loss
+        metrics = {**metrics, "bc_loss": loss}
         log_var = None
         if self.predictive:  # the squared error of the executed (mean) action, per dimension
             error = jnp.mean((jnp.mean(heads, axis=0) - batch.bc_target) ** 2, axis=-1)
@@ -408,24 +403,40 @@ class MoRIAgent(ActorCritic):
         # sigma_bc before this step, from the forward passes above, for the gate to reuse.
         return state, BCStep(metrics, self._sigma_bc(heads, log_var))
 
-    def _q_filter(self, params, batch: Batch, feat, feat_il) -> tuple[jax.Array, jax.Array]:
-        """(B,) weights of the batch's pairs in eq. 1 under :attr:`MoRIConfig.bc_q_filter`,
-        and the share of the filtered pairs kept. The critic reads ``feat``, BC ``feat_il``."""
-        both = jnp.stack(
-            [batch.bc_target, jnp.mean(self.bc.apply({"params": params["bc"]}, feat_il), axis=0)]
-        )
-        critic = self.critic.apply(
-            {"params": params["critic"]}, jnp.broadcast_to(feat, (2, *feat.shape)), both
-        )
-        q = jnp.min(critic, axis=0)  # clipped double-Q of the label, of BC's action
-        better = losses.q_filter(q[0], q[1])
-        if self.config.bc_q_filter == "all":
-            return better, jnp.mean(better)
-        if batch.corrected is None:
-            raise ConfigError("bc_q_filter = corrections needs the batch's Batch.corrected")
-        filtered = batch.corrected > 0
-        kept = jnp.sum(jnp.where(filtered, better, 0.0)) / jnp.maximum(jnp.sum(filtered), 1)
-        return jnp.where(filtered, better, 1.0), kept
+    def _imitation_weights(
+        self, params, batch: Batch, feat, bc_action
+    ) -> tuple[jax.Array | None, dict[str, jax.Array]]:
+        """(B,) weights of the batch's pairs in eq. 1 under :attr:`MoRIConfig.bc_q_filter` and
+        :attr:`MoRIConfig.bc_min_correction` (None with both off), and what each left out.
+        The critic reads ``feat``; ``bc_action`` is the BC expert's action on the batch."""
+        cfg = self.config
+        if cfg.bc_q_filter == "none" and cfg.bc_min_correction == 0:
+            return None, {}
+        by_corrections = cfg.bc_q_filter == "corrections" or cfg.bc_min_correction > 0
+        if by_corrections and batch.corrected is None:
+            raise ConfigError(
+                "bc_q_filter = corrections and bc_min_correction need the batch's Batch.corrected"
+            )
+        weight, metrics = jnp.ones(batch.bc_target.shape[0]), {}
+        if cfg.bc_q_filter != "none":
+            critic = self.critic.apply(
+                {"params": params["critic"]},
+                jnp.broadcast_to(feat, (2, *feat.shape)),
+                jnp.stack([batch.bc_target, bc_action]),
+            )
+            q = jnp.min(critic, axis=0)  # clipped double-Q of the label, of BC's action
+            better = losses.q_filter(q[0], q[1])
+            every = jnp.ones_like(better, bool)
+            filtered = batch.corrected > 0 if cfg.bc_q_filter == "corrections" else every
+            weight = jnp.where(filtered, better, weight)
+            kept = jnp.sum(jnp.where(filtered, better, 0.0)) / jnp.maximum(jnp.sum(filtered), 1)
+            metrics["bc_q_kept"] = kept
+        if cfg.bc_min_correction > 0:
+            moving = jnp.max(jnp.abs(batch.bc_target), axis=-1) >= cfg.bc_min_correction
+            still = (batch.corrected > 0) & ~moving
+            weight = jnp.where(still, 0.0, weight)
+            metrics["bc_still_share"] = jnp.mean(still)
+        return weight, metrics
 
     def _dbc_step(self, state: AgentState, batch: Batch, feat) -> tuple[AgentState, dict]:
         weight = None

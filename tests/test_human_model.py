@@ -276,7 +276,7 @@ def test_a_teleoperating_person_lifts_only_what_the_fingers_have_closed_on():
 
 
 def test_the_hands_agreement_with_the_expert_is_averaged_by_phase():
-    agree = HandAgreement()
+    agree = HandAgreement(deadband=0.05)
     expert = np.array([1.0, 0.0, 0.0, 0, 0, 0, -1.0])
     agree.add(3, np.array([0.5, 0.5, 0.0, 0, 0, 0, 0.0]), expert)  # 45 degrees off, holds
     agree.add(3, np.array([0.0, 0.0, 0.0, 0, 0, 0, -1.0]), expert)  # still, closes

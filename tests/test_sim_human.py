@@ -167,8 +167,11 @@ def test_the_simulated_human_rescues_an_idle_policy_and_its_steps_become_demonst
             buffers.demo.action[: len(marked)], [t.action for t in marked]
         )
         assert receiver.counters["accepted"] == len(episode) and receiver.counters["late"] == 0
-        # The oracle's hand is the expert's: in every phase it drove, the same action.
-        for row in human.stats()["hand_vs_expert"].values():
+        # Every step the person drove is compared (the oracle's hand is the expert's, so in
+        # every phase the same action).
+        agreement = human.stats()["hand_vs_expert"]
+        assert sum(row["steps"] for row in agreement.values()) == human.steps_driven > 0
+        for row in agreement.values():
             assert row["hand_speed"] == row["expert_speed"] and row["gripper_agrees"] == 1.0
             assert row["cosine"] is None or row["cosine"] == pytest.approx(1.0)
 

@@ -161,20 +161,19 @@ def step_seconds(env) -> float:
     return ticks * driver.dt if ticks and driver is not None else 0.1
 
 
-STILL = 0.05
-"""An action with no arm component this large leaves the arm still (normalised units)."""
-
-
 class HandAgreement:
     """How the person's driven actions compare with the scripted expert's in the same states,
     by the expert's phase: what a learner that imitates the person is taught against what the
     demonstrations teach. Per phase: steps driven, the share with the arm still, the mean
     largest translation component of the hand's and the expert's action, their mean cosine
-    (where both translate) and the share in the same gripper mode."""
+    (where both translate) and the share in the same gripper mode. The arm is still where no
+    arm component passes the device's ``deadband`` (what the intervention switch reads as a
+    hand at rest)."""
 
     FIELDS = ("steps", "still", "hand_speed", "expert_speed", "cosine", "gripper_agrees")
 
-    def __init__(self) -> None:
+    def __init__(self, deadband: float) -> None:
+        self.deadband = deadband
         self._sums: dict[int, np.ndarray] = {}
         self._cos_n: dict[int, int] = {}
 
@@ -185,7 +184,7 @@ class HandAgreement:
         cos = float(h[:3] @ e[:3]) / norms if norms > 1e-12 else 0.0
         self._cos_n[phase] = self._cos_n.get(phase, 0) + int(norms > 1e-12)
         same_mode = command_to_mode(h[6]) == command_to_mode(e[6])
-        still = np.max(np.abs(h[:6])) < STILL
+        still = np.max(np.abs(h[:6])) <= self.deadband
         sums += (1.0, still, np.max(np.abs(h[:3])), np.max(np.abs(e[:3])), cos, same_mode)
 
     def summary(self) -> dict[str, dict[str, float]]:
@@ -194,9 +193,9 @@ class HandAgreement:
             sums, n = self._sums[phase], self._sums[phase][0]
             row = {"steps": int(n)}
             for k, v in zip(self.FIELDS[1:], sums[1:], strict=True):
-                row[k] = float(v / (self._cos_n[phase] if k == "cosine" else n))
-            if not self._cos_n[phase]:
-                row["cosine"] = None
+                row[k] = float(v / n)
+            cos_n = self._cos_n[phase]
+            row["cosine"] = float(sums[self.FIELDS.index("cosine")] / cos_n) if cos_n else None
             out[str(phase)] = row
         return out
 
@@ -233,7 +232,7 @@ class SimulatedHuman:
         phases, or one with an early release), given up after ``max_takeover_steps`` with no
         phase advanced, or the hand held still long enough for the intervention to end."""
         self.steps_driven = 0
-        self.hand_agreement = HandAgreement()
+        self.hand_agreement = HandAgreement(intervention.deadband)
         """The driven steps' actions against the expert's, by its phase."""
         self.episodes = -1
         self.session_steps = 0
