@@ -1,5 +1,6 @@
 """Spacemouse interventions over two real Zenoh sessions on loopback."""
 
+import dataclasses
 import socket
 import struct
 import threading
@@ -7,9 +8,11 @@ import time
 
 import numpy as np
 import pytest
+from pointmass import PointMassGrasp
 
 from mori.drivers.spacemouse import HidSpacemouse
 from mori.envs.fr3_env import Fr3Env
+from mori.errors import ConfigError
 from mori.hil.intervention import (
     InterventionConfig,
     InterventionSwitch,
@@ -203,6 +206,42 @@ def test_one_message_with_a_huge_sequence_number_cannot_lock_the_person_out(link
     time.sleep(0.06)
     assert receiver.accept(SpacemouseMsg((0.0,) * 6, 0, 42, 1, time.time()).encode()) is not None
     attacker.undeclare()
+
+
+def test_the_steps_a_person_drives_lengthen_the_episode_by_at_most_the_allowance(link):
+    """The task's limit counts the policy's steps; a person's steps add one each, up to
+    ``person_time_steps``; an autonomous (evaluation) episode keeps the task's limit."""
+    link.receiver.config = dataclasses.replace(link.receiver.config, person_time_steps=3)
+    task = make_task("drawer")
+    task.max_steps = 4
+    env = InterventionWrapper(Fr3Env(task), link.receiver)
+    policy = np.zeros(7, np.float32)
+
+    def episode(person_from: int | None) -> tuple[int, list[bool]]:
+        env.reset(seed=0)
+        driven = []
+        for step in range(1, 20):
+            pushing = person_from is not None and step >= person_from
+            link.receiver.poll(until=link.send((0.2 * pushing, 0, 0, 0, 0, 0)))
+            _, _, terminated, truncated, info = env.step(policy)
+            driven.append(info["intervened"])
+            if terminated or truncated:
+                assert info["end"] == "time_limit"
+                return step, driven
+        raise AssertionError("no time limit")
+
+    try:
+        assert episode(None) == (4, [False] * 4)
+        # The person drives from the 2nd step on: 3 extra steps are all there is.
+        assert episode(2) == (7, [False] + [True] * 6)
+        # The person comes at the last step the task allows: their steps go on to the limit.
+        assert episode(4) == (7, [False] * 3 + [True] * 4)
+        env.enabled = False  # evaluation: nobody intervenes, the task's limit
+        assert episode(2) == (4, [False] * 4)
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match="extra_steps"):
+        InterventionWrapper(PointMassGrasp(), link.receiver)
 
 
 def test_the_receiver_remembers_a_bounded_number_of_sources(link):

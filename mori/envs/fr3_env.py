@@ -196,6 +196,9 @@ class Fr3Env(gym.Env):
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
+        self.extra_steps = 0
+        """Steps this episode may run past the task's limit (a person's time, set by
+        :class:`mori.hil.intervention.InterventionWrapper`); 0 again at every reset."""
         self._gripper_target = GRIPPER_OPEN_WIDTH
         box = self.controller.config.workspace
         self._reflex_dq_max = fr3.DQ_MAX * REFLEX_VELOCITY_FACTOR
@@ -218,7 +221,7 @@ class Fr3Env(gym.Env):
         state = drv.read()
         self.controller.reset(state.q, state.dq, state.time)
         self._run_ticks(self.settle_ticks)
-        self._steps = 0
+        self._steps = self.extra_steps = 0
         return self._observation(), {"is_success": False, "end": None, "detector_success": False}
 
     def step(self, action):
@@ -242,7 +245,7 @@ class Fr3Env(gym.Env):
         obs = self._observation()
         success = detector if self.success_classifier is None else self.success_classifier(obs)
         reward, terminated, truncated, info = step_outcome(
-            obs, success, detector, safety, self._steps, self.task.max_steps
+            obs, success, detector, safety, self._steps, self.task.max_steps + self.extra_steps
         )
         info["stage"] = self.task.stage(view, detector)  # how far it is: the failure probe
         if reflex is not None:

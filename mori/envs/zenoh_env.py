@@ -102,6 +102,9 @@ class ZenohFr3Env(gym.Env):
         self.observation_space = observation_space(task)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self._steps = 0
+        self.extra_steps = 0
+        """Steps this episode may run past the task's limit (a person's time, set by
+        :class:`mori.hil.intervention.InterventionWrapper`); 0 again at every reset."""
         self._gripper_target: float | None = None
         self.reflexes: dict[str, int] = {}
         self.reenabled = 0
@@ -136,7 +139,7 @@ class ZenohFr3Env(gym.Env):
         state = self._wait_until(t0 + self.settle_s)
         p, R = self._measured_pose(state)
         self.targets.reset(p, R)
-        self._steps = 0
+        self._steps = self.extra_steps = 0
         return self._observation(), {"is_success": False, "end": None, "detector_success": False}
 
     def step(self, action):
@@ -163,7 +166,7 @@ class ZenohFr3Env(gym.Env):
         success = bool(self.arm.scene.success)
         fault = MODES[state.mode] == "fault"
         reward, terminated, truncated, info = step_outcome(
-            obs, success, success, fault, self._steps, self.task.max_steps
+            obs, success, success, fault, self._steps, self.task.max_steps + self.extra_steps
         )
         if fault:
             info["reflex"] = "fault"

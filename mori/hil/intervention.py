@@ -58,8 +58,17 @@ class InterventionConfig:
     translation_gain: float = 1.0
     """Action units per unit of twist (1 = full deflection commands the largest step)."""
     rotation_gain: float = 1.0
+    person_time_steps: int = 0
+    """Each step a person drives lengthens the episode's step limit by one, by at most this
+    many steps (0: the person's steps count against the limit as the policy's do). The limits
+    were set for the scripted expert; a person through the device takes 1.6-2.6x its steps
+    (docs/interventions.md, "Can the person do the task at all?") and runs out of time
+    finishing what the policy left. Evaluation is autonomous, so it keeps the task's limit.
+    Needs an environment with an ``extra_steps`` attribute (both FR3 environments)."""
 
     def __post_init__(self) -> None:
+        if self.person_time_steps < 0:
+            raise ConfigError(f"person_time_steps must be >= 0, got {self.person_time_steps}")
         if not 0.0 <= self.deadband < 1.0:
             raise ConfigError(f"deadband must be in [0, 1), got {self.deadband}")
         if self.hold_s < 0 or self.stream_timeout_s <= 0:
@@ -265,6 +274,11 @@ class InterventionWrapper(gym.Wrapper):
         self.enabled = True
         """False: nobody may intervene (autonomous evaluation); the channel is not read."""
         self._step = 0
+        if receiver.config.person_time_steps and not hasattr(env.unwrapped, "extra_steps"):
+            raise ConfigError(
+                f"intervention.person_time_steps needs an environment whose step limit can be "
+                f"lengthened (an extra_steps attribute); {type(env.unwrapped).__name__} has none"
+            )
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -286,6 +300,10 @@ class InterventionWrapper(gym.Wrapper):
             if event == "start" and getattr(self.human, "last_reason", ""):
                 event = f"start:{self.human.last_reason}"  # a simulated person says why
         executed = proposal if human_action is None else human_action.astype(np.float32)
+        allowance = self.receiver.config.person_time_steps
+        if human_action is not None and allowance:
+            base = self.env.unwrapped
+            base.extra_steps = min(allowance, base.extra_steps + 1)  # before the limit is judged
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info["intervened"] = human_action is not None
         info["human_input"] = human_action is not None and self.switch.input
