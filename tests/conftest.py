@@ -28,9 +28,18 @@ def pytest_configure(config) -> None:
         os.environ["MORI_TEST_LOCK_DIR"] = tempfile.mkdtemp(prefix="mori-test-locks-")
     if "MORI_TEST_JAX_CACHE" not in os.environ:
         os.environ["MORI_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="mori-jax-cache-")
+    # The same cache for the processes the tests start (trainers, actors, learners, nodes):
+    # JAX reads these variables at import.
+    cache = {
+        "JAX_COMPILATION_CACHE_DIR": os.environ["MORI_TEST_JAX_CACHE"],
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }
+    if os.environ.get("MORI_TEST_SUBPROCESS_CACHE", "1") == "1":
+        os.environ.update(cache)
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", os.environ["MORI_TEST_JAX_CACHE"])
+    jax.config.update("jax_compilation_cache_dir", cache["JAX_COMPILATION_CACHE_DIR"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

@@ -6,18 +6,18 @@ import pytest
 from pointmass import PointMassGrasp, demonstrations
 
 from mori.learning.checkpoint import latest_checkpoint
-from mori.learning.learner import LearnerConfig, MoRILearner
+from mori.learning.learner import LearnerConfig, MoRILearner, scan_lengths
 from mori.policies.agent import MoRIConfig
 
 SMALL = MoRIConfig(hidden=(64, 64), gate_hidden=(32, 32), discount=0.95)
 
 
-def _learner(seed=0, offline_iterations=1000) -> MoRILearner:
+def _learner(seed=0, offline_iterations=1000, update_every=20) -> MoRILearner:
     cfg = LearnerConfig(
         agent=SMALL,
         batch_size=128,
         offline_iterations=offline_iterations,
-        update_every=20,
+        update_every=update_every,
         seed=seed,
     )
     learner = MoRILearner(PointMassGrasp(), cfg)
@@ -57,6 +57,30 @@ def test_resume_is_exact(tmp_path):
     for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     np.testing.assert_array_equal(a.buffers.replay.obs, b.buffers.replay.obs)
+
+
+def test_any_count_of_updates_compiles_a_few_scans_and_makes_the_same_updates():
+    """``update(n)`` runs n updates as scans of a few fixed lengths (each compiles once): the
+    same updates, in the same order, as one at a time over the same batches."""
+    assert scan_lengths(37, 20) == [20, 16, 1] and scan_lengths(7, 20) == [4, 2, 1]
+    assert all(sum(scan_lengths(n, 20)) == n for n in range(200))
+    a, b = (_learner(seed=5, offline_iterations=10, update_every=4) for _ in range(2))
+    for learner in (a, b):
+        learner.pretrain()
+        learner.finetune(30)  # a replay buffer to sample from
+    assert a.scan_chunk == 4
+    a.update(7)  # scans of 4, 2 and 1
+    bc, rl = b._stacked(b.buffers.sample_bc, 7), b._stacked(b.buffers.sample_rl, 7)
+    for i in range(7):
+        one = jax.tree.map(lambda x, i=i: x[i : i + 1], (bc, rl))
+        b.state, _ = b.agent.online_scan(b.state, *one)
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    compiled = a.agent.online_scan._cache_size()
+    assert compiled == 3  # the lengths 4, 2 and 1
+    for n in range(1, 13):
+        a.update(n)
+    assert a.agent.online_scan._cache_size() == compiled
 
 
 def test_a_crash_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypatch):

@@ -30,7 +30,7 @@ class BackgroundUpdates:
     def __init__(self, learner: MoRILearner) -> None:
         self.learner = learner
         cfg = learner.config
-        self.chunk = max(1, round(cfg.update_every * cfg.updates_per_step))
+        self.chunk = learner.scan_chunk
         """Updates per scan (the inline loop's, ``update_every`` steps' worth)."""
         self.max_lag = cfg.max_update_lag
         self._cond = threading.Condition()

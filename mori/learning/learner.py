@@ -52,6 +52,20 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
     return run_seed * 1_000_003 + episode
 
 
+def scan_lengths(n: int, chunk: int) -> list[int]:
+    """``n`` updates as scans of ``chunk`` and then powers of two below it, largest first.
+
+    A scan's length is part of its compiled shape: a learner asked for every count from 1 to
+    50 (the split learner's pending updates) would compile 50 programs, seconds each. These
+    lengths are at most ``log2(chunk) + 2`` programs for any ``n``."""
+    lengths = [chunk] * (n // chunk)
+    rest = n % chunk
+    while rest:
+        lengths.append(1 << (rest.bit_length() - 1))
+        rest -= lengths[-1]
+    return lengths
+
+
 SUCCESS_STEPS = ("assisted", "unassisted")
 """:attr:`LearnerSettings.success_steps`."""
 CORRECTIONS = ("imitate", "replay")
@@ -440,6 +454,8 @@ class MoRILearner:
         :func:`default_success` with the configured ``success_key``)."""
         self.env = env
         self.config = cfg = config or LearnerConfig()
+        self.scan_chunk = max(1, round(cfg.update_every * cfg.updates_per_step))
+        """Updates per scan: ``update_every`` steps' worth (see :func:`scan_lengths`)."""
         self.spaces = SpaceAdapter(
             env.observation_space,
             env.action_space,
@@ -613,13 +629,19 @@ class MoRILearner:
     # -- Stage II --
 
     def update(self, n: int) -> dict[str, float]:
-        """n Stage II updates (D_bc for BC, DBC and gate; D_rl for critic and actor)."""
+        """n Stage II updates (D_bc for BC, DBC and gate; D_rl for critic and actor), made in
+        scans of the few lengths :func:`scan_lengths` gives (each length compiles once)."""
         if n <= 0:
             return {}
         with self.buffer_lock:
             bc = self._stacked(self.buffers.sample_bc, n)
             rl = self._stacked(self.buffers.sample_rl, n)
-        self.state, metrics = self.agent.online_scan(self.state, bc, rl)
+        start = 0
+        for length in scan_lengths(n, self.scan_chunk):
+            end = start + length
+            bc_part, rl_part = jax.tree.map(lambda x, a=start, b=end: x[a:b], (bc, rl))
+            self.state, metrics = self.agent.online_scan(self.state, bc_part, rl_part)
+            start = end
         self.counters["updates"] += n
         # One transfer: converting field by field re-takes the GIL for each (an update thread
         # then waits a switch interval per metric behind the environment's thread).
