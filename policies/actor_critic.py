@@ -141,6 +141,10 @@ class ActorCritic:
         self.online_scan = jax.jit(self._scan(self._online_update))
         self.act = jax.jit(self._act, static_argnames=("deterministic",))
         self.act_and_split = jax.jit(self._act_and_split, static_argnames=("deterministic",))
+        # One program for the whole initialisation: run op by op, it compiled some 150 small
+        # ones (each layer's truncated normal, each broadcast), seconds at every start. The
+        # same random bits either way (checked in tests/test_agent.py).
+        self.init = jax.jit(self.init)
 
     # -- initialisation --
 

@@ -48,6 +48,12 @@ def _same(a, b) -> bool:
     )
 
 
+def test_the_compiled_initialisation_draws_the_bits_of_the_op_by_op_one(agent):
+    key = jax.random.PRNGKey(17)
+    op_by_op = type(agent).init(agent, key)  # the method itself, not the compiled program
+    assert _same(agent.init(key), op_by_op)
+
+
 def test_gate_step_moves_only_the_gate(agent):
     state = agent.init(jax.random.PRNGKey(0))
     feat = _batch(1).obs
