@@ -35,8 +35,14 @@ def pytest_configure(config) -> None:
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
     }
-    if os.environ.get("MORI_TEST_SUBPROCESS_CACHE", "1") == "1":
-        os.environ.update(cache)
+    os.environ.update(cache)
+    # XLA's backend unoptimised: the tests' networks are small and their programs many, so
+    # compiling is most of their cost, and LLVM's optimisation most of compiling (a tiny
+    # `mori train`: 20.4 s of compiles at the default level, 8.8 s at 0). The programs compute
+    # the same operations; only their speed differs, and no test times them.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
     import jax
 
     jax.config.update("jax_compilation_cache_dir", cache["JAX_COMPILATION_CACHE_DIR"])

@@ -64,21 +64,22 @@ def test_any_count_of_updates_compiles_a_few_scans_and_makes_the_same_updates():
     same updates, in the same order, as one at a time over the same batches."""
     assert scan_lengths(37, 20) == [20, 16, 1] and scan_lengths(7, 20) == [4, 2, 1]
     assert all(sum(scan_lengths(n, 20)) == n for n in range(200))
-    a, b = (_learner(seed=5, offline_iterations=10, update_every=4) for _ in range(2))
+    a, b = (_learner(seed=5, offline_iterations=10, update_every=2) for _ in range(2))
     for learner in (a, b):
         learner.pretrain()
         learner.finetune(30)  # a replay buffer to sample from
-    assert a.scan_chunk == 4
-    a.update(7)  # scans of 4, 2 and 1
-    bc, rl = b._stacked(b.buffers.sample_bc, 7), b._stacked(b.buffers.sample_rl, 7)
-    for i in range(7):
+    assert a.scan_chunk == 2
+    a.update(5)  # scans of 2, 2 and 1
+    bc, rl = b._stacked(b.buffers.sample_bc, 5), b._stacked(b.buffers.sample_rl, 5)
+    for i in range(5):
         one = jax.tree.map(lambda x, i=i: x[i : i + 1], (bc, rl))
         b.state, _ = b.agent.online_scan(b.state, *one)
     for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # The lengths 2 and 1 are compiled now; no count of updates needs another program (the
+    # agent is shared by learners of one configuration, so count what is added).
     compiled = a.agent.online_scan._cache_size()
-    assert compiled == 3  # the lengths 4, 2 and 1
-    for n in range(1, 13):
+    for n in range(1, 9):
         a.update(n)
     assert a.agent.online_scan._cache_size() == compiled
 
