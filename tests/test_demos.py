@@ -138,3 +138,39 @@ def test_a_bad_demonstration_file_is_an_error_that_names_it(tmp_path, change, me
         learner.add_demonstration_file(tmp_path / "noise.npz")
     learner.add_demonstration_file(good)  # the good one still loads
     assert len(learner.buffers.demo) == sum(len(e) for e in episodes)
+
+
+def test_a_persons_teleoperated_demonstration_is_what_the_arm_executed(tmp_path):
+    """``run.demonstrator = "person"``: the simulated operator drives whole drawer episodes
+    through the spacemouse channel; the stored actions, replayed open loop from the same
+    seed, do the task again (they are what was executed, not the idle policy beneath)."""
+    import dataclasses
+
+    from mori.envs.fr3_env import Fr3Env
+    from mori.learning.demos import load_demos
+    from mori.pipeline import config as run_config
+    from mori.pipeline.train import _record_demos
+    from mori.tasks import make_task
+
+    preset = run_config.load(run_config.preset_path("drawer"))
+    with pytest.raises(ConfigError, match="demo_execution_noise"):
+        dataclasses.replace(preset.run, demonstrator="person")
+    run = dataclasses.replace(
+        preset.run, demos=1, demonstrator="person", demo_execution_noise=0.0, seed=3
+    )
+    out = tmp_path / "demos.npz"
+    recorded = _record_demos(dataclasses.replace(preset, run=run), out)
+    _, (episode,) = load_demos(out)
+    actions = np.stack([s.action for s in episode])
+    assert len(episode) > 156  # the person is slower than the expert's 156 steps
+    assert np.any(np.abs(actions[:, :6]) > 0.1) and np.any(actions[:, 6] == -1.0)
+    assert not any(s.intervened for s in episode)  # a demonstration, not a correction
+    env = Fr3Env(make_task("drawer"))
+    try:
+        # the kept episode is the last attempt's: seeds run from the run's own
+        env.reset(seed=(episode_seed := 3 + recorded["attempts"] - 1))
+        for action in actions:
+            _, _, terminated, _, info = env.step(action)
+        assert terminated and info["is_success"], f"seed {episode_seed}"
+    finally:
+        env.close()

@@ -250,7 +250,9 @@ def record(
 
     ``make_policy(episode_seed)`` builds a fresh policy per episode (a scripted expert with its
     own state); otherwise ``policy(env, obs)`` is called every step. With ``execution_noise``
-    the disturbed action is executed and the policy's own action is stored. With
+    the disturbed action is executed and the policy's own action is stored. Where the
+    environment says a person drove a step (``info["intervened"]``, an intervention wrapper),
+    the action it executed is stored. With
     ``only_successes`` an episode is kept when its last ``info[success_key]`` is true; an
     environment that never reports that key is an error, not a recording that keeps nothing.
     ``on_episode()`` after each episode kept.
@@ -272,6 +274,10 @@ def record(
                 action if execution_noise is None else execution_noise(action, env.action_space)
             )
             nxt, reward, term, trunc, info = env.step(executed)
+            if info.get("intervened"):
+                # A person drove this step (a teleoperated demonstration): their action is
+                # the demonstration's, not the idle policy's beneath it.
+                action = np.asarray(info["executed_action"], np.float32)
             steps.append(
                 RawStep(
                     obs,

@@ -38,6 +38,10 @@ ENCODER_FILE = "encoder.msgpack"
 """A vision run's frame encoder, in its run folder."""
 
 
+DEMONSTRATORS = ("expert", "person")
+""":attr:`RunSection.demonstrator`."""
+
+
 @dataclass(frozen=True)
 class RunSection:
     task: str = "drawer"
@@ -48,7 +52,12 @@ class RunSection:
     arm: str = "sim"
     """sim: the in-process simulation; zenoh://HOST:PORT/NAME: an arm node (`mori node`)."""
     demos: int = 20
-    """Scripted demonstrations recorded into D_demo before Stage I."""
+    """Demonstrations recorded into D_demo before Stage I."""
+    demonstrator: str = "expert"
+    """Who records them: ``expert``, the task's scripted expert; ``person``, the simulated
+    person of ``[human]`` teleoperating whole episodes through the spacemouse channel (as the
+    paper's 20 demonstrations were a person's), so that D_demo holds the same hand as the
+    corrections Stage II adds to it. The noise settings below are the expert's."""
     demos_file: str = ""
     """A :mod:`mori.learning.demos` file to use as D_demo instead of recording scripted ones."""
     demo_noise: float = 0.0
@@ -99,6 +108,16 @@ class RunSection:
             raise ConfigError("run.encoder_episodes must be >= 2")
         if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
             raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
+        if self.demonstrator not in DEMONSTRATORS:
+            raise ConfigError(
+                f"run.demonstrator must be one of {', '.join(DEMONSTRATORS)}, "
+                f"got {self.demonstrator!r}"
+            )
+        if self.demonstrator == "person" and (self.demo_noise or self.demo_execution_noise):
+            raise ConfigError(
+                "run.demo_noise and run.demo_execution_noise disturb the scripted expert; "
+                "set them to 0 with run.demonstrator = 'person' (the person's hand has its own)"
+            )
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ConfigError("max_episode_steps must be >= 1 or none")
         if self.eval_episodes < 1 or self.final_eval_episodes < 1:

@@ -1,4 +1,5 @@
-"""Recording a task's scripted demonstrations (`mori demos record`, and a run's Stage I)."""
+"""Recording a task's demonstrations (`mori demos record`, and a run's Stage I): by its scripted
+expert, or by a simulated person teleoperating through the spacemouse channel."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from mori.envs.fr3_env import Fr3Env
+from mori.errors import ConfigError
 from mori.learning.demos import ExecutionNoise, record, save_demos
 from mori.tasks import make_task
 
@@ -50,6 +52,37 @@ def record_demos(
         )
     path = save_demos(out, episodes, env=env, name=f"mori/{task}")
     env.close()
+    return {
+        "out": str(path),
+        "episodes": len(episodes),
+        "attempts": attempts,
+        "transitions": sum(len(e) for e in episodes),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def record_teleoperated(env, n: int, out: Path, *, seed: int = 0, progress: bool = False) -> dict:
+    """``n`` successful demonstrations by the simulated person of ``env`` (an
+    :class:`~mori.hil.intervention.InterventionWrapper` with one) driving whole episodes
+    (``teleop``), the policy beneath idle: the actions stored are the ones the switch
+    executed, the person's through the dead-band and gains."""
+    person = getattr(env, "human", None)
+    if person is None:
+        raise ConfigError("teleoperated demonstrations need the simulated person (run.human)")
+    idle = np.zeros(env.action_space.shape, np.float32)
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    person.teleop = True
+    try:
+        with tqdm(total=n, desc="demonstrations (person)", unit="ep", disable=not progress) as bar:
+            episodes, attempts = record(
+                env, lambda e, obs: idle, n, seed=seed, on_episode=lambda: bar.update(1)
+            )
+    finally:
+        person.teleop = False
+    base = env.unwrapped
+    path = save_demos(out, episodes, env=base, name=f"mori/{base.task.name}")
     return {
         "out": str(path),
         "episodes": len(episodes),

@@ -455,9 +455,10 @@ def ensure_frame_encoder(
     return path
 
 
-def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> None:
-    """D_demo for a new run: ``run.demos_file`` if given, else the task's scripted expert in
-    the in-process simulation (also for ``--arm zenoh://``: the node simulates the same
+def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> dict | None:
+    """D_demo for a new run: ``run.demos_file`` if given, else the task's scripted expert (or
+    with ``run.demonstrator = "person"`` the simulated person, teleoperating) in the in-process
+    simulation (also for ``--arm zenoh://``: the node simulates the same
     scene; on a real arm, record demonstrations with the spacemouse and give the file)."""
     if config.run.demos_file:
         src = Path(config.run.demos_file)
@@ -467,7 +468,23 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
 
         load_demos(src)  # a bad file is named as the user gave it, not as the run's copy
         shutil.copyfile(src, out)
-        return
+        return None
+    if config.run.demonstrator == "person":
+        from mori.pipeline.demo_recording import record_teleoperated
+
+        if config.run.arm != "sim" or config.run.spacemouse_port or config.run.zenoh_config:
+            raise ConfigError(
+                "run.demonstrator = 'person' is the simulated person in the in-process "
+                "simulation; on a real arm record with the spacemouse and give run.demos_file"
+            )
+        with simulated_setup(config, human=True) as env:
+            result = record_teleoperated(env, config.run.demos, out, seed=config.run.seed)
+        if result["episodes"] < config.run.demos:
+            raise ConfigError(
+                f"the person finished only {result['episodes']} of {result['attempts']} "
+                f"teleoperated episodes, {config.run.demos} wanted"
+            )
+        return result
     from mori.pipeline.demo_recording import record_demos
 
     result = record_demos(
@@ -482,6 +499,7 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
     )
     if result["episodes"] < config.run.demos:
         raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")
+    return result
 
 
 def final_report(
