@@ -48,7 +48,7 @@ def test_presets_load_and_unknown_keys_are_errors_that_name_the_key(tmp_path):
         run_config.preset_path("nonexistent")
 
 
-def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
+def test_overrides_apply_together_and_a_resolved_config_round_trips(tmp_path):
     args = build_parser().parse_args(
         [
             "train",
@@ -75,6 +75,17 @@ def test_overrides_apply_in_order_and_a_resolved_config_round_trips(tmp_path):
     assert config.learner_config().seed == 7
     with pytest.raises(ConfigError, match="--set needs"):
         run_config.parse_override("discount=0.9")
+    # Settings that must agree, in either order (the drawer's demonstrations are noisy); of
+    # two values for one key the later wins; a bad key names its own --set.
+    both = ["run.demonstrator=person", "run.demo_execution_noise=0", "run.demos=3", "run.demos=4"]
+    for texts in (both, both[1::-1] + both[2:]):
+        config = run_config.apply_overrides(preset, texts)
+        assert config.run.demonstrator == "person" and config.run.demo_execution_noise == 0
+        assert config.run.demos == 4
+    with pytest.raises(ConfigError, match="demo_execution_noise"):
+        run_config.apply_overrides(preset, both[:1])
+    with pytest.raises(ConfigError, match=r"--set run\.demonstrater=person"):
+        run_config.apply_overrides(preset, ["run.demos=2", "run.demonstrater=person"])
 
 
 def test_a_malformed_or_remote_arm_address_is_refused_before_any_work(capsys, tmp_path):

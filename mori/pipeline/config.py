@@ -254,7 +254,15 @@ def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
 
 def apply(config: TrainConfig, data: dict[str, Any], where: str = "config") -> TrainConfig:
     """``config`` with the sections and keys of ``data`` replaced; unknown ones are errors."""
-    updates = {}
+    checked = _checked(data, where)
+    updates = {sec: dataclasses.replace(getattr(config, sec), **v) for sec, v in checked.items()}
+    return dataclasses.replace(config, **updates)
+
+
+def _checked(data: dict[str, Any], where: str) -> dict[str, dict[str, Any]]:
+    """``data``'s values by section, coerced to their fields' types; an unknown section or key
+    is an error that names ``where``."""
+    out = {}
     for section, values in data.items():
         if section not in SECTIONS:
             raise ConfigError(
@@ -269,9 +277,8 @@ def apply(config: TrainConfig, data: dict[str, Any], where: str = "config") -> T
                 raise ConfigError(
                     f"unknown key {section}.{key} in {where}; known: {', '.join(sorted(known))}"
                 )
-        coerced = {k: _coerce(cls, k, v, section) for k, v in values.items()}
-        updates[section] = dataclasses.replace(getattr(config, section), **coerced)
-    return dataclasses.replace(config, **updates)
+        out[section] = {k: _coerce(cls, k, v, section) for k, v in values.items()}
+    return out
 
 
 def preset_path(name_or_path: str) -> Path:
@@ -334,10 +341,15 @@ def parse_override(text: str) -> dict[str, Any]:
 
 
 def apply_overrides(config: TrainConfig, texts: list[str] | None) -> TrainConfig:
-    """``config`` with each ``--set section.key=value`` of ``texts`` applied in order."""
+    """``config`` with the ``--set section.key=value`` of ``texts`` applied together (of two
+    for one key the later wins): settings that must agree with each other (a demonstrator and
+    the noise it allows) may come in any order. Each names itself in an error of its own."""
+    merged: dict[str, dict[str, Any]] = {}
     for text in texts or []:
-        config = apply(config, parse_override(text), where=f"--set {text}")
-    return config
+        for section, values in _checked(parse_override(text), f"--set {text}").items():
+            merged.setdefault(section, {}).update(values)
+    updates = {sec: dataclasses.replace(getattr(config, sec), **v) for sec, v in merged.items()}
+    return dataclasses.replace(config, **updates)
 
 
 def to_dict(config: TrainConfig) -> dict[str, dict[str, Any]]:
