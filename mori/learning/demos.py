@@ -274,7 +274,7 @@ def record(
                 action if execution_noise is None else execution_noise(action, env.action_space)
             )
             nxt, reward, term, trunc, info = env.step(executed)
-            if info.get("intervened"):
+            if info.get("intervened") and "executed_action" in info:
                 # A person drove this step (a teleoperated demonstration): their action is
                 # the demonstration's, not the idle policy's beneath it.
                 action = np.asarray(info["executed_action"], np.float32)

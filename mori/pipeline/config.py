@@ -254,7 +254,11 @@ def _coerce(cls: type, key: str, value: Any, where: str) -> Any:
 
 def apply(config: TrainConfig, data: dict[str, Any], where: str = "config") -> TrainConfig:
     """``config`` with the sections and keys of ``data`` replaced; unknown ones are errors."""
-    checked = _checked(data, where)
+    return _replaced(config, _checked(data, where))
+
+
+def _replaced(config: TrainConfig, checked: dict[str, dict[str, Any]]) -> TrainConfig:
+    """``config`` with the checked values of each section replaced (each section once)."""
     updates = {sec: dataclasses.replace(getattr(config, sec), **v) for sec, v in checked.items()}
     return dataclasses.replace(config, **updates)
 
@@ -348,8 +352,7 @@ def apply_overrides(config: TrainConfig, texts: list[str] | None) -> TrainConfig
     for text in texts or []:
         for section, values in _checked(parse_override(text), f"--set {text}").items():
             merged.setdefault(section, {}).update(values)
-    updates = {sec: dataclasses.replace(getattr(config, sec), **v) for sec, v in merged.items()}
-    return dataclasses.replace(config, **updates)
+    return _replaced(config, merged)
 
 
 def to_dict(config: TrainConfig) -> dict[str, dict[str, Any]]:

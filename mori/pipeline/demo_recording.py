@@ -52,6 +52,10 @@ def record_demos(
         )
     path = save_demos(out, episodes, env=env, name=f"mori/{task}")
     env.close()
+    return _summary(path, episodes, attempts, t0)
+
+
+def _summary(path: Path, episodes: list, attempts: int, t0: float) -> dict:
     return {
         "out": str(path),
         "episodes": len(episodes),
@@ -83,10 +87,4 @@ def record_teleoperated(env, n: int, out: Path, *, seed: int = 0, progress: bool
         person.teleop = False
     base = env.unwrapped
     path = save_demos(out, episodes, env=base, name=f"mori/{base.task.name}")
-    return {
-        "out": str(path),
-        "episodes": len(episodes),
-        "attempts": attempts,
-        "transitions": sum(len(e) for e in episodes),
-        "seconds": round(time.perf_counter() - t0, 1),
-    }
+    return _summary(path, episodes, attempts, t0)

@@ -478,7 +478,9 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
                 "simulation; on a real arm record with the spacemouse and give run.demos_file"
             )
         with simulated_setup(config, human=True) as env:
-            result = record_teleoperated(env, config.run.demos, out, seed=config.run.seed)
+            result = record_teleoperated(
+                env, config.run.demos, out, seed=config.run.seed, progress=progress
+            )
         if result["episodes"] < config.run.demos:
             raise ConfigError(
                 f"the person finished only {result['episodes']} of {result['attempts']} "
