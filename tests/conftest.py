@@ -1,5 +1,6 @@
 import fcntl
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -28,14 +29,11 @@ def pytest_configure(config) -> None:
         os.environ["MORI_TEST_LOCK_DIR"] = tempfile.mkdtemp(prefix="mori-test-locks-")
     if "MORI_TEST_JAX_CACHE" not in os.environ:
         os.environ["MORI_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="mori-jax-cache-")
-    # The same cache for the processes the tests start (trainers, actors, learners, nodes):
-    # JAX reads these variables at import.
-    cache = {
-        "JAX_COMPILATION_CACHE_DIR": os.environ["MORI_TEST_JAX_CACHE"],
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
-        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-    }
-    os.environ.update(cache)
+    # JAX reads these variables at import (nothing has imported it yet), in this process, the
+    # workers and the processes the tests start (trainers, actors, learners, nodes) alike.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["MORI_TEST_JAX_CACHE"]
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
     # XLA's backend unoptimised: the tests' networks are small and their programs many, so
     # compiling is most of their cost, and LLVM's optimisation most of compiling (a tiny
     # `mori train`: 20.4 s of compiles at the default level, 8.8 s at 0). The programs compute
@@ -43,11 +41,8 @@ def pytest_configure(config) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", cache["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if "jax" in sys.modules:  # too late for the variables: this process would not see them
+        raise RuntimeError("tests/conftest.py must configure JAX before it is imported")
 
 
 def _locks():

@@ -27,7 +27,7 @@ def test_the_thread_makes_every_update_the_steps_are_due_and_pauses_between_scan
     learner = _learner(updates_per_step=0.5)
     steps = 0
     with BackgroundUpdates(learner) as updates:
-        assert updates.chunk == 5
+        assert learner.scan_chunk == 5
         for _ in range(4):
             result = learner.run_episode(train=True, inline_updates=False)
             steps += result.length

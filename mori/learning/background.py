@@ -30,8 +30,6 @@ class BackgroundUpdates:
     def __init__(self, learner: MoRILearner) -> None:
         self.learner = learner
         cfg = learner.config
-        self.chunk = learner.scan_chunk
-        """Updates per scan (the inline loop's, ``update_every`` steps' worth)."""
         self.max_lag = cfg.max_update_lag
         self._cond = threading.Condition()
         self._paused = 0
@@ -62,7 +60,7 @@ class BackgroundUpdates:
     def drain(self) -> None:
         """Wait until fewer than one scan's updates are due (the end of Stage II)."""
         with self._cond:
-            while self._due() >= self.chunk and self._error is None and self._ready():
+            while self._due() >= self.learner.scan_chunk and self._error is None and self._ready():
                 self._cond.wait(timeout=1.0)
             while self._busy:
                 self._cond.wait(timeout=1.0)
@@ -113,15 +111,15 @@ class BackgroundUpdates:
             while True:
                 with self._cond:
                     while not self._stop and (
-                        self._paused or self._due() < self.chunk or not self._ready()
+                        self._paused or self._due() < learner.scan_chunk or not self._ready()
                     ):
                         self._cond.wait()
                     if self._stop:
                         return
-                    learner._pending_updates -= self.chunk
+                    learner._pending_updates -= learner.scan_chunk
                     self._busy = True
                 try:
-                    learner.update(self.chunk)
+                    learner.update(learner.scan_chunk)
                 finally:
                     with self._cond:
                         self._busy = False

@@ -636,11 +636,17 @@ class MoRILearner:
         with self.buffer_lock:
             bc = self._stacked(self.buffers.sample_bc, n)
             rl = self._stacked(self.buffers.sample_rl, n)
+        lengths = scan_lengths(n, self.scan_chunk)
         start = 0
-        for length in scan_lengths(n, self.scan_chunk):
+        for length in lengths:
             end = start + length
-            bc_part, rl_part = jax.tree.map(lambda x, a=start, b=end: x[a:b], (bc, rl))
-            self.state, metrics = self.agent.online_scan(self.state, bc_part, rl_part)
+            # One scan (the usual case) takes the batches as stacked, no slice copied.
+            parts = (
+                (bc, rl)
+                if len(lengths) == 1
+                else jax.tree.map(lambda x, a=start, b=end: x[a:b], (bc, rl))
+            )
+            self.state, metrics = self.agent.online_scan(self.state, *parts)
             start = end
         self.counters["updates"] += n
         # One transfer: converting field by field re-takes the GIL for each (an update thread
