@@ -402,20 +402,29 @@ def test_a_short_freeze_is_counted_as_missed_cycles_without_a_reflex(peer, node)
         pytest.skip(f"{peer} enforces no communication limits: nothing to stay under")
     proc, port = node
     with _enabled_arm(port) as arm:
-        lost0 = _lost_cycles(arm)
-        # Freeze the node's process for 8 ms: fewer cycles than the 20 of the reflex.
+        lost0, t0 = _lost_cycles(arm), time.monotonic()
+        # Freeze the node's process for 8 ms: fewer cycles than the 20 in a row of the reflex.
         os.kill(proc.pid, signal.SIGSTOP)
+        frozen_from = time.monotonic()
         time.sleep(0.008)
+        frozen_s = time.monotonic() - frozen_from
         os.kill(proc.pid, signal.SIGCONT)
         lost = _lost_cycles(arm) - lost0
+        window_s = time.monotonic() - t0
         if arm.mode == "fault":  # this process was descheduled between the two signals
             reason = _fault_reason(arm)
             assert "communication_constraints_violation" in reason, reason
-            pytest.skip(f"the freeze outlasted 20 cycles ({lost} counted before the reflex)")
+            pytest.skip(
+                f"the freeze outlasted 20 cycles: {frozen_s * 1e3:.1f} ms "
+                f"({lost} counted before the reflex)"
+            )
         # 8 ms frozen: the robot's success rate saw 6-7 of its cycles go unanswered (its own
         # clock runs a little behind wall time), measured 6, 6, 6, 7 with three training runs
-        # on the cores and 7, 7 without.
-        assert 4 <= lost < 20, lost
+        # on the cores and 7, 7 without. The count is a total, not a run: on a loaded machine
+        # the cycles lost around the freeze add to it (23 once in CI, with no reflex), so the
+        # bound above is the robot's 1 kHz clock over the whole window, not the reflex's 20.
+        assert lost >= 4, f"{lost} cycles counted for a {frozen_s * 1e3:.1f} ms freeze"
+        assert lost <= 1000 * window_s + 2, (lost, window_s)
 
 
 def test_the_node_drives_the_franka_hand(peer, node):
