@@ -869,7 +869,12 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--budget", type=float, default=None, help="scale every run, (0, 1]")
     xp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a key")
     xp.add_argument("--out", type=Path, default=Path("experiments"), help="output folder")
-    xp.add_argument("--jobs", type=int, default=1, help="runs at a time, each in its own process")
+    xp.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs at a time, each in its own process on its own share of the cores",
+    )
     xp.add_argument(
         "--no-train", action="store_true", help="only tabulate the runs already finished in --out"
     )

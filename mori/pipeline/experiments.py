@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
+import os
 import shutil
 import signal
 import sys
@@ -23,6 +24,7 @@ from scipy.stats import fisher_exact
 
 from mori.errors import ConfigError
 from mori.pipeline import config as run_config
+from mori.pipeline import cores
 from mori.pipeline import train as pipeline
 from mori.pipeline.config import TrainConfig
 from mori.pipeline.plots import pyplot, save_figure
@@ -139,9 +141,12 @@ def run(
         # block on an error or a signal terminates the workers instead of waiting for them
         # (their runs resume); SIGTERM is made an exit so that it leaves the block too.
         context = multiprocessing.get_context("spawn")
+        # Each worker keeps to its own share of the cores (one each on a 2-core machine).
+        core_shares = cores.shares(sorted(os.sched_getaffinity(0)), jobs)
+        claimed = context.Value("i", 0)
         previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
         try:
-            with context.Pool(jobs) as pool:
+            with context.Pool(jobs, cores.claim_share, (core_shares, claimed)) as pool:
                 results = pool.map(run_one, configs, chunksize=1)
                 pool.close()  # done: let the workers exit (leaving the block kills them)
                 pool.join()
