@@ -142,7 +142,7 @@ def run(
         # (their runs resume); SIGTERM is made an exit so that it leaves the block too.
         context = multiprocessing.get_context("spawn")
         # Each worker keeps to its own share of the cores (one each on a 2-core machine).
-        core_shares = cores.shares(sorted(os.sched_getaffinity(0)), jobs)
+        core_shares = cores.shares(list(os.sched_getaffinity(0)), jobs)  # it sorts them
         claimed = context.Value("i", 0)
         previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
         try:
