@@ -13,8 +13,8 @@ dimension (>= 0.5 open, <= -0.5 close, else hold, as the environment reads it).
   demonstrated (s, a) and a noise level k_m of the schedule above the smallest, with Karras et
   al.'s weight w(k) = 1/k^2 + 1/sigma_data^2, and L_Q = -E mean_i Q_i(s, f(K z, K | s)) (the
   mean over the critic ensemble). The noise levels run from 0.02 to K = 80, as released.
-  Stage I: beta = 1.0, eta = 0.1 on D_demo; Stage II: beta = 0.5, eta = 1.0 on D_rl (half
-  D_replay, half D_demo: ConRFT's symmetric sampling).
+  Stage I: beta = 1.0, eta = 0.1 on D_demo, for the released 20,000 iterations; Stage II:
+  beta = 0.5, eta = 1.0 on D_rl (half D_replay, half D_demo: ConRFT's symmetric sampling).
 - Critic: Stage I is Cal-QL, 0.5 E (Q - y)^2 + alpha (E_{a~pi} max(Q(s, a), V_mc(s)) - E_D Q(s, a))
   with V_mc the demonstration's discounted return-to-go; Stage II drops the conservative term.
   y is MoRI's clipped double-Q target with a' ~ pi(s').
@@ -63,6 +63,12 @@ class ConRFTConfig:
     uniform."""
     levels: int = 40
     """Noise levels of the consistency policy's (Karras) schedule."""
+    offline_iterations: int = 20_000
+    """ConRFT's own Stage I length, in place of ``learner.offline_iterations``: the released
+    run scripts' ``pretrain_steps`` (20,000). Its consistency policy fits demonstrations more
+    slowly than MoRI's MSE BC: on towel_box's (seed 0) its one-step action is 4.3 mm rms off
+    the labels after 2000 iterations (BC: 3.0 mm) and 2.8 mm after 10,000 (docs/results.md).
+    0 takes the learner's."""
 
     def __post_init__(self) -> None:
         weights = ("bc_weight_offline", "q_weight_offline", "bc_weight_online",
@@ -70,6 +76,8 @@ class ConRFTConfig:
         bad = [k for k in weights if not math.isfinite(getattr(self, k)) or getattr(self, k) < 0]
         if bad:
             raise ConfigError(f"conrft: {', '.join(bad)} must be finite and >= 0")
+        if self.offline_iterations < 0:
+            raise ConfigError("conrft.offline_iterations must be >= 0 (0: the learner's)")
         if not 0 < self.k_min < self.k_max < math.inf or self.levels < 2:
             raise ConfigError("conrft: needs 0 < k_min < k_max and levels >= 2")
         if self.bc_weighting not in ("karras", "uniform"):

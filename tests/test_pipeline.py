@@ -107,6 +107,7 @@ TINY = [
     "--set", "run.eval_episodes=1",
     "--set", "run.final_eval_episodes=1",
     "--set", "learner.offline_iterations=20",
+    "--set", "conrft.offline_iterations=30",  # ConRFT's own Stage I (20,000 as released)
     "--set", "learner.batch_size=32",
 ]  # fmt: skip
 
@@ -342,6 +343,11 @@ def test_experiments_write_the_four_tables(tmp_path, capsys):
     (run,) = json.loads((out / "experiments.json").read_text())["runs"]["conrft"]
     ((steps, success),) = run["evaluations"]
     assert 60 <= steps < 110 and 0 <= success <= 1
+    metrics = Path(run["run"]) / "metrics.jsonl"
+    (stage1,) = [
+        m for m in map(json.loads, metrics.read_text().splitlines()) if m["kind"] == "stage1"
+    ]
+    assert stage1["iterations"] == 30  # conrft.offline_iterations, not the learner's
     assert f"| conrft | 0 | {run['deterministic']['success_rate']:.2f} / " in markdown
     assert (out / "curves.png").stat().st_size > 0
     # Run again, in a worker process: the finished run is read back from its folder, not
@@ -410,6 +416,16 @@ def test_a_run_is_its_config_less_its_folder_and_the_keys_its_algorithm_never_re
     saved.write_text(tomli_w.dumps(old))
     loaded = run_config.load(saved)
     assert (loaded.conrft.k_max, loaded.conrft.calql_alpha) == (2.0, 5.0)
+    # ConRFT pre-trains for its own Stage I length (the released pretrain_steps), the others
+    # for the learner's; a ConRFT run saved before it had one pre-trained for the learner's.
+    stage1 = config.learner.offline_iterations
+    assert config.learner_config().stage1_iterations == stage1  # algo mori
+    assert conrft.learner_config().stage1_iterations == 20_000 != stage1
+    assert conrft.scaled(0.1).learner_config().stage1_iterations == 2000
+    before = run_config.to_dict(conrft)
+    del before["conrft"]["offline_iterations"]
+    saved.write_text(tomli_w.dumps(before))
+    assert run_config.load(saved).learner_config().stage1_iterations == stage1
 
 
 def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):

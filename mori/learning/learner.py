@@ -197,6 +197,14 @@ class LearnerConfig(LearnerSettings):
     """The ConRFT baseline's own numbers (read only with ``agent.algorithm == "conrft"``)."""
     seed: int = 0
 
+    @property
+    def stage1_iterations(self) -> int:
+        """Stage I's length: ConRFT's own (``conrft.offline_iterations``, the released one) for
+        the ConRFT agent, else ``offline_iterations``."""
+        if self.agent.algorithm == "conrft" and self.conrft.offline_iterations:
+            return self.conrft.offline_iterations
+        return self.offline_iterations
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.batch_size % self.agent.utd:
@@ -600,7 +608,7 @@ class MoRILearner:
     ) -> dict[str, float]:
         """Stage I on D_demo: BC, DBC, critic, AWAC actor. Returns the last metrics;
         ``on_progress(k)`` after each ``k`` iterations."""
-        n = self.config.offline_iterations if iterations is None else iterations
+        n = self.config.stage1_iterations if iterations is None else iterations
         if len(self.buffers.demo) == 0:
             raise ConfigError("Stage I needs demonstrations in D_demo")
         if self.config.normalize_obs and self.counters["offline_updates"] == 0:

@@ -187,6 +187,11 @@ class TrainConfig:
             learner=dataclasses.replace(
                 lr, offline_iterations=max(10, round(lr.offline_iterations * budget))
             ),
+            conrft=dataclasses.replace(
+                self.conrft,
+                offline_iterations=self.conrft.offline_iterations
+                and max(10, round(self.conrft.offline_iterations * budget)),
+            ),
         )
 
 
@@ -324,6 +329,11 @@ def load(path: Path, base: TrainConfig | None = None) -> TrainConfig:
         for old, new in OLD_CONRFT_KEYS.items():
             if old in agent:
                 conrft[new] = agent.pop(old)
+    conrft = data.get("conrft")
+    saved = {f.name for f in dataclasses.fields(ConRFTConfig)} - {"offline_iterations"}
+    if isinstance(conrft, dict) and saved <= conrft.keys() and "offline_iterations" not in conrft:
+        # A run saved before ConRFT had its own Stage I length pre-trained for the learner's.
+        conrft["offline_iterations"] = 0
     human = data.get("human")
     if isinstance(human, dict) and "model" not in human:
         # Saved before the human had models: that run's person was the oracle.

@@ -410,7 +410,7 @@ def restore_or_pretrain(
         _record_demos(config, demos, progress=progress)
     learner.add_demonstration_file(demos)
     t0 = time.perf_counter()
-    n = learner.config.offline_iterations
+    n = learner.config.stage1_iterations
     with progress_bar(n, 0, progress, desc="Stage I", unit="it") as bar:
         stage1 = learner.pretrain(on_progress=bar.update)
     wall = time.perf_counter() - t0
