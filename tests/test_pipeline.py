@@ -429,7 +429,7 @@ def test_a_run_is_its_config_less_its_folder_and_the_keys_its_algorithm_never_re
 
 
 def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):
-    from mori.pipeline.train import evaluate_run
+    from mori.pipeline.train import evaluate_run, fit_run
 
     config = run_config.load(run_config.preset_path("drawer"))
     for algo, expert, message in (("conrft", "bc", "gated run"), ("mori", "dqn", "unknown")):
@@ -439,6 +439,13 @@ def test_eval_of_one_expert_needs_a_gated_run_and_a_known_expert(tmp_path):
         run_config.save(cfg, run / "config.toml")
         with pytest.raises(ConfigError, match=message):
             evaluate_run(run, 1, expert=expert)
+    # --fit reads the run's demonstrations: a run folder without them names the flag to give.
+    with pytest.raises(ConfigError, match="--demos"):
+        fit_run(tmp_path / "mori")
+    with pytest.raises(ConfigError, match="gated run"):
+        fit_run(tmp_path / "conrft", expert="bc")
+    assert main(["eval", str(tmp_path / "mori"), "--demos", "d.npz"]) == 2
+    assert main(["eval", str(tmp_path / "mori"), "--fit", "--episodes", "3"]) == 2
 
 
 def test_final_successes_pool_over_seeds_with_a_fisher_test_against_mori():

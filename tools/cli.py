@@ -367,6 +367,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from mori.errors import ConfigError
     from mori.pipeline import train as pipeline
 
+    if args.fit and (args.watch or args.human or args.episodes is not None):
+        raise ConfigError(
+            "--fit reads the demonstrations, no episodes: no --watch, --human, --episodes"
+        )
     if (args.watch or args.human) and args.expert is not None:
         raise ConfigError("--watch and --human judge the run's own policy; no --expert")
     if args.watch and args.human:
@@ -393,6 +397,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return 0
     if args.set:
         raise ConfigError("--set goes with --watch or --human (it changes the person)")
+    if args.demos is not None and not args.fit:
+        raise ConfigError("--demos goes with --fit")
+    if args.fit:
+        report = pipeline.fit_run(args.run, args.demos, expert=args.expert)
+        _print_report(report, args.json)
+        return 0
     report = pipeline.evaluate_run(
         args.run, args.episodes, expert=args.expert, progress=not args.json
     )
@@ -840,6 +850,18 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="SECTION.KEY=VALUE",
         help="with --watch or --human: change the run's config first, e.g. human.gripper_steps=2",
+    )
+    ev.add_argument(
+        "--fit",
+        action="store_true",
+        help="no episodes: the policy's deterministic action against its demonstrations' "
+        "labels, rms per action dimension (Stage I's failure probe)",
+    )
+    ev.add_argument(
+        "--demos",
+        type=Path,
+        default=None,
+        help="with --fit: the demonstrations file (default: the run folder's demos.npz)",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_eval)

@@ -661,6 +661,41 @@ def evaluate_run(
     }
 
 
+def fit_run(run_dir: Path, demos: Path | None = None, *, expert: str | None = None) -> dict:
+    """`mori eval RUN --fit`: the run's deterministic policy (or one ``expert`` of a gated run)
+    against the labels of its own demonstrations (``demos.npz`` in the run folder, or the file
+    ``demos``), per action dimension (:mod:`mori.learning.demo_fit`)."""
+    from mori.learning.demo_fit import demo_fit
+    from mori.learning.demos import check_demos_fit, load_demos
+
+    run_dir = Path(run_dir)
+    config = load_run(run_dir)
+    check_buildable(config)
+    force = config.algorithm.forced_expert
+    if expert is not None:
+        if not config.algorithm.gated:
+            raise ConfigError(f"--expert needs a gated run, not {config.run.algo}")
+        force = EXPERTS[expert]
+    path = Path(demos) if demos is not None else run_dir / "demos.npz"
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist: give the run's demonstrations with --demos")
+    _, episodes = load_demos(path)
+    config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
+    with simulated_setup(config, human=False) as env:
+        check_demos_fit(path, episodes, env)
+        learner = MoRILearner(env, config.learner_config(run_dir))
+        ckpt = restore_for_eval(learner, run_dir)
+        fit = demo_fit(learner, episodes, force)
+    return {
+        "run": str(run_dir),
+        "checkpoint": ckpt.name,
+        "demos": str(path),
+        "episodes": len(episodes),
+        "expert": expert or ("gate" if config.algorithm.gated else config.run.algo),
+        **fit.as_dict(),
+    }
+
+
 def restore_for_eval(learner: MoRILearner, run_dir: Path) -> Path:
     """The policy to evaluate: the run's latest checkpoint, or the parameters `mori export`
     kept where the folder has no checkpoints; returns the file or folder read."""
