@@ -1,10 +1,11 @@
 """Stage I, then Stage II updates on the demonstrations alone (D_bc = D_rl = D_demo, no
 online data, no person): the critic's mean Q on the batch every 100 updates.
 
-    python q_on_demos.py RUN_DIR ALGO ITERATIONS
+    python q_on_demos.py RUN_DIR ALGO ITERATIONS [KEY=VALUE ...]
 
 RUN_DIR gives the task's config and its demos.npz; ALGO is mori or conrft; ITERATIONS is the
-Stage I length for either.
+Stage I length for either; KEY=VALUE set numbers of the ``[conrft]`` section (e.g.
+q_weight_online=0).
 """
 
 import dataclasses
@@ -20,7 +21,7 @@ from mori.pipeline.train import load_run, simulated_setup
 KEYS = ("q_mean", "q_pi", "critic_loss", "calql_penalty", "bc_loss", "actor_loss")
 
 
-def main(run: Path, algo: str, iterations: int) -> None:
+def main(run: Path, algo: str, iterations: int, conrft: dict[str, float]) -> None:
     config = load_run(run)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
@@ -28,7 +29,7 @@ def main(run: Path, algo: str, iterations: int) -> None:
         lc = dataclasses.replace(
             lc,
             agent=dataclasses.replace(lc.agent, algorithm=algo),
-            conrft=dataclasses.replace(lc.conrft, offline_iterations=iterations),
+            conrft=dataclasses.replace(lc.conrft, offline_iterations=iterations, **conrft),
             offline_iterations=iterations,
         )
         learner = MoRILearner(env, lc)
@@ -46,4 +47,5 @@ def main(run: Path, algo: str, iterations: int) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]))
+    sets = dict(arg.split("=", 1) for arg in sys.argv[4:])
+    main(Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), {k: float(v) for k, v in sets.items()})
