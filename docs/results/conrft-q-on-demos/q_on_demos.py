@@ -5,7 +5,8 @@ online data, no person): the critic's mean Q on the batch every 100 updates.
 
 RUN_DIR gives the task's config and its demos.npz; ALGO is mori or conrft; ITERATIONS is the
 Stage I length for either; KEY=VALUE set numbers of the ``[conrft]`` section (e.g.
-q_weight_online=0).
+q_weight_online=0), and deterministic_target=1 takes ConRFT's a' in the TD target from z = 0
+instead of a sample.
 """
 
 import dataclasses
@@ -22,6 +23,7 @@ KEYS = ("q_mean", "q_pi", "critic_loss", "calql_penalty", "bc_loss", "actor_loss
 
 
 def main(run: Path, algo: str, iterations: int, conrft: dict[str, float]) -> None:
+    deterministic_target = bool(conrft.pop("deterministic_target", 0.0))
     config = load_run(run)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
@@ -33,6 +35,9 @@ def main(run: Path, algo: str, iterations: int, conrft: dict[str, float]) -> Non
             offline_iterations=iterations,
         )
         learner = MoRILearner(env, lc)
+        if deterministic_target:
+            agent = learner.agent
+            agent._next_action = lambda p, f, r: agent.sample(p, f, r, deterministic=True)
         learner.add_demonstration_file(run / "demos.npz")
         t0 = time.time()
         m = learner.pretrain()
