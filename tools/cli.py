@@ -367,6 +367,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from mori.errors import ConfigError
     from mori.pipeline import train as pipeline
 
+    if args.demos is not None and not args.fit:
+        raise ConfigError("--demos goes with --fit")
     if args.fit and (args.watch or args.human or args.episodes is not None):
         raise ConfigError(
             "--fit reads the demonstrations, no episodes: no --watch, --human, --episodes"
@@ -397,8 +399,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return 0
     if args.set:
         raise ConfigError("--set goes with --watch or --human (it changes the person)")
-    if args.demos is not None and not args.fit:
-        raise ConfigError("--demos goes with --fit")
     if args.fit:
         report = pipeline.fit_run(args.run, args.demos, expert=args.expert)
         _print_report(report, args.json)

@@ -17,7 +17,7 @@ import numpy as np
 from mori.learning.demos import RawStep
 
 CHUNK = 512
-"""States per forward pass (a vision run's frames stay within a few hundred MB)."""
+"""States per forward pass (a vision run's three 128 x 128 cameras: 75 MB of frames)."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ def demo_fit(learner, episodes: list[list[RawStep]], force_expert: int | None = 
         raise ValueError("no demonstrated steps to fit")
     sp = learner.spaces
     key = jax.random.PRNGKey(0)  # unused by a deterministic action
-    actions = []
+    actions, modes = [], []
     for start in range(0, len(steps), CHUNK):
         chunk = steps[start : start + CHUNK]
         states = np.stack([sp.state(s.obs) for s in chunk])
@@ -60,13 +60,13 @@ def demo_fit(learner, episodes: list[list[RawStep]], force_expert: int | None = 
         arm = {None: out.action, 0: out.bc_action, 1: out.rl_action}[force_expert]
         for a, mode in zip(np.asarray(arm), np.asarray(out.gripper), strict=True):
             actions.append(sp.denormalize(sp.compose(a, int(mode))))
+        modes.append(np.asarray(out.gripper))
     policy = np.stack(actions).astype(np.float64)
     labels = np.stack([np.asarray(s.action, np.float64) for s in steps])
     agreement = None
-    if sp.gripper is not None:
-        modes = sp.gripper_modes(np.stack([sp.normalize(a) for a in policy]))
-        label_modes = sp.gripper_modes(np.stack([sp.normalize(a) for a in labels]))
-        agreement = float(np.mean(modes == label_modes))
+    if sp.gripper is not None:  # the mode the action carries, against the label's
+        label_modes = sp.gripper_modes(sp.normalize(labels))
+        agreement = float(np.mean(np.concatenate(modes) == label_modes))
     return DemoFit(
         transitions=len(steps),
         rms=np.sqrt(np.mean((policy - labels) ** 2, axis=0)).tolist(),

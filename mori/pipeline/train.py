@@ -613,15 +613,9 @@ def load_run(run_dir: Path) -> TrainConfig:
     return run_config.load(path)
 
 
-def evaluate_run(
-    run_dir: Path,
-    episodes: int | None = None,
-    *,
-    progress: bool = False,
-    expert: str | None = None,
-) -> dict:
-    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint; ``expert`` (a key of
-    EXPERTS) evaluates one of a gated run's experts on its own instead of the run's policy."""
+def _policy_to_read(run_dir: Path, expert: str | None) -> tuple[TrainConfig, int | None]:
+    """(the run's config, the expert to force or None for its own policy) for `mori eval`:
+    ``expert`` (a key of EXPERTS) reads one of a gated run's experts alone."""
     config = load_run(run_dir)
     check_buildable(config)
     force = config.algorithm.forced_expert
@@ -632,6 +626,19 @@ def evaluate_run(
             gated = ", ".join(a.name for a in ALGORITHMS.values() if a.gated)
             raise ConfigError(f"--expert needs a gated run ({gated}), not {config.run.algo}")
         force = EXPERTS[expert]
+    return config, force
+
+
+def evaluate_run(
+    run_dir: Path,
+    episodes: int | None = None,
+    *,
+    progress: bool = False,
+    expert: str | None = None,
+) -> dict:
+    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint; ``expert`` (a key of
+    EXPERTS) evaluates one of a gated run's experts on its own instead of the run's policy."""
+    config, force = _policy_to_read(run_dir, expert)
     n = config.run.final_eval_episodes if episodes is None else episodes
     if n < 1:
         raise ConfigError(f"--episodes must be at least 1, got {n}")
@@ -669,13 +676,7 @@ def fit_run(run_dir: Path, demos: Path | None = None, *, expert: str | None = No
     from mori.learning.demos import check_demos_fit, load_demos
 
     run_dir = Path(run_dir)
-    config = load_run(run_dir)
-    check_buildable(config)
-    force = config.algorithm.forced_expert
-    if expert is not None:
-        if not config.algorithm.gated:
-            raise ConfigError(f"--expert needs a gated run, not {config.run.algo}")
-        force = EXPERTS[expert]
+    config, force = _policy_to_read(run_dir, expert)
     path = Path(demos) if demos is not None else run_dir / "demos.npz"
     if not path.is_file():
         raise ConfigError(f"{path} does not exist: give the run's demonstrations with --demos")
