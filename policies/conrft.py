@@ -15,9 +15,13 @@ dimension (>= 0.5 open, <= -0.5 close, else hold, as the environment reads it).
   mean over the critic ensemble). The noise levels run from 0.02 to K = 80, as released.
   Stage I: beta = 1.0, eta = 0.1 on D_demo, for the released 20,000 iterations; Stage II:
   beta = 0.5, eta = 1.0 on D_rl (half D_replay, half D_demo: ConRFT's symmetric sampling).
-- Critic: Stage I is Cal-QL, 0.5 E (Q - y)^2 + alpha (E_{a~pi} max(Q(s, a), V_mc(s)) - E_D Q(s, a))
-  with V_mc the demonstration's discounted return-to-go; Stage II drops the conservative term.
-  y is MoRI's clipped double-Q target with a' ~ pi(s').
+- Critic: Stage I is Cal-QL as released, E (Q - y)^2 (the mean over members) + alpha E_D [log mean_j exp Qc_j - Q(s, a)]
+  (temperature 1, alpha 0.1), the soft maximum over 10 uniform, 10 pi(s) and 10 pi(s') actions
+  valued at s, each floored at V_mc(s), and the data's own Q; V_mc is the demonstration's
+  discounted return-to-go (the released helper's return-to-go does not discount with gamma: with
+  its default reward_neg of 0 it is the step's reward alone, so its floor is 0 before the last
+  step; here the floor is Cal-QL's). Stage II drops the conservative term. y is MoRI's clipped
+  double-Q target with a' ~ pi(s').
 
 The consistency policy and the critic are small MLPs on the state observation here; the paper's
 policy head sits on a frozen Octo encoder of camera images.
@@ -51,8 +55,14 @@ class ConRFTConfig:
     """eta in Stage I."""
     bc_weight_online: float = 0.5
     q_weight_online: float = 1.0
-    calql_alpha: float = 1.0
-    """Weight of Cal-QL's calibrated conservative term (Stage I)."""
+    calql_alpha: float = 0.1
+    """Weight of Cal-QL's calibrated conservative term (Stage I): the released default (its
+    run scripts do not set it)."""
+    calql_actions: int = 10
+    """Actions of each kind the conservative term samples per state: uniform in [-1, 1], the
+    policy's at s and the policy's at s' (the released ``cql_n_actions``)."""
+    calql_temperature: float = 1.0
+    """Temperature of the term's soft maximum (the released ``cql_temp``)."""
     k_min: float = 0.02
     """Smallest noise level of the consistency policy (the released sigma_min)."""
     k_max: float = 80.0
@@ -76,6 +86,10 @@ class ConRFTConfig:
         bad = [k for k in weights if not math.isfinite(getattr(self, k)) or getattr(self, k) < 0]
         if bad:
             raise ConfigError(f"conrft: {', '.join(bad)} must be finite and >= 0")
+        if self.calql_actions < 1:
+            raise ConfigError("conrft.calql_actions must be >= 1")
+        if not (math.isfinite(self.calql_temperature) and self.calql_temperature > 0):
+            raise ConfigError("conrft.calql_temperature must be finite and > 0")
         if self.offline_iterations < 0:
             raise ConfigError("conrft.offline_iterations must be >= 0 (0: the learner's)")
         if not 0 < self.k_min < self.k_max < math.inf or self.levels < 2:
@@ -189,29 +203,40 @@ class ConRFTAgent(ActorCritic):
 
     def _calql_critic_step(self, state: AgentState, batch: Batch, rng) -> tuple[AgentState, dict]:
         """Cal-QL: the TD loss plus the calibrated conservative term (Stage I only)."""
-        cfg = self.config
+        cfg, c = self.config, self.conrft
         p = state.params
-        k_next, k_pi = jax.random.split(rng)
+        k_next, k_rand, k_cur, k_nxt = jax.random.split(rng, 4)
         feat = self.features(p["encoder"], batch.obs)
         next_feat = self.features(state.target_encoder, batch.next_obs)
         next_a = self.sample(p["actor"], next_feat, k_next)
         next_q = self.critic.apply({"params": state.target_critic}, next_feat, next_a)
         y = losses.td_target(batch.reward, batch.done, next_q, cfg.discount)
-        n = cfg.value_samples
+        # The conservative term's actions, all valued at s: uniform, pi(s) and pi(s').
+        n = c.calql_actions
+        shape = (n, *batch.action.shape)
+        a_rand = jax.random.uniform(k_rand, shape, minval=-1.0, maxval=1.0)
         feat_n = jnp.broadcast_to(feat, (n, *feat.shape))
-        a_pi = jax.lax.stop_gradient(self.sample(p["actor"], feat_n, k_pi))
+        next_feat_n = jnp.broadcast_to(self.features(p["encoder"], batch.next_obs), feat_n.shape)
+        a_cur = self.sample(p["actor"], feat_n, k_cur)
+        a_nxt = self.sample(p["actor"], next_feat_n, k_nxt)
+        a_samples = jax.lax.stop_gradient(jnp.concatenate([a_rand, a_cur, a_nxt]))
 
         def loss_fn(critic_params):
             q = self.critic.apply({"params": critic_params}, feat, batch.action)
-            q_pi = jax.vmap(lambda a: self.critic.apply({"params": critic_params}, feat, a))(a_pi)
-            td = 0.5 * losses.critic_loss(q, y)
-            penalty = losses.calql_penalty(q_pi, q, batch.mc_return, self.conrft.calql_alpha)
-            return td + penalty, (q, penalty)
+            q_s = jax.vmap(lambda a: self.critic.apply({"params": critic_params}, feat, a))(
+                a_samples
+            )  # (3n, ensemble, B)
+            td = losses.critic_loss(q, y) / q.shape[0]  # the mean over members, as released
+            penalty = losses.calql_penalty(
+                jnp.moveaxis(q_s, 0, -1), q, batch.mc_return, c.calql_alpha, c.calql_temperature
+            )
+            return td + penalty, (q, penalty, jnp.mean(q_s))
 
-        (loss, (q, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(p["critic"])
+        (loss, (q, penalty, q_s)), grads = jax.value_and_grad(loss_fn, has_aux=True)(p["critic"])
         state = self._apply(state, "critic", grads)
         state = self._update_targets(state)
-        return state, {"critic_loss": loss, "calql_penalty": penalty, "q_mean": jnp.mean(q)}
+        metrics = {"critic_loss": loss, "calql_penalty": penalty, "q_mean": jnp.mean(q)}
+        return state, {**metrics, "q_sampled": q_s}
 
     def _policy_step(self, state: AgentState, batch: Batch, rng, beta: float, eta: float):
         feat = jax.lax.stop_gradient(self.features(state.params["encoder"], batch.obs))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.scipy.special import logsumexp
 
 TANH_EPS = 1e-6
 
@@ -140,16 +141,29 @@ def dqn_gripper_loss(
 
 
 def calql_penalty(
-    q_pi: jax.Array, q_data: jax.Array, mc_return: jax.Array, alpha: float
+    q_samples: jax.Array,
+    q_data: jax.Array,
+    mc_return: jax.Array,
+    alpha: float,
+    temperature: float = 1.0,
 ) -> jax.Array:
-    """Cal-QL's conservative term: alpha (E_{a~pi} max(Q(s, a), V_mc(s)) - E_D Q(s, a)).
+    """Cal-QL's conservative term (Nakamoto et al., 2023), in the form ConRFT's code uses:
+    alpha E_D [tau log mean_j exp(Qc_j / tau) - Q(s, a)], the soft maximum over the sampled
+    actions' calibrated values Qc_j = max(Q(s, a_j), V_mc(s)) and the data's own Q(s, a).
 
-    ``q_pi`` is (samples, ensemble, B) at policy actions, ``q_data`` (ensemble, B) at the data's;
-    summed over ensemble members like the TD loss. The max with the Monte-Carlo return keeps
-    the policy's values from being pushed below what the data's behaviour achieved.
+    ``q_samples`` is (ensemble, B, N) at the N sampled actions (random, current and next policy
+    actions, all at s), ``q_data`` (ensemble, B) at the data's; the mean over ensemble members
+    and the batch, as the TD loss beside it. The floor V_mc keeps the policy's values from being
+    pushed below what the data's behaviour achieved; the data's Q inside the soft maximum bounds
+    the term below by -tau log(N + 1), so a critic whose data Q already tops every sample is not
+    pushed further.
     """
-    calibrated = jnp.maximum(q_pi, mc_return)
-    return alpha * jnp.sum(jnp.mean(calibrated, axis=(0, -1)) - jnp.mean(q_data, axis=-1))
+    calibrated = jnp.maximum(q_samples, mc_return[None, :, None])
+    values = jnp.concatenate([calibrated, q_data[..., None]], axis=-1)
+    soft_max = temperature * (
+        logsumexp(values / temperature, axis=-1) - jnp.log(values.shape[-1])
+    )
+    return alpha * jnp.mean(soft_max - q_data)
 
 
 def moe_gate_loss(

@@ -53,18 +53,32 @@ def test_the_denoising_loss_is_weighted_by_signal_to_noise_as_released():
         ConRFTConfig(bc_weighting="snr")
     with pytest.raises(ConfigError, match="k_min"):
         ConRFTConfig(k_min=0.0)
+    with pytest.raises(ConfigError, match="calql_actions"):
+        ConRFTConfig(calql_actions=0)
+    with pytest.raises(ConfigError, match="calql_temperature"):
+        ConRFTConfig(calql_temperature=0.0)
 
 
-def test_calql_penalty_is_the_calibrated_conservative_gap(rng):
-    q_pi = rng.normal(size=(4, 2, 6)).astype(np.float32)
+def test_calql_penalty_is_the_calibrated_soft_maximum_less_the_data_q(rng):
+    q_s = rng.normal(size=(2, 6, 5)).astype(np.float32)  # (ensemble, B, sampled actions)
     q_data = rng.normal(size=(2, 6)).astype(np.float32)
     mc = rng.normal(size=6).astype(np.float32)
-    expected = 0.0
-    for i in range(2):  # per ensemble member, summed
-        calibrated = np.mean([[max(q_pi[s, i, b], mc[b]) for b in range(6)] for s in range(4)])
-        expected += calibrated - q_data[i].mean()
-    got = losses.calql_penalty(jnp.asarray(q_pi), jnp.asarray(q_data), jnp.asarray(mc), 2.0)
-    assert float(got) == pytest.approx(2.0 * expected, rel=1e-5)
+    tau = 0.7
+    expected = []
+    for i in range(2):
+        for b in range(6):
+            values = [max(q_s[i, b, j], mc[b]) for j in range(5)] + [q_data[i, b]]
+            soft = tau * np.log(np.mean(np.exp(np.asarray(values, np.float64) / tau)))
+            expected.append(soft - q_data[i, b])
+    got = losses.calql_penalty(
+        jnp.asarray(q_s), jnp.asarray(q_data), jnp.asarray(mc), 2.0, temperature=tau
+    )
+    assert float(got) == pytest.approx(2.0 * np.mean(expected), rel=1e-5)
+    # Where the data's Q tops every sample by far the term is its floor, -tau log(N + 1).
+    low = losses.calql_penalty(
+        jnp.full((2, 6, 5), -50.0), jnp.zeros((2, 6)), jnp.full(6, -60.0), 1.0, temperature=tau
+    )
+    assert float(low) == pytest.approx(-tau * np.log(6), rel=1e-5)
 
 
 def test_stage_one_teaches_the_policy_to_denoise_demonstrated_actions():
