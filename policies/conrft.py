@@ -15,13 +15,13 @@ dimension (>= 0.5 open, <= -0.5 close, else hold, as the environment reads it).
   mean over the critic ensemble). The noise levels run from 0.02 to K = 80, as released.
   Stage I: beta = 1.0, eta = 0.1 on D_demo, for the released 20,000 iterations; Stage II:
   beta = 0.5, eta = 1.0 on D_rl (half D_replay, half D_demo: ConRFT's symmetric sampling).
-- Critic: Stage I is Cal-QL as released, E (Q - y)^2 (the mean over members) + alpha E_D [log mean_j exp Qc_j - Q(s, a)]
-  (temperature 1, alpha 0.1), the soft maximum over 10 uniform, 10 pi(s) and 10 pi(s') actions
-  valued at s, each floored at V_mc(s), and the data's own Q; V_mc is the demonstration's
-  discounted return-to-go (the released helper's return-to-go does not discount with gamma: with
-  its default reward_neg of 0 it is the step's reward alone, so its floor is 0 before the last
-  step; here the floor is Cal-QL's). Stage II drops the conservative term. y is MoRI's clipped
-  double-Q target with a' ~ pi(s').
+- Critic: Stage I is Cal-QL as released, E (Q - y)^2 (the mean over members)
+  + alpha E_D [log mean_j exp Qc_j - Q(s, a)] (temperature 1, alpha 0.1): the soft maximum
+  over 10 uniform, 10 pi(s) and 10 pi(s') actions valued at s, each floored at V_mc(s), and
+  the data's own Q. V_mc is the demonstration's discounted return-to-go (the released helper's
+  return-to-go does not discount with gamma: with its default reward_neg of 0 it is the step's
+  reward alone, so its floor is 0 before the last step; here the floor is Cal-QL's). Stage II
+  drops the conservative term. y is MoRI's clipped double-Q target with a' ~ pi(s').
 
 The consistency policy and the critic are small MLPs on the state observation here; the paper's
 policy head sits on a frozen Octo encoder of camera images.

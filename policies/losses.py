@@ -160,9 +160,7 @@ def calql_penalty(
     """
     calibrated = jnp.maximum(q_samples, mc_return[None, :, None])
     values = jnp.concatenate([calibrated, q_data[..., None]], axis=-1)
-    soft_max = temperature * (
-        logsumexp(values / temperature, axis=-1) - jnp.log(values.shape[-1])
-    )
+    soft_max = temperature * (logsumexp(values / temperature, axis=-1) - jnp.log(values.shape[-1]))
     return alpha * jnp.mean(soft_max - q_data)
 
 
