@@ -22,6 +22,8 @@ dimension (>= 0.5 open, <= -0.5 close, else hold, as the environment reads it).
   return-to-go does not discount with gamma: with its default reward_neg of 0 it is the step's
   reward alone, so its floor is 0 before the last step; here the floor is Cal-QL's). Stage II
   drops the conservative term. y is MoRI's clipped double-Q target with a' ~ pi(s').
+- One critic step per policy step in both stages, as MoRI's ``utd = 1`` (the released scripts
+  take two, ``cta_ratio = 2``): the two algorithms get the same updates per batch.
 
 The consistency policy and the critic are small MLPs on the state observation here; the paper's
 policy head sits on a frozen Octo encoder of camera images.

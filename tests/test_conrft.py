@@ -79,6 +79,12 @@ def test_calql_penalty_is_the_calibrated_soft_maximum_less_the_data_q(rng):
         jnp.full((2, 6, 5), -50.0), jnp.zeros((2, 6)), jnp.full(6, -60.0), 1.0, temperature=tau
     )
     assert float(low) == pytest.approx(-tau * np.log(6), rel=1e-5)
+    # ... and it no longer pushes the data's Q up: the simplified term's gradient there was
+    # -alpha per member, whatever the values (what inflated Stage II's critic).
+    grad = jax.grad(
+        lambda q: losses.calql_penalty(jnp.full((2, 6, 5), -50.0), q, jnp.full(6, -60.0), 1.0)
+    )(jnp.zeros((2, 6)))
+    assert float(jnp.max(jnp.abs(grad))) < 1e-6
 
 
 def test_stage_one_teaches_the_policy_to_denoise_demonstrated_actions():
@@ -106,3 +112,24 @@ def test_stage_one_teaches_the_policy_to_denoise_demonstrated_actions():
     assert np.isfinite(metrics["calql_penalty"]) and np.isfinite(metrics["q_pi"])
     action, expert, _ = learner.policy_action(np.zeros(5, np.float32), deterministic=True)
     assert action.shape == (3,) and expert == 1 and np.all(np.abs(action) <= 1.0)
+
+
+def test_stage_two_critic_on_the_demonstrations_stays_within_their_returns():
+    """Stage I, then Stage II's TD and policy steps on batches of demonstrations alone: the
+    critic's values stay in the range of the returns (rewards are 0 or 1, so values lie in
+    [0, 1]). With the simplified conservative term the port had before (the mean of
+    max(Q, V_mc) over policy samples less the data's Q, weight 1), Stage II's critic climbed
+    out of that range with its policy (towel_box: 0.37 -> 5.75 in 1000 updates,
+    docs/results/conrft-q-on-demos; here 1.00 to 1.08, where this term gives 0.12 to 0.27)."""
+    agent_cfg = MoRIConfig(hidden=(64, 64), gate_hidden=(16, 16), algorithm="conrft")
+    cfg = LearnerConfig(agent=agent_cfg, batch_size=128, gripper_index=None, seed=0)
+    learner = MoRILearner(PointMassGrasp(), cfg)
+    learner.add_demonstrations(demonstrations(learner, 20, seed=0))
+    learner.pretrain(600)
+    q_means = []
+    for _ in range(4):
+        bc = learner._stacked(learner.buffers.sample_demo, 100)
+        rl = learner._stacked(learner.buffers.sample_demo, 100)
+        learner.state, m = learner.agent.online_scan(learner.state, bc, rl)
+        q_means.append(float(jnp.mean(m["q_mean"])))
+    assert all(-0.1 < q < 1.0 for q in q_means), q_means
