@@ -508,6 +508,37 @@ def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
     assert again["success_rate"] == first["success_rate"]  # the same checkpoint, same seeds
 
 
+@pytest.mark.slow
+def test_each_periodic_evaluation_keeps_its_policy_and_eval_at_re_evaluates_it(tmp_path, capsys):
+    from mori.pipeline.train import evaluate_run, eval_policy_path, kept_eval_steps, train
+
+    argv = ["train", *TINY, "--set", "run.eval_every=40", "--set", "run.env_steps=120"]
+    config = resolve_train_config(build_parser().parse_args(argv))
+    run = tmp_path / "run"
+    train(config, run, progress=False)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = {m["boundary"]: m for m in lines if m["kind"] == "eval"}
+    assert len(evals) >= 2 and kept_eval_steps(run) == sorted(evals)
+
+    def params(step):
+        raw = flax.serialization.msgpack_restore(eval_policy_path(run, step).read_bytes())
+        return np.concatenate([np.ravel(x) for x in jax.tree.leaves(raw)])
+
+    first, last = sorted(evals)[0], sorted(evals)[-1]
+    assert not np.array_equal(params(first), params(last))  # Stage II moved the policy
+    for step in (first, last):
+        again = evaluate_run(run, episodes=1, at=step)
+        assert again["checkpoint"] == f"policies/step-{step:09d}.msgpack"
+        assert again["env_steps"] == evals[step]["env_steps"]
+        # The same parameters on the same scene: the periodic evaluation's episode, step for
+        # step (its length, return and the gate's RL steps).
+        (recorded,) = evals[step]["results"]
+        (replayed,) = again["deterministic"]["results"]
+        assert replayed == recorded
+    assert main(["eval", str(run), "--at", "7", "--json"]) == 2
+    assert f"kept: {', '.join(map(str, sorted(evals)))}" in capsys.readouterr().err
+
+
 def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 

@@ -382,7 +382,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.human:
         episodes = 10 if args.episodes is None else args.episodes
         report = pipeline.assist_run(
-            args.run, args.human, episodes, overrides=args.set, progress=not args.json
+            args.run, args.human, episodes, overrides=args.set, progress=not args.json, at=args.at
         )
         if not args.json:
             report.pop("per_episode")
@@ -391,7 +391,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.watch:
         episodes = 10 if args.episodes is None else args.episodes
         report = pipeline.watch_run(
-            args.run, episodes, overrides=args.set, deterministic=not args.stochastic
+            args.run, episodes, overrides=args.set, deterministic=not args.stochastic, at=args.at
         )
         if not args.json:
             report.pop("episodes")
@@ -400,11 +400,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.set:
         raise ConfigError("--set goes with --watch or --human (it changes the person)")
     if args.fit:
-        report = pipeline.fit_run(args.run, args.demos, expert=args.expert)
+        report = pipeline.fit_run(args.run, args.demos, expert=args.expert, at=args.at)
         _print_report(report, args.json)
         return 0
     report = pipeline.evaluate_run(
-        args.run, args.episodes, expert=args.expert, progress=not args.json
+        args.run, args.episodes, expert=args.expert, progress=not args.json, at=args.at
     )
     _print_report(report, args.json)
     return 0
@@ -862,6 +862,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="with --fit: the demonstrations file (default: the run folder's demos.npz)",
+    )
+    ev.add_argument(
+        "--at",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="the policy the periodic evaluation at this Stage II step judged (the run's "
+        "policies/step-STEPS.msgpack; run.keep_eval_policies), not the latest checkpoint",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_eval)

@@ -71,6 +71,10 @@ class RunSection:
     """Environment steps between evaluations during Stage II."""
     eval_episodes: int = 10
     final_eval_episodes: int = 20
+    keep_eval_policies: bool = True
+    """Keep the parameters each periodic evaluation judged (``policies/step-N.msgpack``, about
+    1.7 MB each for a state run, no optimiser state or buffers), so that `mori eval RUN --at N`
+    re-evaluates or probes the policy of any evaluation, not only the last checkpoint's."""
     human: bool = True
     """The simulated human intervenes through Zenoh during Stage II."""
     spacemouse_port: int = 0

@@ -35,6 +35,7 @@ from mori.pipeline.config import TrainConfig
 from mori.pipeline.train import (
     Metrics,
     check_buildable,
+    eval_policy_path,
     evaluate,
     final_report,
     new_run_dir,
@@ -271,8 +272,11 @@ def run_actor(
                     bar.update(min(result.length, max(0, r.env_steps - bar.n)))
                     if evaluating and next_eval <= learned < r.env_steps:
                         ev = evaluate(learner, env, r.eval_episodes, force)
-                        metrics.write("eval", env_steps=learned, **ev)
-                        next_eval = (learned // r.eval_every + 1) * r.eval_every
+                        boundary = learned // r.eval_every * r.eval_every
+                        metrics.write("eval", env_steps=learned, boundary=boundary, **ev)
+                        if r.keep_eval_policies:
+                            learner.save_policy(eval_policy_path(run_dir, boundary))
+                        next_eval = boundary + r.eval_every
                 client.leave()
                 bar.close()
                 final = client.wait_params(wait_s, final=True)

@@ -281,6 +281,8 @@ def train(
             with paused():  # one set of parameters for the whole evaluation
                 ev = evaluate(learner, env, r.eval_episodes, force)
             metrics.write("eval", env_steps=learner.counters["env_steps"], boundary=next_eval, **ev)
+            if r.keep_eval_policies:
+                learner.save_policy(eval_policy_path(run_dir, next_eval))
             bar.write(
                 f"eval at {learner.counters['env_steps']} steps: success "
                 f"{ev['success_rate']:.2f}, length {ev['episode_length']:.0f}"
@@ -635,9 +637,11 @@ def evaluate_run(
     *,
     progress: bool = False,
     expert: str | None = None,
+    at: int | None = None,
 ) -> dict:
-    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint; ``expert`` (a key of
-    EXPERTS) evaluates one of a gated run's experts on its own instead of the run's policy."""
+    """`mori eval RUN`: the paper's metrics of a run's latest checkpoint (with ``at``, of the
+    policy its periodic evaluation at that step judged); ``expert`` (a key of EXPERTS)
+    evaluates one of a gated run's experts on its own instead of the run's policy."""
     config, force = _policy_to_read(run_dir, expert)
     n = config.run.final_eval_episodes if episodes is None else episodes
     if n < 1:
@@ -645,8 +649,10 @@ def evaluate_run(
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
     with simulated_setup(config, human=False) as env:
         learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir))
-        if ckpt.name == POLICY:  # an exported run: its counts are in its own report
+        ckpt = restore_for_eval(learner, Path(run_dir), at)
+        if at is not None:  # a kept evaluation's policy: its counts are in its record
+            trained = _eval_counts(Path(run_dir), at)
+        elif ckpt.name == POLICY:  # an exported run: its counts are in its own report
             trained = _exported_counts(Path(run_dir))
         else:
             trained = {"env_steps": learner.counters["env_steps"], **learner.buffers.ratios()}
@@ -657,7 +663,7 @@ def evaluate_run(
         )
     return {
         "run": str(run_dir),
-        "checkpoint": ckpt.name,
+        "checkpoint": read_name(ckpt),
         "algo": config.run.algo,
         "expert": expert or ("gate" if config.algorithm.gated else config.run.algo),
         "env_steps": trained["env_steps"],
@@ -668,7 +674,9 @@ def evaluate_run(
     }
 
 
-def fit_run(run_dir: Path, demos: Path | None = None, *, expert: str | None = None) -> dict:
+def fit_run(
+    run_dir: Path, demos: Path | None = None, *, expert: str | None = None, at: int | None = None
+) -> dict:
     """`mori eval RUN --fit`: the run's deterministic policy (or one ``expert`` of a gated run)
     against the labels of its own demonstrations (``demos.npz`` in the run folder, or the file
     ``demos``), per action dimension (:mod:`mori.learning.demo_fit`)."""
@@ -685,11 +693,11 @@ def fit_run(run_dir: Path, demos: Path | None = None, *, expert: str | None = No
     with simulated_setup(config, human=False) as env:
         check_demos_fit(path, episodes, env)
         learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, run_dir)
+        ckpt = restore_for_eval(learner, run_dir, at)
         fit = demo_fit(learner, episodes, force)
     return {
         "run": str(run_dir),
-        "checkpoint": ckpt.name,
+        "checkpoint": read_name(ckpt),
         "demos": str(path),
         "episodes": len(episodes),
         "expert": expert or ("gate" if config.algorithm.gated else config.run.algo),
@@ -697,9 +705,42 @@ def fit_run(run_dir: Path, demos: Path | None = None, *, expert: str | None = No
     }
 
 
-def restore_for_eval(learner: MoRILearner, run_dir: Path) -> Path:
+EVAL_POLICIES = "policies"
+"""The run folder's parameters of each periodic evaluation (``run.keep_eval_policies``)."""
+
+
+def eval_policy_path(run_dir: Path, boundary: int) -> Path:
+    """Where a run keeps the parameters its periodic evaluation at Stage II step ``boundary``
+    (a multiple of ``run.eval_every``) judged."""
+    return Path(run_dir) / EVAL_POLICIES / f"step-{boundary:09d}.msgpack"
+
+
+def kept_eval_steps(run_dir: Path) -> list[int]:
+    """The boundaries of the periodic evaluations whose parameters the run kept."""
+    names = (p.stem.removeprefix("step-") for p in (Path(run_dir) / EVAL_POLICIES).glob("step-*"))
+    return sorted(int(n) for n in names if n.isdigit())
+
+
+def read_name(path: Path) -> str:
+    """How a report names what :func:`restore_for_eval` read: a checkpoint's folder, the
+    exported policy, or ``policies/step-N.msgpack``."""
+    return f"{EVAL_POLICIES}/{path.name}" if path.parent.name == EVAL_POLICIES else path.name
+
+
+def restore_for_eval(learner: MoRILearner, run_dir: Path, at: int | None = None) -> Path:
     """The policy to evaluate: the run's latest checkpoint, or the parameters `mori export`
-    kept where the folder has no checkpoints; returns the file or folder read."""
+    kept where the folder has no checkpoints, or with ``at`` those of the periodic evaluation
+    at that Stage II step; returns the file or folder read."""
+    run_dir = Path(run_dir)
+    if at is not None:
+        path = eval_policy_path(run_dir, at)
+        if not path.is_file():
+            kept = ", ".join(map(str, kept_eval_steps(run_dir))) or "none"
+            raise ConfigError(
+                f"{run_dir} kept no policy of an evaluation at step {at} (kept: {kept}; "
+                "run.keep_eval_policies)"
+            )
+        return learner.restore_policy(path)
     kept = run_dir / POLICY
     if (run_dir / "checkpoints").exists() or not kept.exists():
         return learner.restore(run_dir / "checkpoints")
@@ -708,6 +749,14 @@ def restore_for_eval(learner: MoRILearner, run_dir: Path) -> Path:
 
 EXPORTED = ("config.toml", "metrics.jsonl", "report.json")
 """What `mori export` keeps of a run beside its policy: how it was trained and how it did."""
+
+
+def _eval_counts(run_dir: Path, at: int) -> dict:
+    """The step count of the periodic evaluation at boundary ``at`` (from metrics.jsonl; the
+    buffers' ratios of that moment are not kept)."""
+    history = Metrics(run_dir / "metrics.jsonl").read()
+    evals = [m for m in history if m["kind"] == "eval" and m.get("boundary") == at]
+    return {"env_steps": evals[-1]["env_steps"] if evals else at}
 
 
 def _exported_counts(run_dir: Path) -> dict:
@@ -740,7 +789,7 @@ def export_run(run_dir: Path, out: Path) -> dict:
         shutil.copyfile(run_dir / ENCODER_FILE, out / ENCODER_FILE)
     return {
         "run": str(run_dir),
-        "checkpoint": ckpt.name,
+        "checkpoint": read_name(ckpt),
         "out": str(out),
         "policy_bytes": policy.stat().st_size,
         "env_steps": learner.counters["env_steps"],
@@ -754,6 +803,7 @@ def assist_run(
     *,
     overrides: list[str] | None = None,
     progress: bool = False,
+    at: int | None = None,
 ) -> dict:
     """`mori eval RUN --human MODEL`: the run's deterministic policy on the evaluation's
     episodes, once alone and once with a simulated person of ``model`` stepping in: per
@@ -771,7 +821,7 @@ def assist_run(
     with simulated_setup(config, human=True) as env:
         person = env.human
         learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir))
+        ckpt = restore_for_eval(learner, Path(run_dir), at)
         bar = progress_bar(2 * episodes, 0, progress, desc=f"alone / with {model}", unit="ep")
         for i in range(episodes):
             env.enabled = False
@@ -814,7 +864,7 @@ def assist_run(
     steps = sum(r["length"] for r in rows)
     return {
         "run": str(run_dir),
-        "checkpoint": ckpt.name,
+        "checkpoint": read_name(ckpt),
         "human": model,
         "episodes": episodes,
         "success_alone": float(np.mean([r["success_alone"] for r in rows])),
@@ -842,6 +892,7 @@ def watch_run(
     *,
     overrides: list[str] | None = None,
     deterministic: bool = True,
+    at: int | None = None,
 ) -> dict:
     """`mori eval RUN --watch`: the run's policy (deterministic, or stochastic as it acts in
     training) acts alone while the simulated human only judges it; per episode, the takeovers
@@ -857,7 +908,7 @@ def watch_run(
         person = env.human
         person.watch_only = True
         learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir))
+        ckpt = restore_for_eval(learner, Path(run_dir), at)
         for i in range(episodes):
             before = dict(person.reasons)
             # The evaluation's episode seeds, so the successes match `mori eval`.
@@ -879,7 +930,7 @@ def watch_run(
 
     return {
         "run": str(run_dir),
-        "checkpoint": ckpt.name,
+        "checkpoint": read_name(ckpt),
         "deterministic": deterministic,
         "success_rate": float(np.mean([r["success"] for r in rows])),
         "would_take_over_per_episode": per_episode(rows),
