@@ -510,7 +510,7 @@ def test_a_periodic_evaluation_a_kill_interrupted_is_made_on_resume(tmp_path):
 
 @pytest.mark.slow
 def test_each_periodic_evaluation_keeps_its_policy_and_eval_at_re_evaluates_it(tmp_path, capsys):
-    from mori.pipeline.train import evaluate_run, eval_policy_path, kept_eval_steps, train
+    from mori.pipeline.train import eval_policy_path, evaluate_run, kept_eval_steps, train
 
     argv = ["train", *TINY, "--set", "run.eval_every=40", "--set", "run.env_steps=120"]
     config = resolve_train_config(build_parser().parse_args(argv))
