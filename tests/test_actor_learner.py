@@ -16,6 +16,7 @@ from mori.learning.buffers import HUMAN, Transition
 from mori.learning.learner import EpisodeResult
 from mori.net.codec import DecodeError, EpisodeMsg, ParamsMsg
 from mori.net.zenoh_session import free_port
+from mori.pipeline.train import kept_eval_steps
 from mori.tools.cli import main
 
 OBS, ACT = 5, 3
@@ -127,7 +128,9 @@ def test_the_learner_trains_on_the_episodes_of_an_actor_in_another_process(tmp_p
 
 def test_a_split_run_is_one_command_one_folder_and_resumes(tmp_path, capsys):
     runs = tmp_path / "runs"
-    argv = ["train", "--role", "split", "--runs-dir", str(runs), "--json", *TINY]
+    evaluating = tiny_train_args(env_steps=60, eval_every=40, lag=LAG)
+    argv = ["train", "--role", "split", "--runs-dir", str(runs), "--json", *evaluating]
+    argv += ["--set", "run.eval_episodes=1"]
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     run = Path(report["run"])
@@ -158,6 +161,13 @@ def test_a_split_run_is_one_command_one_folder_and_resumes(tmp_path, capsys):
     numbers = [m["episode"] for m in episodes]
     assert numbers == sorted(set(numbers)) and learned["env_steps"] >= 120
     assert learned["episodes"] == len(episodes)
+    # The actor's periodic evaluations kept the parameters they judged, one file each.
+    evals = [
+        json.loads(line)
+        for line in (run / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "eval"
+    ]
+    assert evals and kept_eval_steps(run) == [m["boundary"] for m in evals]
 
 
 def test_an_actor_whose_learner_died_stops_at_once(tmp_path):
