@@ -52,6 +52,21 @@ def test_recorded_labels_are_clean_while_the_motion_follows_the_disturbed_action
     np.testing.assert_array_equal([s.next_obs for s in again[0]], [s.next_obs for s in steps])
 
 
+def test_a_recording_keeps_to_its_attempts_and_a_run_allows_more_by_its_setting():
+    from mori.pipeline.config import RunSection
+
+    env = PointMassGrasp()
+    rng = np.random.default_rng(0)
+    # A scripted hand that succeeds in some episodes (its noise) and fails in others.
+    episodes, attempts = record(
+        env, lambda _e, obs: scripted_action(obs, rng, 1.5), 50, seed=0, max_attempts=7
+    )
+    assert attempts == 7 and len(episodes) <= 7  # stopped at the limit, 50 wanted
+    assert RunSection(demos=20, demo_attempts=200).demo_attempts == 200
+    with pytest.raises(ConfigError, match=r"run\.demo_attempts"):
+        RunSection(demos=20, demo_attempts=19)
+
+
 def test_the_critic_learns_from_the_executed_action_and_bc_from_the_clean_label(tmp_path):
     # With execution noise, (s, clean label, s') would tell the critic that the label led to a
     # state the disturbed action reached. The file keeps both; the learner routes each.

@@ -65,6 +65,9 @@ class RunSection:
     demo_execution_noise: float = 0.0
     """Std of correlated noise on what the expert executes while its clean action is recorded
     (DART): demonstrations of recovering from a learned policy's kind of error."""
+    demo_attempts: int = 0
+    """Scripted episodes the recording may try to get ``demos`` successful ones (a disturbed
+    expert fails some); 0: three times ``demos``."""
     env_steps: int = 20_000
     """Stage II environment steps (whole episodes)."""
     eval_every: int = 5_000
@@ -110,6 +113,11 @@ class RunSection:
             )
         if self.encoder_episodes < 2:
             raise ConfigError("run.encoder_episodes must be >= 2")
+        if self.demo_attempts and self.demo_attempts < self.demos:
+            raise ConfigError(
+                f"run.demo_attempts ({self.demo_attempts}) must be 0 or at least run.demos "
+                f"({self.demos})"
+            )
         if self.demos < 1 or self.env_steps < 0 or self.eval_every < 1:
             raise ConfigError("demos >= 1, env_steps >= 0 and eval_every >= 1 are required")
         if self.demonstrator not in DEMONSTRATORS:

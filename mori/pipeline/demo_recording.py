@@ -23,11 +23,13 @@ def record_demos(
     noise: float = 0.0,
     execution_noise: float = 0.0,
     env_options: dict | None = None,
+    max_attempts: int | None = None,
     progress: bool = False,
 ) -> dict:
-    """``n`` successful scripted demonstrations; ``noise`` perturbs the expert's labels,
-    ``execution_noise`` only what is executed (DART); ``env_options``: the environment's
-    observation arguments (a vision run's cameras, :meth:`TrainConfig.env_options`)."""
+    """``n`` successful scripted demonstrations in at most ``max_attempts`` episodes (None: 3
+    x ``n``); ``noise`` perturbs the expert's labels, ``execution_noise`` only what is executed
+    (DART); ``env_options``: the environment's observation arguments (a vision run's
+    cameras, :meth:`TrainConfig.env_options`)."""
     env = Fr3Env(make_task(task), **(env_options or {}))
     disturb = None
     if execution_noise > 0:
@@ -48,6 +50,7 @@ def record_demos(
             seed=seed,
             make_policy=make_policy,
             execution_noise=disturb,
+            max_attempts=max_attempts,
             on_episode=lambda: bar.update(1),
         )
     path = save_demos(out, episodes, env=env, name=f"mori/{task}")

@@ -499,10 +499,15 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
         noise=config.run.demo_noise,
         execution_noise=config.run.demo_execution_noise,
         env_options=config.env_options(),
+        max_attempts=config.run.demo_attempts or None,
         progress=progress,
     )
     if result["episodes"] < config.run.demos:
-        raise ConfigError(f"the scripted expert gave only {result['episodes']} demonstrations")
+        raise ConfigError(
+            f"the scripted expert succeeded in only {result['episodes']} of {result['attempts']} "
+            f"episodes, {config.run.demos} demonstrations wanted: allow more attempts with "
+            "run.demo_attempts, or lower run.demo_execution_noise"
+        )
     return result
 
 
