@@ -1,5 +1,7 @@
 """Recording demonstrations with DART-style execution noise."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -52,17 +54,26 @@ def test_recorded_labels_are_clean_while_the_motion_follows_the_disturbed_action
     np.testing.assert_array_equal([s.next_obs for s in again[0]], [s.next_obs for s in steps])
 
 
-def test_a_recording_keeps_to_its_attempts_and_a_run_allows_more_by_its_setting():
+def test_a_recording_keeps_to_its_attempts_and_a_run_allows_more_by_its_setting(tmp_path):
+    from mori.pipeline import config as run_config
     from mori.pipeline.config import RunSection
+    from mori.pipeline.train import _record_demos
 
     env = PointMassGrasp()
     rng = np.random.default_rng(0)
-    # A scripted hand that succeeds in some episodes (its noise) and fails in others.
-    episodes, attempts = record(
+    _, attempts = record(
         env, lambda _e, obs: scripted_action(obs, rng, 1.5), 50, seed=0, max_attempts=7
     )
-    assert attempts == 7 and len(episodes) <= 7  # stopped at the limit, 50 wanted
-    assert RunSection(demos=20, demo_attempts=200).demo_attempts == 200
+    assert attempts == 7  # stopped at the limit, 50 wanted
+    # A run's setting reaches its recording: an expert that cannot succeed (its executed
+    # actions drowned in noise) is given 2 attempts, not the default 3, and leaves no file.
+    preset = run_config.load(run_config.preset_path("drawer"))
+    run = dataclasses.replace(preset.run, demos=1, demo_attempts=2, demo_execution_noise=10.0)
+    out = tmp_path / "demos.npz"
+    with pytest.raises(ConfigError, match=r"only 0 of 2 episodes.*run\.demo_attempts"):
+        _record_demos(dataclasses.replace(preset, run=run), out)
+    assert not out.exists()
+    RunSection(demos=20, demo_attempts=20)  # as many attempts as demonstrations: allowed
     with pytest.raises(ConfigError, match=r"run\.demo_attempts"):
         RunSection(demos=20, demo_attempts=19)
 

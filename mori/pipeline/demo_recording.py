@@ -27,9 +27,10 @@ def record_demos(
     progress: bool = False,
 ) -> dict:
     """``n`` successful scripted demonstrations in at most ``max_attempts`` episodes (None: 3
-    x ``n``); ``noise`` perturbs the expert's labels, ``execution_noise`` only what is executed
-    (DART); ``env_options``: the environment's observation arguments (a vision run's
-    cameras, :meth:`TrainConfig.env_options`)."""
+    x ``n``), or an error that says how many succeeded (and no file); ``noise`` perturbs the
+    expert's labels, ``execution_noise`` only what is executed (DART); ``env_options``: the
+    environment's observation arguments (a vision run's cameras,
+    :meth:`TrainConfig.env_options`)."""
     env = Fr3Env(make_task(task), **(env_options or {}))
     disturb = None
     if execution_noise > 0:
@@ -42,19 +43,27 @@ def record_demos(
     t0 = time.perf_counter()
     from tqdm import tqdm
 
-    with tqdm(total=n, desc="demonstrations", unit="ep", disable=not progress) as bar:
-        episodes, attempts = record(
-            env,
-            None,
-            n,
-            seed=seed,
-            make_policy=make_policy,
-            execution_noise=disturb,
-            max_attempts=max_attempts,
-            on_episode=lambda: bar.update(1),
-        )
-    path = save_demos(out, episodes, env=env, name=f"mori/{task}")
-    env.close()
+    try:
+        with tqdm(total=n, desc="demonstrations", unit="ep", disable=not progress) as bar:
+            episodes, attempts = record(
+                env,
+                None,
+                n,
+                seed=seed,
+                make_policy=make_policy,
+                execution_noise=disturb,
+                max_attempts=max_attempts,
+                on_episode=lambda: bar.update(1),
+            )
+        if len(episodes) < n:
+            raise ConfigError(
+                f"the scripted expert succeeded in only {len(episodes)} of {attempts} episodes, "
+                f"{n} demonstrations wanted: allow more attempts with run.demo_attempts, or "
+                "lower run.demo_execution_noise"
+            )
+        path = save_demos(out, episodes, env=env, name=f"mori/{task}")
+    finally:
+        env.close()
     return _summary(path, episodes, attempts, t0)
 
 

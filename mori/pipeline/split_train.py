@@ -35,13 +35,13 @@ from mori.pipeline.config import TrainConfig
 from mori.pipeline.train import (
     Metrics,
     check_buildable,
-    eval_policy_path,
     evaluate,
     final_report,
     new_run_dir,
     plot_learning_curves,
     prepare_run_dir,
     progress_bar,
+    record_evaluation,
     restore_or_pretrain,
     simulated_setup,
 )
@@ -273,9 +273,7 @@ def run_actor(
                     if evaluating and next_eval <= learned < r.env_steps:
                         ev = evaluate(learner, env, r.eval_episodes, force)
                         boundary = learned // r.eval_every * r.eval_every
-                        metrics.write("eval", env_steps=learned, boundary=boundary, **ev)
-                        if r.keep_eval_policies:
-                            learner.save_policy(eval_policy_path(run_dir, boundary))
+                        record_evaluation(config, learner, metrics, run_dir, learned, boundary, ev)
                         next_eval = boundary + r.eval_every
                 client.leave()
                 bar.close()

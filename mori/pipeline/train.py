@@ -280,9 +280,9 @@ def train(
                 return
             with paused():  # one set of parameters for the whole evaluation
                 ev = evaluate(learner, env, r.eval_episodes, force)
-            metrics.write("eval", env_steps=learner.counters["env_steps"], boundary=next_eval, **ev)
-            if r.keep_eval_policies:
-                learner.save_policy(eval_policy_path(run_dir, next_eval))
+            record_evaluation(
+                config, learner, metrics, run_dir, learner.counters["env_steps"], next_eval, ev
+            )
             bar.write(
                 f"eval at {learner.counters['env_steps']} steps: success "
                 f"{ev['success_rate']:.2f}, length {ev['episode_length']:.0f}"
@@ -357,6 +357,23 @@ def train(
     (run_dir / "report.json").write_text(json.dumps(report, indent=2))
     plot_learning_curves(metrics.read(), run_dir / "plots" / "learning_curve.png")
     return {"run": str(run_dir), **report}
+
+
+def record_evaluation(
+    config: TrainConfig,
+    learner: MoRILearner,
+    metrics: Metrics,
+    run_dir: Path,
+    env_steps: int,
+    boundary: int,
+    ev: dict,
+) -> None:
+    """A periodic evaluation's record (made at ``env_steps``, due at ``boundary``), and first
+    the policy it judged (``run.keep_eval_policies``): a kill between the two leaves no record
+    naming a policy that is not there, and a resumed run evaluates that boundary again."""
+    if config.run.keep_eval_policies:
+        learner.save_policy(eval_policy_path(run_dir, boundary))
+    metrics.write("eval", env_steps=env_steps, boundary=boundary, **ev)
 
 
 def episode_of_person(person: SimulatedHuman, before: dict) -> dict:
@@ -491,7 +508,7 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
         return result
     from mori.pipeline.demo_recording import record_demos
 
-    result = record_demos(
+    return record_demos(
         config.run.task,
         config.run.demos,
         out,
@@ -502,13 +519,6 @@ def _record_demos(config: TrainConfig, out: Path, *, progress: bool = False) -> 
         max_attempts=config.run.demo_attempts or None,
         progress=progress,
     )
-    if result["episodes"] < config.run.demos:
-        raise ConfigError(
-            f"the scripted expert succeeded in only {result['episodes']} of {result['attempts']} "
-            f"episodes, {config.run.demos} demonstrations wanted: allow more attempts with "
-            "run.demo_attempts, or lower run.demo_execution_noise"
-        )
-    return result
 
 
 def final_report(
