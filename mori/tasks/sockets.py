@@ -49,6 +49,9 @@ HOLD_RADIUS = 0.03
 POSITION_ERROR = 0.01
 SEATED_TOL = 0.002
 ALIGN_TOL = 0.0015
+FACE_PRESS = 0.0015
+"""How far below the pins' contact with the face the expert aims while it aligns, m: a light
+press (the impedance's stiffness times this) that lets the plug slide."""
 ALIGN_FEATURE_RANGE = 0.01
 """Saturation of the misalignment in the observation, m."""
 
@@ -255,7 +258,8 @@ class SocketsExpert(ScriptedExpert):
             # From here on, targets are for the plug; the TCP goes where the plug must go plus
             # the grasp offset, corrected by where the plug actually is.
             correction = view.tcp_pos - plug - self.offset
-            hover = TOP_Z + BODY_HALF[2] + PIN_LENGTH + 0.004
+            contact = TOP_Z + BODY_HALF[2] + PIN_LENGTH  # the pins' tips on the face
+            hover = contact + 0.004
             seated = TOP_Z + BODY_HALF[2] - 0.001
             if ph == 4:  # over the socket
                 target = np.array([sx, sy, self.LIFT_Z]) + self.offset + correction
@@ -269,9 +273,14 @@ class SocketsExpert(ScriptedExpert):
                     self.phase = 6
                     continue
                 return self._toward(view, target, close)
-            if ph == 6:  # fine alignment
-                target = np.array([sx, sy, hover]) + self.offset + correction
-                if math.hypot(plug[0] - sx, plug[1] - sy) < 0.0006:
+            if ph == 6:  # fine alignment, the pins' tips resting lightly on the face
+                # Never a standstill: a hover held while aligning taught a fit that averages
+                # "hold" and "press" into stopping aligned above the holes (docs/results.md,
+                # "The sockets' late collapse"). Lowered onto the face, the pins drop in by
+                # themselves once aligned, and every label here points down.
+                target = np.array([sx, sy, contact - FACE_PRESS]) + self.offset + correction
+                entered = plug[2] < contact - 0.001
+                if entered or math.hypot(plug[0] - sx, plug[1] - sy) < 0.0006:
                     self.phase = 7
                     continue
                 return self._toward(view, target, close, per_unit=0.004)
@@ -279,6 +288,10 @@ class SocketsExpert(ScriptedExpert):
                 target = np.array([sx, sy, seated]) + self.offset + correction
                 if self.task.seated(view.data, name):
                     self.phase, self.wait = 8, 0
+                    continue
+                knocked_off = math.hypot(plug[0] - sx, plug[1] - sy) > 0.001
+                if plug[2] > contact - 0.001 and knocked_off:  # pressing the face, not the holes
+                    self.phase = 6
                     continue
                 return self._toward(view, target, close, per_unit=0.005)
             if ph == 8:  # release
