@@ -9,6 +9,7 @@ import pytest
 
 from helpers import expert_wins, random_wins
 from mori.envs.fr3_env import Fr3Env
+from mori.learning.demos import ExecutionNoise
 from mori.tasks.sockets import (
     BODY_HALF,
     HOLDERS,
@@ -166,3 +167,36 @@ def test_the_expert_reads_the_stage_off_the_scene(env):
     assert expert.phase == 6  # within a stage the expert's own events order the phases
     expert.sync(replace(view, tcp_pos=grasp + (0.05, 0.0, 0.05), gripper_width=open_hand))
     assert expert.phase == 0  # let go of it away from the plug: over it and grasp again
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.15])
+def test_over_the_socket_the_expert_always_presses_down(env, noise):
+    # An expert that held a hover while it aligned, then pressed within 0.6 mm, taught a BC fit
+    # that averaged "hold" and "press" into standing still aligned over the holes
+    # (docs/results.md, "The sockets' late collapse"). Its labels there must all point down:
+    # every step with an unseated plug in the fingers, within 2 mm of its socket in the plane
+    # and 0.5-30 mm above seated, with and without the demonstrations' DART noise.
+    task, labels = env.task, []
+    seeds = range(3) if noise == 0 else range(4)
+    for seed in seeds:
+        expert = task.expert(np.random.default_rng(seed))
+        disturb = ExecutionNoise(noise, 6)
+        disturb.reset(seed)
+        env.reset(seed=seed)
+        for _ in range(task.max_steps):
+            view = env.view()
+            action = expert(view)
+            for name in PLUGS:
+                p, (sx, sy) = task.plug_pos(view.data, name), SOCKETS[name]
+                height = p[2] - (TOP_Z + BODY_HALF[2])
+                near = math.hypot(p[0] - sx, p[1] - sy) < 0.002 and 0.0005 < height < 0.03
+                if near and task.holds(view, name) and not task.seated(view.data, name):
+                    labels.append(action[2])
+            executed = disturb(action, env.action_space) if noise else action
+            *_, term, trunc, _ = env.step(executed)
+            if term or trunc:
+                break
+    labels = np.array(labels)
+    # Clean, each insertion crosses the region in about three steps; noisy episodes may fail.
+    assert labels.size >= (4 * len(seeds) if noise == 0 else 4), labels.size
+    assert labels.max() < -0.02, np.sort(labels)[-5:]
