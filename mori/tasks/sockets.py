@@ -9,8 +9,10 @@ Success: both plugs seated: each plug's body within 2 mm of its socket's top fac
 their holes (1.5 mm), i.e. inserted to depth.
 
 The scripted expert takes the plugs one after the other: grasp from above, lift, align the plug
-(its privileged pose, not the hand's) over the socket, descend to just above the holes, correct
-the alignment, then press down slowly until seated; release and lift.
+(its privileged pose, not the hand's) over the socket, descend to just above the holes, come down
+onto the face and correct the alignment with the pins' tips resting lightly on it, then press down
+slowly until seated; release and lift. It never waits in the air: every label over the socket
+points down (a hover held while aligning taught the BC expert to stand still there).
 """
 
 from __future__ import annotations
@@ -179,7 +181,8 @@ class SocketsTask(Task):
 
 
 class SocketsExpert(ScriptedExpert):
-    """Per plug: above it, down, grasp, lift, over the socket, align, insert, release, lift."""
+    """Per plug: above it, down, grasp, lift, over the socket, onto the face, align, insert,
+    release, lift."""
 
     LIFT_Z = 0.2
 
