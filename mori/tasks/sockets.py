@@ -264,9 +264,11 @@ class SocketsExpert(ScriptedExpert):
             contact = TOP_Z + BODY_HALF[2] + PIN_LENGTH  # the pins' tips on the face
             hover = contact + 0.004
             seated = TOP_Z + BODY_HALF[2] - 0.001
+            off = math.hypot(plug[0] - sx, plug[1] - sy)  # the plug's misalignment in the plane
+            entered = plug[2] < contact - 0.001  # the pins in the holes
             if ph == 4:  # over the socket
                 target = np.array([sx, sy, self.LIFT_Z]) + self.offset + correction
-                if math.hypot(plug[0] - sx, plug[1] - sy) < 0.003:
+                if off < 0.003:
                     self.phase = 5
                     continue
                 return self._toward(view, target, close)
@@ -282,8 +284,7 @@ class SocketsExpert(ScriptedExpert):
                 # "The sockets' late collapse"). Lowered onto the face, the pins drop in by
                 # themselves once aligned, and every label here points down.
                 target = np.array([sx, sy, contact - FACE_PRESS]) + self.offset + correction
-                entered = plug[2] < contact - 0.001
-                if entered or math.hypot(plug[0] - sx, plug[1] - sy) < 0.0006:
+                if entered or off < 0.0006:
                     self.phase = 7
                     continue
                 return self._toward(view, target, close, per_unit=0.004)
@@ -292,8 +293,7 @@ class SocketsExpert(ScriptedExpert):
                 if self.task.seated(view.data, name):
                     self.phase, self.wait = 8, 0
                     continue
-                knocked_off = math.hypot(plug[0] - sx, plug[1] - sy) > 0.001
-                if plug[2] > contact - 0.001 and knocked_off:  # pressing the face, not the holes
+                if not entered and off > 0.001:  # knocked off: pressing the face, not the holes
                     self.phase = 6
                     continue
                 return self._toward(view, target, close, per_unit=0.005)
