@@ -101,6 +101,15 @@ class MoRIConfig:
     """Actor samples for V(s) = E_{a~pi} Q(s, a) in the AWAC advantage."""
     bc_regularizer: float = 2.5
     """[beta] of eq. 6."""
+    bc_regularizer_action: str = "sample"
+    """Which pi_rl(s) eq. 6's BC term holds near pi_bc(s): sample, the reparameterised action
+    the actor's Q and entropy terms see (the regulariser then costs the spread too, so the
+    exploration stays "within the distributional support of the BC policy", as the paper
+    says it should, and the expert's variance, which the gate reads, answers the temperature);
+    mean, the actor's deterministic action tanh(mean) alone. With mean nothing but the critic
+    pulls the spread down: on the sockets the temperature fell to 0.001 while the actor's
+    standard deviation stayed near 0.4 (8 mm a step), and MoRI won 5 of 115 training
+    episodes (docs/results.md, "The RL expert's spread")."""
     gate_specialization: float = 0.1
     """[alpha] of eq. 7."""
     gate_load_balance: float = 1.0
@@ -193,6 +202,10 @@ class MoRIConfig:
             raise ConfigError("discount must be in [0, 1)")
         if self.utd < 1 or self.value_samples < 1:
             raise ConfigError("utd and value_samples must be >= 1")
+        if self.bc_regularizer_action not in ("sample", "mean"):
+            raise ConfigError(
+                f"bc_regularizer_action must be sample or mean, got {self.bc_regularizer_action!r}"
+            )
         if self.gripper_learner not in ("dbc", "dqn"):
             raise ConfigError(f"gripper_learner must be dbc or dqn, got {self.gripper_learner!r}")
         if self.gripper_class_weighting not in ("balanced", "none"):
@@ -502,7 +515,7 @@ class MoRIAgent(ActorCritic):
         def loss_fn(actor_params):
             a, log_prob, mean, _ = self._policy_sample(actor_params, feat, rng)
             q = jnp.min(self.critic.apply({"params": p["critic"]}, feat, a), axis=0)
-            rl_action = jnp.tanh(mean)  # pi_rl(s): the expert's deterministic action
+            rl_action = a if cfg.bc_regularizer_action == "sample" else jnp.tanh(mean)
             loss = losses.sac_actor_loss(
                 q, log_prob, alpha, rl_action, bc_action, cfg.bc_regularizer
             )

@@ -454,3 +454,50 @@ def test_a_persons_still_corrections_are_not_imitated_by_bc_but_their_buttons_ar
     assert _same(a.params["critic"], b.params["critic"])
     with pytest.raises(ConfigError, match="bc_min_correction"):
         MoRIConfig(bc_min_correction=1.5)
+
+
+@pytest.mark.parametrize("on", ["sample", "mean"])
+def test_the_bc_term_on_the_sampled_action_holds_the_rl_experts_spread(on):
+    """Eq. 6 with a flat critic and pi_bc(s) = 0, the temperature held: per dimension
+    the loss is beta E[tanh(u)^2] - alpha H(tanh(u)), u ~ N(m, s^2). Near m = 0,
+    tanh(u) ~ u and H(tanh(u)) ~ H(u) - E[u^2], so the regulariser on the sample has its
+    minimum at s* = sqrt(alpha / (2 (beta + alpha))); on the mean alone nothing but the
+    entropy acts on s, which then grows to where tanh's squashing stops it (s > 0.5)."""
+    alpha, beta = 0.05, 2.5
+    cfg = MoRIConfig(
+        hidden=(32, 32),
+        gate_hidden=(16, 16),
+        init_temperature=alpha,
+        lr_temperature=1e-12,  # alpha stays put
+        lr=1e-3,
+        bc_regularizer=beta,
+        bc_regularizer_action=on,
+    )
+    agent = MoRIAgent(OBS, ACT, cfg)
+    state = agent.init(jax.random.PRNGKey(3))
+    zeros = jax.tree.map(jnp.zeros_like, state.params["critic"])
+    bc_zero = jax.tree.map(jnp.zeros_like, state.params["bc"])
+    state = state.replace(params={**state.params, "critic": zeros, "bc": bc_zero})
+    batch = _batch(4)
+
+    def steps(state, keys):
+        def one(s, k):
+            s, m = agent._sac_step(s, batch, batch.obs, k)
+            return s, m["alpha"]
+
+        return jax.lax.scan(one, state, keys)
+
+    state, alphas = jax.jit(steps)(state, jax.random.split(jax.random.PRNGKey(5), 3000))
+    assert float(alphas[-1]) == pytest.approx(alpha, rel=1e-3)
+    mean, log_std = agent.actor.apply({"params": state.params["actor"]}, batch.obs)
+    s = np.exp(np.asarray(log_std))
+    if on == "sample":
+        assert np.abs(np.asarray(mean)).max() < 0.05
+        assert np.median(s) == pytest.approx(np.sqrt(alpha / (2 * (beta + alpha))), rel=0.15)
+    else:
+        assert s.min() > 0.5
+
+
+def test_the_bc_regularizers_action_is_checked():
+    with pytest.raises(ConfigError, match="bc_regularizer_action"):
+        MoRIConfig(bc_regularizer_action="both")
