@@ -6,7 +6,7 @@ import pytest
 from pointmass import PointMassGrasp, demonstrations
 
 from mori.learning.checkpoint import latest_checkpoint
-from mori.learning.learner import LearnerConfig, MoRILearner, scan_lengths
+from mori.learning.learner import LearnerConfig, MoRILearner, evaluation_act_key, scan_lengths
 from mori.policies.agent import MoRIConfig
 
 SMALL = MoRIConfig(hidden=(64, 64), gate_hidden=(32, 32), discount=0.95)
@@ -100,3 +100,23 @@ def test_a_crash_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypatc
     b = _learner(seed=4, offline_iterations=10)
     b.restore(tmp_path)
     assert b.counters["offline_updates"] == 10
+
+
+def test_a_stochastic_evaluation_samples_the_same_episodes_whatever_came_before():
+    learner = _learner(seed=5, offline_iterations=20)
+    learner.pretrain()
+
+    def actions(**kw):
+        r = learner.run_episode(train=False, deterministic=False, seed=7, **kw)
+        return np.stack([t.action for t in r.transitions])
+
+    own = learner._act_key
+    first = learner.evaluate(3, deterministic=False)
+    np.testing.assert_array_equal(jax.random.key_data(learner._act_key), jax.random.key_data(own))
+    actions()  # the learner's own stream moves on, as training's does
+    assert not np.array_equal(jax.random.key_data(learner._act_key), jax.random.key_data(own))
+    assert learner.evaluate(3, deterministic=False)["results"] == first["results"]
+    # The sampling matters: one key gives one episode, another key another.
+    key = evaluation_act_key(7)
+    np.testing.assert_array_equal(actions(act_key=key), actions(act_key=key))
+    assert not np.array_equal(actions(act_key=key), actions(act_key=evaluation_act_key(8)))

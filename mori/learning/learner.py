@@ -52,6 +52,12 @@ def training_episode_seed(run_seed: int, episode: int) -> int:
     return run_seed * 1_000_003 + episode
 
 
+def evaluation_act_key(episode_seed: int) -> jax.Array:
+    """The policy's sampling key of the evaluation episode with scene seed ``episode_seed``
+    (folded, so it is no key a training episode or the scene draws from)."""
+    return jax.random.fold_in(jax.random.PRNGKey(episode_seed), 0x5EED)
+
+
 def scan_lengths(n: int, chunk: int) -> list[int]:
     """``n`` updates as scans of ``chunk`` and then powers of two below it, largest first.
 
@@ -691,11 +697,44 @@ class MoRILearner:
         force_expert: int | None = None,
         log: EpisodeLog | None = None,
         inline_updates: bool = True,
+        act_key: jax.Array | None = None,
     ) -> EpisodeResult:
         """One episode; with ``train`` it goes to the buffers and updates run as it goes
         (``inline_updates`` False: none here, an update thread makes them, see
         :mod:`mori.learning.background`). With ``log`` every step, expert switch and
-        intervention goes to that MCAP log."""
+        intervention goes to that MCAP log. With ``act_key`` a stochastic policy samples from
+        that key (an evaluation's, :func:`evaluation_act_key`) and the learner's own stream,
+        which training samples from, is left where it is."""
+        own_key = self._act_key
+        if act_key is not None:
+            self._act_key = act_key
+        try:
+            return self._episode(
+                train=train,
+                deterministic=deterministic,
+                intervene=intervene,
+                seed=seed,
+                on_step=on_step,
+                force_expert=force_expert,
+                log=log,
+                inline_updates=inline_updates,
+            )
+        finally:
+            if act_key is not None:
+                self._act_key = own_key
+
+    def _episode(
+        self,
+        *,
+        train: bool,
+        deterministic: bool,
+        intervene: Intervention | None,
+        seed: int | None,
+        on_step: Callable[[dict], None] | None,
+        force_expert: int | None,
+        log: EpisodeLog | None,
+        inline_updates: bool,
+    ) -> EpisodeResult:
         cfg = self.config
         if seed is None and train:
             # Seeded per training episode, so a resumed run replays the same scenes.
@@ -872,6 +911,7 @@ class MoRILearner:
                     deterministic=deterministic,
                     seed=seed + i,
                     force_expert=force_expert,
+                    act_key=evaluation_act_key(seed + i),
                 )
             )
             if on_episode is not None:

@@ -27,7 +27,13 @@ from mori.hil.sim_human import SimulatedHuman
 from mori.learning.background import BackgroundUpdates
 from mori.learning.checkpoint import POLICY, NoCheckpointError
 from mori.learning.episode_log import EpisodeLog, episode_log_path
-from mori.learning.learner import EVAL_SEED, MoRILearner, failed_at, stage_name
+from mori.learning.learner import (
+    EVAL_SEED,
+    MoRILearner,
+    evaluation_act_key,
+    failed_at,
+    stage_name,
+)
 from mori.net.zenoh_session import PEER_TIMEOUT_S, free_port, open_session
 from mori.pipeline import config as run_config
 from mori.pipeline.algorithms import ALGORITHMS, EXPERTS
@@ -932,6 +938,7 @@ def watch_run(
                 deterministic=deterministic,
                 seed=EVAL_SEED + i,
                 force_expert=config.algorithm.forced_expert,
+                act_key=evaluation_act_key(EVAL_SEED + i),
             )
             would = {k: v - before[k] for k, v in person.reasons.items() if v > before[k]}
             rows.append({"success": bool(r.success), "length": r.length, "would_take_over": would})
