@@ -101,15 +101,17 @@ class MoRIConfig:
     """Actor samples for V(s) = E_{a~pi} Q(s, a) in the AWAC advantage."""
     bc_regularizer: float = 2.5
     """[beta] of eq. 6."""
-    bc_regularizer_action: str = "sample"
-    """Which pi_rl(s) eq. 6's BC term holds near pi_bc(s): sample, the reparameterised action
-    the actor's Q and entropy terms see (the regulariser then costs the spread too, so the
-    exploration stays "within the distributional support of the BC policy", as the paper
-    says it should, and the expert's variance, which the gate reads, answers the temperature);
-    mean, the actor's deterministic action tanh(mean) alone. With mean nothing but the critic
-    pulls the spread down: on the sockets the temperature fell to 0.001 while the actor's
-    standard deviation stayed near 0.4 (8 mm a step), and MoRI won 5 of 115 training
-    episodes (docs/results.md, "The RL expert's spread")."""
+    bc_regularizer_action: str = "mean"
+    """Which pi_rl(s) eq. 6's BC term holds near pi_bc(s): mean, the actor's deterministic
+    action tanh(mean) (the default); sample, the reparameterised action the Q and entropy
+    terms see, so the term costs the spread too (E||a - pi_bc||^2 = ||mean - pi_bc||^2 +
+    spread) and exploration stays "within the distributional support of the BC policy".
+    With mean nothing but the critic pulls the spread down: on the sockets the temperature
+    fell to 0.001 while the actor's standard deviation stayed near 0.4 (8 mm a step), and
+    MoRI won 5 of 115 training episodes. With sample the spread settles at
+    sqrt(alpha / 2 beta) and MoRI won 66 of 136 with the person, but its deterministic
+    policy won 0 of 60, the gate handing the RL expert (alone: 3 of 10) 4% of the steps
+    (docs/results.md, "The RL expert's spread")."""
     gate_specialization: float = 0.1
     """[alpha] of eq. 7."""
     gate_load_balance: float = 1.0

@@ -32,9 +32,10 @@ def test_mori_reaches_its_golden_score_and_beats_bc_alone():
     bc_alone = learner.evaluate(50, force_expert=0)["success_rate"]
     learner.finetune(1500)
     mori = learner.evaluate(50)
-    # Golden score of this seeded run: 0.76 (BC alone after Stage I: 0.70) since the fixed
-    # bootstrap, single-use keys and balanced gripper modes (611833e..), and with eq. 6's BC
-    # term on the sampled action (458ddbe); 0.68 (0.54) before.
+    # Golden score of this seeded run: 0.72 (BC alone after Stage I: 0.70) since evaluations
+    # sample from their own keys and leave training's stream alone (458ddbe); 0.76 (0.70)
+    # from the fixed bootstrap, single-use keys and balanced gripper modes (611833e..) to then,
+    # and 0.76 with eq. 6's BC term on the sampled action; 0.68 (0.54) before.
     # With the observation normaliser off, the run before scored 0.82 (BC alone 0.76): this
     # task's observation is already unit-scaled, and the normaliser serves the FR3's mixed
     # units (m, N, quaternions).
