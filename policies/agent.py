@@ -110,7 +110,7 @@ class MoRIConfig:
     fell to 0.001 while the actor's standard deviation stayed near 0.4 (8 mm a step), and
     MoRI won 5 of 115 training episodes. With sample the spread settles at
     sqrt(alpha / 2 beta) and MoRI won 66 of 136 with the person, but its deterministic
-    policy won 0 of 60, the gate handing the RL expert (alone: 3 of 10) 4% of the steps
+    policy won 0 of 60, its BC expert standing still where it should grasp
     (docs/results.md, "The RL expert's spread")."""
     gate_specialization: float = 0.1
     """[alpha] of eq. 7."""
