@@ -108,8 +108,12 @@ def test_a_stochastic_evaluation_samples_the_same_episodes_whatever_came_before(
     learner = _learner(seed=5, offline_iterations=20)
     learner.pretrain()
 
-    def actions(**kw):
-        r = learner.run_episode(train=False, deterministic=False, seed=7, **kw)
+    def actions(key=None):
+        if key is None:
+            r = learner.run_episode(train=False, deterministic=False, seed=7)
+        else:
+            with learner.sampling_from(key):
+                r = learner.run_episode(train=False, deterministic=False, seed=7)
         return np.stack([t.action for t in r.transitions])
 
     own = learner._act_key
@@ -120,5 +124,5 @@ def test_a_stochastic_evaluation_samples_the_same_episodes_whatever_came_before(
     assert learner.evaluate(3, deterministic=False)["results"] == first["results"]
     # The sampling matters: one key gives one episode, another key another.
     key = evaluation_act_key(7)
-    np.testing.assert_array_equal(actions(act_key=key), actions(act_key=key))
-    assert not np.array_equal(actions(act_key=key), actions(act_key=evaluation_act_key(8)))
+    np.testing.assert_array_equal(actions(key), actions(key))
+    assert not np.array_equal(actions(key), actions(evaluation_act_key(8)))

@@ -8,11 +8,12 @@ arm action the BC and RL experts produce. Actions are stored normalised to [-1, 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -686,6 +687,17 @@ class MoRILearner:
         action = sp.compose(arm, int(out.gripper))
         return sp.denormalize(action), expert, out
 
+    @contextlib.contextmanager
+    def sampling_from(self, key: jax.Array) -> Iterator[None]:
+        """Within it a stochastic policy samples from ``key`` (an evaluation episode's,
+        :func:`evaluation_act_key`); the learner's own stream, which training samples from,
+        is where it was after it."""
+        own, self._act_key = self._act_key, key
+        try:
+            yield
+        finally:
+            self._act_key = own
+
     def run_episode(
         self,
         *,
@@ -697,44 +709,11 @@ class MoRILearner:
         force_expert: int | None = None,
         log: EpisodeLog | None = None,
         inline_updates: bool = True,
-        act_key: jax.Array | None = None,
     ) -> EpisodeResult:
         """One episode; with ``train`` it goes to the buffers and updates run as it goes
         (``inline_updates`` False: none here, an update thread makes them, see
         :mod:`mori.learning.background`). With ``log`` every step, expert switch and
-        intervention goes to that MCAP log. With ``act_key`` a stochastic policy samples from
-        that key (an evaluation's, :func:`evaluation_act_key`) and the learner's own stream,
-        which training samples from, is left where it is."""
-        own_key = self._act_key
-        if act_key is not None:
-            self._act_key = act_key
-        try:
-            return self._episode(
-                train=train,
-                deterministic=deterministic,
-                intervene=intervene,
-                seed=seed,
-                on_step=on_step,
-                force_expert=force_expert,
-                log=log,
-                inline_updates=inline_updates,
-            )
-        finally:
-            if act_key is not None:
-                self._act_key = own_key
-
-    def _episode(
-        self,
-        *,
-        train: bool,
-        deterministic: bool,
-        intervene: Intervention | None,
-        seed: int | None,
-        on_step: Callable[[dict], None] | None,
-        force_expert: int | None,
-        log: EpisodeLog | None,
-        inline_updates: bool,
-    ) -> EpisodeResult:
+        intervention goes to that MCAP log."""
         cfg = self.config
         if seed is None and train:
             # Seeded per training episode, so a resumed run replays the same scenes.
@@ -905,15 +884,15 @@ class MoRILearner:
         t0 = time.perf_counter()
         res = []
         for i in range(episodes):
-            res.append(
-                self.run_episode(
-                    train=False,
-                    deterministic=deterministic,
-                    seed=seed + i,
-                    force_expert=force_expert,
-                    act_key=evaluation_act_key(seed + i),
+            with self.sampling_from(evaluation_act_key(seed + i)):
+                res.append(
+                    self.run_episode(
+                        train=False,
+                        deterministic=deterministic,
+                        seed=seed + i,
+                        force_expert=force_expert,
+                    )
                 )
-            )
             if on_episode is not None:
                 on_episode()
         policy = sum(r.policy_steps for r in res)

@@ -932,14 +932,14 @@ def watch_run(
         ckpt = restore_for_eval(learner, Path(run_dir), at)
         for i in range(episodes):
             before = dict(person.reasons)
-            # The evaluation's episode seeds, so the successes match `mori eval`.
-            r = learner.run_episode(
-                train=False,
-                deterministic=deterministic,
-                seed=EVAL_SEED + i,
-                force_expert=config.algorithm.forced_expert,
-                act_key=evaluation_act_key(EVAL_SEED + i),
-            )
+            # The evaluation's episode seeds and sampling keys, so the successes match `mori eval`.
+            with learner.sampling_from(evaluation_act_key(EVAL_SEED + i)):
+                r = learner.run_episode(
+                    train=False,
+                    deterministic=deterministic,
+                    seed=EVAL_SEED + i,
+                    force_expert=config.algorithm.forced_expert,
+                )
             would = {k: v - before[k] for k, v in person.reasons.items() if v > before[k]}
             rows.append({"success": bool(r.success), "length": r.length, "would_take_over": would})
 
