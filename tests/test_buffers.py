@@ -1,7 +1,9 @@
 """Buffers: routing of Stage II, half-and-half sampling, no stitching, ratios."""
 
 import numpy as np
+import pytest
 
+from mori.errors import ConfigError
 from mori.learning.buffers import HUMAN, MoRIBuffers, ReplayBuffer, Transition, lagged_labels
 
 
@@ -196,3 +198,170 @@ def test_lagged_labels_stop_at_the_end_of_a_takeover():
     assert [round(float(x[0]), 3) for x in lagged_labels(episode, 0)] == [
         0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6
     ]  # fmt: skip
+
+
+# -- camera frames: stored once, shared by the buffers --
+
+FRAME = (2, 8, 8, 3)
+
+
+def _frames_episode(rng, n: int, start: float = 0.0, **kw) -> list[Transition]:
+    """``n`` consecutive steps whose observations are ``n + 1`` random frames: step i sees
+    frame i and, next, frame i + 1 (the same array content the next step sees)."""
+    frames = rng.integers(0, 256, (n + 1, *FRAME), dtype=np.uint8)
+    steps = []
+    for i in range(n):
+        t = _t(start + i, **kw)
+        steps.append(
+            Transition(
+                **{**t.__dict__, "images": frames[i].copy(), "next_images": frames[i + 1].copy()}
+            )
+        )
+    return steps
+
+
+def test_each_observations_frames_are_stored_once_whatever_buffers_hold_them(rng):
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=50, success_capacity=50, replay_capacity=50, image_shape=FRAME
+    )
+    demo = _frames_episode(rng, 6)
+    bufs.add_demonstration(demo)
+    # A successful online episode, corrected throughout: every step in all three buffers.
+    online = _frames_episode(rng, 5, start=10.0, intervened=True)
+    bufs.add_online_episode(online, success=True)
+    assert (len(bufs.demo), len(bufs.success), len(bufs.replay)) == (11, 11, 5)
+    # 7 + 6 observations, each kept once (per-row storage kept 2 x (11 + 11 + 5) = 54).
+    assert len(bufs.frames) == 13
+    # Every row gives back its own step's frames, whichever buffer it is read from.
+    for buf, steps in (
+        (bufs.demo, demo + online),
+        (bufs.success, demo + online),
+        (bufs.replay, online),
+    ):
+        batch = buf.gather(np.arange(len(buf)))
+        np.testing.assert_array_equal(batch["images"], np.stack([t.images for t in steps]))
+        np.testing.assert_array_equal(
+            batch["next_images"], np.stack([t.next_images for t in steps])
+        )
+    # A step whose frames are not the previous step's next frames is stored as it is.
+    jump = _frames_episode(rng, 2, start=20.0, expert=0)
+    jump[1] = Transition(
+        **{**jump[1].__dict__, "images": rng.integers(0, 256, FRAME, dtype=np.uint8)}
+    )
+    bufs.add_online_episode(jump, success=False)
+    assert len(bufs.frames) == 13 + 4
+    np.testing.assert_array_equal(bufs.replay.gather(np.array([6]))["images"][0], jump[1].images)
+
+
+def test_frames_of_overwritten_rows_are_freed_and_their_slots_reused(rng):
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=50, success_capacity=50, replay_capacity=20, image_shape=FRAME
+    )
+    bufs.add_demonstration(_frames_episode(rng, 4))
+    for k in range(30):  # 300 failed policy steps through a 20-row D_replay
+        last = _frames_episode(rng, 10, start=100.0 + k, expert=1)
+        bufs.add_online_episode(last, success=False)
+    # What is held: the demonstration's 5 observations and D_replay's last two episodes' 22.
+    assert len(bufs.frames) == 5 + 22
+    assert bufs.frames.nbytes == bufs.frames.chunk * int(np.prod(FRAME))  # one chunk, reused
+    np.testing.assert_array_equal(
+        bufs.replay.gather(np.array([19]))["next_images"][0], last[-1].next_images
+    )
+    np.testing.assert_array_equal(bufs.demo.gather(np.array([0]))["images"][0], _first_frames(bufs))
+
+
+def _first_frames(bufs: MoRIBuffers) -> np.ndarray:
+    return bufs.success.gather(np.array([0]))["images"][0]
+
+
+def test_frames_round_trip_through_a_checkpoint_once_each(rng):
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=50, success_capacity=50, replay_capacity=8, image_shape=FRAME
+    )
+    bufs.add_demonstration(_frames_episode(rng, 4))
+    for k in range(3):
+        bufs.add_online_episode(
+            _frames_episode(
+                rng, 5, start=10.0 * k, intervened=k == 1, expert=0 if k != 1 else HUMAN
+            ),
+            success=k == 2,
+        )
+    d = bufs.state_dict()
+    assert len(d["frames"]) == len(bufs.frames)
+    again = MoRIBuffers(
+        3, 2, demo_capacity=50, success_capacity=50, replay_capacity=8, image_shape=FRAME
+    )
+    again.load_state_dict(d)
+    assert len(again.frames) == len(bufs.frames)
+    for name in ("demo", "success", "replay"):
+        a, b = getattr(bufs, name), getattr(again, name)
+        idx = np.arange(len(a))
+        for key in ("images", "next_images", "obs"):
+            np.testing.assert_array_equal(a.gather(idx)[key], b.gather(idx)[key])
+    # The loaded ring goes on: its overwritten rows free the frames no other buffer holds.
+    # D_replay's 8 rows: the last 3 steps of the corrected episode (also in D_demo and
+    # D_success) and the 5 of the success (also in D_success): nothing is freed.
+    assert len(bufs.frames) == 5 + 6 + 6
+    again.add_online_episode(_frames_episode(rng, 8, start=50.0, expert=0), success=False)
+    assert len(again.frames) == 17 + 9
+    # A second failure overwrites the first: its 9 frames go.
+    again.add_online_episode(_frames_episode(rng, 8, start=60.0, expert=0), success=False)
+    assert len(again.frames) == 17 + 9
+
+
+def test_a_checkpoint_with_per_row_images_still_loads(rng):
+    """Checkpoints from before the frame store held each row's frames in the row."""
+    steps = _frames_episode(rng, 3)
+    legacy = MoRIBuffers(
+        3, 2, demo_capacity=10, success_capacity=10, replay_capacity=10
+    ).state_dict()
+    for name in ("demo", "success"):
+        n = len(steps)
+        legacy[f"{name}/meta"] = np.array([n, n, n, 10])
+        for key, value in ReplayBuffer(10, 3, 2).state_dict().items():
+            if key != "meta":
+                legacy[f"{name}/{key}"] = np.zeros((n, *value.shape[1:]), value.dtype)
+        legacy[f"{name}/images"] = np.stack([t.images for t in steps])
+        legacy[f"{name}/next_images"] = np.stack([t.next_images for t in steps])
+    legacy["replay/images"] = legacy["replay/next_images"] = np.zeros((0, *FRAME), np.uint8)
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=10, success_capacity=10, replay_capacity=10, image_shape=FRAME
+    )
+    bufs.load_state_dict(legacy)
+    np.testing.assert_array_equal(
+        bufs.demo.gather(np.arange(3))["next_images"], legacy["demo/next_images"]
+    )
+    assert len(bufs.frames) == 12  # kept as they were: 2 per row
+
+
+def test_a_bad_frame_checkpoint_is_refused_and_changes_nothing(rng):
+    bufs = MoRIBuffers(
+        3, 2, demo_capacity=10, success_capacity=10, replay_capacity=10, image_shape=FRAME
+    )
+    bufs.add_demonstration(_frames_episode(rng, 3))
+    d = bufs.state_dict()
+    before = bufs.demo.gather(np.arange(3))["images"]
+    bad_ids = {**d, "demo/frame_ids": d["demo/frame_ids"] + 100}
+    bad_shape = {**d, "frames": d["frames"][:, :1]}
+    no_frames = {k: v for k, v in d.items() if k != "frames"}
+    for bad, match in ((bad_ids, "outside"), (bad_shape, "frames are"), (no_frames, "no frames")):
+        with pytest.raises(ConfigError, match=match):
+            bufs.load_state_dict(bad)
+        np.testing.assert_array_equal(bufs.demo.gather(np.arange(3))["images"], before)
+    with pytest.raises(ConfigError, match="has none"):
+        bufs.add_online_episode([_t(1.0)], success=False)
+
+
+def test_a_lone_buffer_keeps_its_own_frames_and_checkpoints_them(rng):
+    buf = ReplayBuffer(4, 3, 2, image_shape=FRAME)
+    steps = _frames_episode(rng, 6)
+    for t in steps:
+        buf.add(t)
+    assert len(buf.frames) == 8  # a lone buffer stores each row's two as given
+    again = ReplayBuffer(4, 3, 2, image_shape=FRAME)
+    again.load_state_dict(buf.state_dict())
+    ring = [steps[i] for i in (4, 5, 2, 3)]  # rows 0 and 1 overwritten by steps 4 and 5
+    for key in ("images", "next_images"):
+        expected = np.stack([getattr(t, key) for t in ring])
+        np.testing.assert_array_equal(buf.gather(np.arange(4))[key], expected)
+        np.testing.assert_array_equal(again.gather(np.arange(4))[key], expected)

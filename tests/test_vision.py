@@ -222,3 +222,38 @@ def test_mori_encoder_train_writes_an_encoder_with_its_probe(tmp_path, capsys):
     assert FrameEncoder.load(out).config.image_size == 32
     with pytest.raises(SystemExit, match=r"encoder\.KEY"):
         main([*args, "--set", "run.seed=1", "--out", str(out)])
+
+
+def test_the_end_to_end_paths_buffers_hold_each_rendered_observation_once():
+    """``agent.cameras > 0`` (no frozen encoder): the frames go into the buffers; an episode's
+    observations are stored once each, and a batch gives each transition the frames its
+    observation and next observation rendered."""
+    from mori.learning.learner import LearnerConfig, MoRILearner
+    from mori.policies.agent import MoRIConfig
+
+    env = Fr3Env(DrawerTask(), cameras=("wrist", "side"), image_size=SIZE, privileged=False)
+    try:
+        agent = MoRIConfig(hidden=(16, 16), gate_hidden=(8, 8), cameras=2, image_size=SIZE)
+        learner = MoRILearner(env, LearnerConfig(agent=agent, batch_size=8))
+        keys = learner.spaces.image_keys  # the learner's order of the cameras
+        obs, _ = env.reset(seed=0)
+        rendered = [np.stack([obs[k] for k in keys])]
+        episode = []
+        for k in range(4):
+            action = np.array([0.5, 0, -0.5 * (k % 2), 0, 0, 0, 1], np.float32)
+            next_obs, reward, terminated, _, _ = env.step(action)
+            rendered.append(np.stack([next_obs[k] for k in keys]))
+            episode.append(
+                learner.transition(obs, action, reward, next_obs, terminated, intervened=True)
+            )
+            obs = next_obs
+    finally:
+        env.close()
+    learner.add_demonstrations([episode])
+    assert len(learner.buffers.frames) == 5  # 4 transitions in D_demo and D_success
+    assert len({f.tobytes() for f in rendered}) == 5  # the hand moved: 5 distinct observations
+    batch = learner.buffers.demo.gather(np.arange(4))
+    np.testing.assert_array_equal(batch["images"], np.stack(rendered[:4]))
+    np.testing.assert_array_equal(batch["next_images"], np.stack(rendered[1:]))
+    stacked = learner._stacked(learner.buffers.sample_bc, 1)
+    assert stacked.images.shape == (1, 8, 2, SIZE, SIZE, 3) and stacked.images.dtype == np.uint8

@@ -6,7 +6,9 @@
 
 Batches: D_bc is half D_success, half D_demo; D_rl is half D_replay, half D_demo. Every
 transition is stored with its own next observation, so a buffer never stitches the end of one
-intervention segment to the start of another.
+intervention segment to the start of another. Camera frames (the end-to-end vision path) are
+kept once per observation in one :class:`~mori.learning.frame_store.FrameStore` that the three
+buffers share; a row holds the ids of its two observations' frames.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mori.errors import ConfigError
+from mori.learning.frame_store import FrameStore
 
 HUMAN = -1
 """``Transition.expert`` of an action the human (or a scripted demonstrator) executed."""
@@ -61,7 +64,12 @@ def with_mc_returns(episode: list[Transition], discount: float) -> list[Transiti
 
 
 class ReplayBuffer:
-    """A ring of individually stored transitions in preallocated arrays."""
+    """A ring of individually stored transitions in preallocated arrays.
+
+    With ``image_shape`` (or a shared ``frames`` store) each row also holds the ids of its
+    observation's and next observation's frames in the store; the frames themselves are kept
+    there once, for as long as a row refers to them.
+    """
 
     def __init__(
         self,
@@ -69,9 +77,16 @@ class ReplayBuffer:
         obs_dim: int,
         action_dim: int,
         image_shape: tuple[int, ...] | None = None,
+        frames: FrameStore | None = None,
     ) -> None:
         if capacity < 1:
             raise ConfigError("capacity must be >= 1")
+        if frames is not None and image_shape is not None:
+            if tuple(image_shape) != frames.frame_shape:
+                raise ConfigError(
+                    f"image_shape {tuple(image_shape)} is not the frame store's "
+                    f"{frames.frame_shape}"
+                )
         self.capacity = int(capacity)
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, action_dim), np.float32)
@@ -85,10 +100,12 @@ class ReplayBuffer:
         self.uid = np.zeros(capacity, np.uint32)
         """Each row's transition id: its serial number in :class:`MoRIBuffers` (the same in
         every buffer it joined), which fixes its BC bootstrap membership."""
-        self.images = self.next_images = None
-        if image_shape is not None:
-            self.images = np.zeros((capacity, *image_shape), np.uint8)
-            self.next_images = np.zeros((capacity, *image_shape), np.uint8)
+        self._own_frames = frames is None and image_shape is not None
+        self.frames = FrameStore(image_shape) if self._own_frames else frames
+        self.frame_ids = None
+        """(capacity, 2) int64: the store's ids of each row's frames and next frames."""
+        if self.frames is not None:
+            self.frame_ids = np.full((capacity, 2), -1, np.int64)
         self.size = 0
         self.cursor = 0
         self.added = 0
@@ -96,9 +113,24 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, t: Transition, uid: int | None = None) -> None:
-        """Store ``t``; ``uid`` is its transition id (default: this buffer's serial number)."""
+    def add(
+        self, t: Transition, uid: int | None = None, frame_ids: tuple[int, int] | None = None
+    ) -> None:
+        """Store ``t``; ``uid`` is its transition id (default: this buffer's serial number);
+        ``frame_ids``: the shared store's ids of its frames and next frames, already stored
+        (default: store ``t.images`` and ``t.next_images`` anew)."""
         i = self.cursor
+        if self.frames is not None:
+            if frame_ids is None:
+                if t.images is None or t.next_images is None:
+                    raise ConfigError("this buffer stores images: the transition has none")
+                held = [self.frames.put(t.images), self.frames.put(t.next_images)]
+            else:
+                held = list(frame_ids)
+                self.frames.retain(held)
+            if i < self.size:  # the ring overwrites this row: its frames lose a holder
+                self.frames.release(self.frame_ids[i])
+            self.frame_ids[i] = held
         self.uid[i] = (self.added if uid is None else uid) & 0xFFFFFFFF
         self.obs[i] = t.obs
         self.action[i] = t.action
@@ -109,11 +141,6 @@ class ReplayBuffer:
         self.mc_return[i] = t.mc_return
         self.intervened[i] = t.intervened
         self.expert[i] = t.expert
-        if self.images is not None:
-            if t.images is None or t.next_images is None:
-                raise ConfigError("this buffer stores images: the transition has none")
-            self.images[i] = t.images
-            self.next_images[i] = t.next_images
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         self.added += 1
@@ -135,13 +162,17 @@ class ReplayBuffer:
             "uid": self.uid[idx],
             "intervened": self.intervened[idx],
         }
-        if self.images is not None:
-            out["images"] = self.images[idx]
-            out["next_images"] = self.next_images[idx]
+        if self.frames is not None:
+            ids = self.frame_ids[idx]
+            out["images"] = self.frames.gather(ids[:, 0])
+            out["next_images"] = self.frames.gather(ids[:, 1])
         return out
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """The filled rows only (a ring fills from row 0, so they are rows ``[:size]``)."""
+        """The filled rows only (a ring fills from row 0, so they are rows ``[:size]``). With
+        frames: ``frame_ids``, the store's ids; a buffer with its own store also keeps
+        ``frames``, each once, and ``frame_ids`` as indices into them (a shared store's owner,
+        :class:`MoRIBuffers`, does that for all its buffers)."""
         n = self.size
         d = {
             "obs": self.obs[:n],
@@ -156,15 +187,17 @@ class ReplayBuffer:
             "uid": self.uid[:n],
             "meta": np.array([self.size, self.cursor, self.added, self.capacity]),
         }
-        if self.images is not None:
-            d["images"], d["next_images"] = self.images[:n], self.next_images[:n]
+        if self.frames is not None:
+            d["frame_ids"] = self.frame_ids[:n]
+            if self._own_frames:
+                d["frames"], d["frame_ids"] = self.frames.state_dict(d["frame_ids"])
         return d
 
     def check_state_dict(self, d: dict[str, np.ndarray]) -> None:
         """Raise ConfigError unless ``d`` is a state of this buffer (before anything changes)."""
         required = ["meta", "obs", "action", "reward", "next_obs", "done", "intervened", "expert"]
-        if self.images is not None:
-            required += ["images", "next_images"]
+        if self.frames is not None and "frame_ids" not in d:
+            required += ["images", "next_images"]  # a checkpoint from before the frame store
         missing = [k for k in required if k not in d]
         if missing:
             raise ConfigError(f"the buffer state lacks {missing}")
@@ -173,14 +206,33 @@ class ReplayBuffer:
         size, cursor, _added, capacity = (int(v) for v in d["meta"])
         if capacity != self.capacity or not 0 <= size <= capacity or not 0 <= cursor < capacity:
             raise ConfigError("checkpointed buffer does not match this buffer's capacity")
-        for key in [*required[1:], "label", "mc_return", "uid"]:
+        for key in [*required[1:8], "label", "mc_return", "uid"]:
             if key in d and np.shape(d[key]) != (size, *getattr(self, key).shape[1:]):
                 raise ConfigError(
                     f"checkpointed buffer's {key!r} is {np.shape(d[key])}, this buffer holds "
                     f"{(size, *getattr(self, key).shape[1:])}"
                 )
+        if self.frames is None:
+            return
+        if "frame_ids" in d:
+            ids = np.asarray(d["frame_ids"])
+            if ids.shape != (size, 2) or ids.dtype.kind not in "iu":
+                raise ConfigError(f"checkpointed frame ids are {ids.shape} {ids.dtype}")
+            if self._own_frames:
+                _check_frames(d.get("frames"), self.frames.frame_shape, ids)
+        else:
+            for key in ("images", "next_images"):
+                if np.shape(d[key]) != (size, *self.frames.frame_shape):
+                    raise ConfigError(
+                        f"checkpointed {key} are {np.shape(d[key])}, this buffer holds "
+                        f"{(size, *self.frames.frame_shape)}"
+                    )
 
-    def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
+    def load_state_dict(
+        self, d: dict[str, np.ndarray], loaded_frames: np.ndarray | None = None
+    ) -> None:
+        """Load ``d`` (a :meth:`state_dict`). ``loaded_frames``: the shared store's ids of the
+        checkpoint's frames, which ``d["frame_ids"]`` index (its owner loaded them)."""
         self.check_state_dict(d)
         size, cursor, added, _capacity = (int(v) for v in d["meta"])
         for key in ("obs", "action", "reward", "next_obs", "done", "intervened", "expert"):
@@ -189,10 +241,47 @@ class ReplayBuffer:
         self.label[:size] = d.get("label", d["action"])  # checkpoints from before labels
         # Checkpoints from before transition ids: the row index (fixed from here on).
         self.uid[:size] = d["uid"] if "uid" in d else np.arange(size, dtype=np.uint32)
-        if self.images is not None:
-            self.images[:size] = d["images"]
-            self.next_images[:size] = d["next_images"]
+        if self.frames is not None:
+            self._load_frame_ids(d, size, loaded_frames)
         self.size, self.cursor, self.added = size, cursor, added
+
+    def _load_frame_ids(self, d, size: int, loaded_frames: np.ndarray | None) -> None:
+        own = self._own_frames and loaded_frames is None
+        if loaded_frames is None and not own and "frame_ids" in d:
+            raise ConfigError("a shared frame store's buffer loads through its owner's state")
+        if own:
+            loaded_frames = self.frames.load(d.get("frames", _no_frames(self.frames)))
+        self.frame_ids[:] = -1
+        if "frame_ids" in d:
+            self.frame_ids[:size] = loaded_frames[np.asarray(d["frame_ids"], np.int64)]
+            self.frames.retain(self.frame_ids[:size])
+        else:  # rows with their own frames, from before the store: each kept as it was
+            for i in range(size):
+                self.frame_ids[i] = (
+                    self.frames.put(d["images"][i]),
+                    self.frames.put(d["next_images"][i]),
+                )
+        if own:
+            self.frames.release(loaded_frames)
+
+
+def _no_frames(store: FrameStore) -> np.ndarray:
+    return np.zeros((0, *store.frame_shape), np.uint8)
+
+
+def _check_frames(frames, frame_shape: tuple[int, ...], *ids: np.ndarray) -> None:
+    """Raise ConfigError unless ``frames`` are uint8 frames of ``frame_shape`` that every id
+    indexes."""
+    if frames is None:
+        raise ConfigError("the buffer state has frame ids and no frames")
+    if np.shape(frames)[1:] != frame_shape or np.asarray(frames).dtype != np.uint8:
+        raise ConfigError(
+            f"checkpointed frames are {np.shape(frames)[1:]} {np.asarray(frames).dtype}, the "
+            f"buffers hold {frame_shape} uint8"
+        )
+    for i in ids:
+        if i.size and (i.min() < 0 or i.max() >= len(frames)):
+            raise ConfigError("a checkpointed frame id is outside the checkpoint's frames")
 
 
 def lagged_labels(episode: list[Transition], lag: int) -> list[np.ndarray | None]:
@@ -252,9 +341,11 @@ class MoRIBuffers:
         self.imitate_corrections = imitate_corrections
         """Interventions go to D_demo and D_success, imitated (the paper); False: to D_replay
         only, for the critic, a probe of what a person's corrections teach the BC expert."""
-        self.demo = ReplayBuffer(demo_capacity, obs_dim, action_dim, image_shape)
-        self.success = ReplayBuffer(success_capacity, obs_dim, action_dim, image_shape)
-        self.replay = ReplayBuffer(replay_capacity, obs_dim, action_dim, image_shape)
+        self.frames = None if image_shape is None else FrameStore(image_shape)
+        """Every buffer's camera frames, each observation's once (None: no cameras)."""
+        self.demo = ReplayBuffer(demo_capacity, obs_dim, action_dim, frames=self.frames)
+        self.success = ReplayBuffer(success_capacity, obs_dim, action_dim, frames=self.frames)
+        self.replay = ReplayBuffer(replay_capacity, obs_dim, action_dim, frames=self.frames)
         self.offline_demo_transitions = 0
         self.intervention_transitions = 0
         self.autonomous_success_transitions = 0
@@ -266,12 +357,36 @@ class MoRIBuffers:
         self.transitions += 1
         return uid
 
+    def _store_frames(self, episode: list[Transition]) -> list[tuple[int, int] | None]:
+        """Each step's (frames, next frames) ids in the store, held once by the caller; a
+        step's frames are the previous step's next frames where they are equal (the same
+        observation), stored once."""
+        if self.frames is None:
+            return [None] * len(episode)
+        out, prev = [], None
+        for t in episode:
+            if t.images is None or t.next_images is None:
+                raise ConfigError("these buffers store images: a transition has none")
+            same = prev is not None and np.array_equal(prev.next_images, t.images)
+            first = out[-1][1] if same else self.frames.put(t.images)
+            out.append((first, self.frames.put(t.next_images)))
+            prev = t
+        return out
+
+    def _release(self, ids: list[tuple[int, int] | None]) -> None:
+        """Drop :meth:`_store_frames`'s holds: what no buffer took is freed."""
+        if self.frames is not None and ids:
+            held = {i for pair in ids for i in pair}
+            self.frames.release(sorted(held))
+
     def add_demonstration(self, episode: list[Transition]) -> None:
         """An offline demonstration: into D_demo and D_success."""
-        for t in episode:
+        frame_ids = self._store_frames(episode)
+        for t, f in zip(episode, frame_ids, strict=True):
             uid = self._next_uid()
-            self.demo.add(t, uid)
-            self.success.add(t, uid)
+            self.demo.add(t, uid, f)
+            self.success.add(t, uid, f)
+        self._release(frame_ids)
         self.offline_demo_transitions += len(episode)
 
     def add_online_episode(self, episode: list[Transition], success: bool) -> None:
@@ -284,18 +399,20 @@ class MoRIBuffers:
         assisted = any(t.expert == HUMAN for t in episode)
         own_steps_succeeded = success and (self.assisted_successes or not assisted)
         labels = lagged_labels(episode, self.correction_lag_steps)
-        for t, label in zip(episode, labels, strict=True):
+        frame_ids = self._store_frames(episode)
+        for t, label, f in zip(episode, labels, frame_ids, strict=True):
             uid = self._next_uid()
-            self.replay.add(t, uid)
+            self.replay.add(t, uid, f)
             if t.intervened:
                 self.intervention_transitions += 1
                 if self.imitate_corrections and label is not None:
                     imitated = dataclasses.replace(t, label=label)
-                    self.demo.add(imitated, uid)
-                    self.success.add(imitated, uid)
+                    self.demo.add(imitated, uid, f)
+                    self.success.add(imitated, uid, f)
             elif own_steps_succeeded and t.expert != HUMAN:
-                self.success.add(t, uid)
+                self.success.add(t, uid, f)
                 self.autonomous_success_transitions += 1
+        self._release(frame_ids)
 
     def _half_half(self, a: ReplayBuffer, b: ReplayBuffer, rng, n: int) -> dict[str, np.ndarray]:
         if len(a) == 0:
@@ -332,10 +449,19 @@ class MoRIBuffers:
         }
 
     def state_dict(self) -> dict[str, np.ndarray]:
+        """Every buffer's rows, and (with cameras) ``frames``: the frames they refer to, each
+        once, which their ``frame_ids`` index."""
         out = {}
         for name in ("demo", "success", "replay"):
             for k, v in getattr(self, name).state_dict().items():
                 out[f"{name}/{k}"] = v
+        if self.frames is not None:
+            keys = [f"{name}/frame_ids" for name in ("demo", "success", "replay")]
+            sizes = [len(out[k]) for k in keys]
+            frames, ids = self.frames.state_dict(np.concatenate([out[k] for k in keys]))
+            out["frames"] = frames
+            for k, part in zip(keys, np.split(ids, np.cumsum(sizes)[:-1]), strict=True):
+                out[k] = part
         out["counters"] = np.array(
             [
                 self.offline_demo_transitions,
@@ -353,10 +479,18 @@ class MoRIBuffers:
             prefix = f"{name}/"
             parts[name] = {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
             getattr(self, name).check_state_dict(parts[name])
+        with_ids = [p["frame_ids"] for p in parts.values() if "frame_ids" in p]
+        if self.frames is not None and with_ids:
+            _check_frames(d.get("frames"), self.frames.frame_shape, *with_ids)
         if "counters" not in d or np.shape(d["counters"]) not in ((3,), (4,)):
             raise ConfigError("the buffers' state lacks its counters")
+        loaded = None
+        if self.frames is not None:
+            loaded = self.frames.load(d["frames"] if with_ids else _no_frames(self.frames))
         for name, part in parts.items():
-            getattr(self, name).load_state_dict(part)
+            getattr(self, name).load_state_dict(part, loaded)
+        if loaded is not None:
+            self.frames.release(loaded)
         counters = [int(v) for v in d["counters"]]
         if len(counters) == 3:  # from before transition ids: ids continue past every row
             counters.append(sum(len(getattr(self, n)) for n in ("demo", "success", "replay")))
