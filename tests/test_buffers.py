@@ -365,3 +365,21 @@ def test_a_lone_buffer_keeps_its_own_frames_and_checkpoints_them(rng):
         expected = np.stack([getattr(t, key) for t in ring])
         np.testing.assert_array_equal(buf.gather(np.arange(4))[key], expected)
         np.testing.assert_array_equal(again.gather(np.arange(4))[key], expected)
+
+
+def test_a_frame_store_refuses_what_it_does_not_hold():
+    from mori.learning.frame_store import FrameStore
+
+    store = FrameStore(FRAME, chunk=2)
+    a = store.put(np.zeros(FRAME, np.uint8))
+    with pytest.raises(ConfigError, match="uint8"):
+        store.put(np.zeros(FRAME, np.float32))
+    with pytest.raises(ConfigError, match="more often"):
+        store.release([a, a])  # held once
+    assert len(store) == 1  # the refused release changed nothing
+    store.release([a])
+    with pytest.raises(ConfigError, match="does not hold"):
+        store.retain([a])  # freed
+    b, c, d = (store.put(np.full(FRAME, v, np.uint8)) for v in (1, 2, 3))
+    assert a in (b, c, d) and store.nbytes == 2 * 2 * int(np.prod(FRAME))  # reused, 2 chunks
+    np.testing.assert_array_equal(store.gather([d, b])[:, 0, 0, 0, 0], [3, 1])

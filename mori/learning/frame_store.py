@@ -75,16 +75,18 @@ class FrameStore:
         np.add.at(self._refs, ids, 1)
 
     def release(self, ids) -> None:
-        """Drop one hold of each id (repeats count); a frame no one holds is freed."""
+        """Drop one hold of each id (repeats count); a frame no one holds is freed. Nothing
+        changes where an id is not held as often as it is released."""
         ids = np.asarray(ids, np.int64).ravel()
         if ids.size == 0:
             return
         if ids.min() < 0 or ids.max() >= self._refs.size:
             raise ConfigError("release: a frame id outside the store")
-        np.add.at(self._refs, ids, -1)
-        if (self._refs[ids] < 0).any():
+        unique, counts = np.unique(ids, return_counts=True)
+        if (self._refs[unique] < counts).any():
             raise ConfigError("release: a frame released more often than it was held")
-        self._free.extend(int(i) for i in np.unique(ids[self._refs[ids] == 0]))
+        self._refs[unique] -= counts.astype(np.int32)
+        self._free.extend(int(i) for i in unique[self._refs[unique] == 0])
 
     def gather(self, ids) -> np.ndarray:
         """``(len(ids), *frame_shape)`` uint8: the batch's frames, one copy into the batch."""

@@ -86,7 +86,8 @@ class RunSection:
     zenoh_config: str = ""
     """A Zenoh JSON5 file for the environment's session (a spacemouse on another machine)."""
     max_episode_steps: int | None = None
-    """Truncate episodes here instead of at the task's own step limit (quick looks, tests)."""
+    """Truncate Stage II and evaluation episodes here instead of at the task's own step limit
+    (quick looks, tests); scripted demonstrations are still recorded at the task's own."""
     log_episodes: bool = True
     """One MCAP log per Stage II episode under the run's logs/."""
     runs_dir: str = "runs"
