@@ -5,20 +5,22 @@ import numpy as np
 import pytest
 from pointmass import PointMassGrasp, demonstrations
 
-from mori.learning.checkpoint import latest_checkpoint
+from mori.errors import ConfigError
+from mori.learning.checkpoint import AVERAGE, CheckpointError, latest_checkpoint
 from mori.learning.learner import LearnerConfig, MoRILearner, evaluation_act_key, scan_lengths
 from mori.policies.agent import MoRIConfig
 
 SMALL = MoRIConfig(hidden=(64, 64), gate_hidden=(32, 32), discount=0.95)
 
 
-def _learner(seed=0, offline_iterations=1000, update_every=20) -> MoRILearner:
+def _learner(seed=0, offline_iterations=1000, update_every=20, **settings) -> MoRILearner:
     cfg = LearnerConfig(
         agent=SMALL,
         batch_size=128,
         offline_iterations=offline_iterations,
         update_every=update_every,
         seed=seed,
+        **settings,
     )
     learner = MoRILearner(PointMassGrasp(), cfg)
     learner.add_demonstrations(demonstrations(learner, 20, seed=seed))
@@ -112,7 +114,7 @@ def test_a_stochastic_evaluation_samples_the_same_episodes_whatever_came_before(
         if key is None:
             r = learner.run_episode(train=False, deterministic=False, seed=7)
         else:
-            with learner.sampling_from(key):
+            with learner.judging(key):
                 r = learner.run_episode(train=False, deterministic=False, seed=7)
         return np.stack([t.action for t in r.transitions])
 
@@ -126,3 +128,55 @@ def test_a_stochastic_evaluation_samples_the_same_episodes_whatever_came_before(
     key = evaluation_act_key(7)
     np.testing.assert_array_equal(actions(key), actions(key))
     assert not np.array_equal(actions(key), actions(evaluation_act_key(8)))
+
+
+def _leaves(tree) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_evaluations_and_kept_policies_judge_the_running_average_of_the_parameters(tmp_path):
+    rate = 0.05
+    a = _learner(seed=6, offline_iterations=10, update_every=2, policy_average=rate)
+    a.pretrain()
+    a.finetune(60)  # a replay buffer to sample from; its updates start the average
+    assert a.average is not None
+    # The equation, re-derived: after n more updates the average moves 1 - (1 - rate)^n of
+    # the way to the newest parameters.
+    before = _leaves(a.average)
+    a.update(3)
+    w = 1 - (1 - rate) ** 3
+    for avg, old, new in zip(_leaves(a.average), before, _leaves(a.state.params), strict=True):
+        if np.issubdtype(new.dtype, np.floating):
+            np.testing.assert_allclose(avg, old + w * (new - old), rtol=1e-5, atol=1e-7)
+    pairs = zip(_leaves(a.average), _leaves(a.state.params), strict=True)
+    assert any(not np.allclose(x, y) for x, y in pairs)  # not the newest parameters
+    # A kept policy holds the average, and an evaluation acts with it: the same episodes as
+    # a learner that acts with that file's parameters.
+    policy = a.save_policy(tmp_path / "policy.msgpack")
+    judged = a.evaluate(3)
+    b = _learner(seed=6, offline_iterations=10, update_every=2)
+    b.restore_policy(policy)
+    assert b.evaluate(3)["results"] == judged["results"]
+    for x, y in zip(_leaves(b.state.params), _leaves(a.average), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # Training acts with the newest parameters, not the average.
+    obs, _ = a.env.reset(seed=1)
+    newest = a.agent.act(a.state.params, a.spaces.state(obs), a._act_key, deterministic=True)
+    _, _, out = a.policy_action(obs, deterministic=True)
+    np.testing.assert_allclose(np.asarray(out.action), np.asarray(newest.action), atol=1e-6)
+
+
+def test_the_running_average_resumes_and_a_checkpoint_without_it_is_refused(tmp_path):
+    a = _learner(seed=7, offline_iterations=10, update_every=2, policy_average=0.05)
+    a.pretrain()
+    a.finetune(60)
+    path = a.save(tmp_path / "ckpt")
+    b = _learner(seed=7, offline_iterations=10, update_every=2, policy_average=0.05)
+    b.restore(tmp_path / "ckpt")
+    for x, y in zip(_leaves(b.average), _leaves(a.average), strict=True):
+        np.testing.assert_array_equal(x, y)
+    (path / AVERAGE).unlink()
+    with pytest.raises(CheckpointError, match="average"):
+        _learner(seed=7, offline_iterations=10).restore(tmp_path / "ckpt")
+    with pytest.raises(ConfigError, match="policy_average"):
+        LearnerConfig(policy_average=1.0)

@@ -2,10 +2,12 @@
 
 A checkpoint is a folder ``ckpt-<step>`` (``ckpt-<step>-<k>`` for the k-th further save at the
 same step) holding ``state.msgpack`` (the agent's pytree, flax serialisation), ``buffers.npz``
-and ``meta.json``. A save writes a new folder under a temporary name, flushes it and renames it
-into place, then replaces the ``latest`` pointer (also by rename), and only then removes older
-checkpoints; it never deletes or overwrites the folder the pointer names. A kill at any moment
-leaves the pointer on a complete checkpoint, and the next save clears what the killed one left.
+and ``meta.json``, and ``average.msgpack`` where the learner keeps averaged parameters
+(``learner.policy_average``). A save writes a new folder under a temporary name, flushes it
+and renames it into place, then replaces the ``latest`` pointer (also by rename), and only
+then removes older checkpoints; it never deletes or overwrites the folder the pointer names.
+A kill at any moment leaves the pointer on a complete checkpoint, and the next save clears
+what the killed one left.
 
 Reading checks that a checkpoint has every file before using it, and falls back, with a
 warning, to the newest complete one where the pointer's is not. A file that is there but cannot
@@ -36,6 +38,8 @@ from mori.errors import MoriError
 LATEST = "latest"
 FILES = ("state.msgpack", "buffers.npz", "meta.json")
 POLICY = "policy.msgpack"
+AVERAGE = "average.msgpack"
+"""In a checkpoint: the averaged parameters evaluations act with (:func:`save_policy`'s format)."""
 """A kept policy: the agent's parameters alone (no optimiser state, targets or buffers)."""
 _NAME = re.compile(r"^ckpt-(\d+)(?:-(\d+))?$")
 
@@ -93,10 +97,12 @@ def save_checkpoint(
     state: Any,
     buffers: dict[str, np.ndarray],
     meta: dict[str, Any],
+    average: Any | None = None,
     keep: int = 2,
     fault: FaultHook | None = None,
 ) -> Path:
-    """Write checkpoint ``step`` into ``directory``; keeps the newest ``keep`` checkpoints."""
+    """Write checkpoint ``step`` into ``directory``; keeps the newest ``keep`` checkpoints.
+    ``average``: averaged parameters to keep beside the state (``AVERAGE``)."""
     if keep < 1:
         raise MoriError("keep must be >= 1")
     fault = fault or (lambda _point: None)
@@ -113,6 +119,8 @@ def save_checkpoint(
         np.savez(f, **buffers)
         f.flush()
         os.fsync(f.fileno())
+    if average is not None:
+        _write(tmp / AVERAGE, flax.serialization.to_bytes(jax.tree.map(np.asarray, average)))
     _write(tmp / "meta.json", json.dumps({"step": step, **meta}).encode())
     _fsync_dir(tmp)
     fault("written")

@@ -26,6 +26,7 @@ import numpy as np
 from mori.errors import ConfigError
 from mori.learning.buffers import HUMAN, MoRIBuffers, Transition, with_mc_returns
 from mori.learning.checkpoint import (
+    AVERAGE,
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
@@ -108,6 +109,11 @@ class LearnerSettings:
     """Stage II updates per environment step."""
     update_every: int = 10
     """Environment steps between update calls (updates are scanned in one call)."""
+    policy_average: float = 0.0
+    """Polyak rate, per Stage II update, of a running average of the agent's parameters that
+    evaluations act with and that kept and exported policies hold (training's episodes act
+    with the newest parameters); from Stage II's first update: 5e-4 averages over about the
+    last 2000 updates. 0: evaluations judge the newest parameters (the paper's reading)."""
     overlap: bool = False
     """`mori train`'s Stage II runs the updates on a thread beside the environment
     (:class:`mori.learning.background.BackgroundUpdates`): the policy acts with the newest
@@ -160,6 +166,8 @@ class LearnerSettings:
             raise ConfigError("control_log_every must be >= 0")
         if self.batch_size < 2 or self.offline_iterations < 0 or self.update_every < 1:
             raise ConfigError("batch_size >= 2, offline_iterations >= 0, update_every >= 1")
+        if not 0 <= self.policy_average < 1:
+            raise ConfigError("policy_average must be in [0, 1)")
         if not 0 <= self.updates_per_step < float("inf"):
             raise ConfigError("updates_per_step must be finite and >= 0")
         if self.max_update_lag < 1:
@@ -518,6 +526,11 @@ class MoRILearner:
         self._uid_salt = np.uint32((cfg.seed * 0x9E3779B9) & 0xFFFFFFFF)
         self._act_key = jax.random.PRNGKey(cfg.seed + 1)
         self.counters = {"episodes": 0, "env_steps": 0, "updates": 0, "offline_updates": 0}
+        self.average: dict | None = None
+        """The running average of the parameters (``policy_average``), None before Stage II's
+        first update or without it."""
+        self._acting: dict | None = None
+        """Parameters the policy acts with in place of the newest (within :meth:`judging`)."""
         self._pending_updates = 0.0
         self.buffer_lock = threading.Lock()
         """Held while the buffers change or are sampled (an update thread samples them while
@@ -664,10 +677,30 @@ class MoRILearner:
             self.state, metrics = self.agent.online_scan(self.state, *parts)
             start = end
         self.counters["updates"] += n
+        self._average_in(n)
         # One transfer: converting field by field re-takes the GIL for each (an update thread
         # then waits a switch interval per metric behind the environment's thread).
         self.last_update = {k: float(v) for k, v in jax.device_get(metrics).items()}
         return self.last_update
+
+    def _average_in(self, n: int) -> None:
+        """The running average after ``n`` more updates: the rate compounded over them (the
+        newest parameters stand for the ``n``, which the scan does not return one by one)."""
+        rate = self.config.policy_average
+        if rate == 0:
+            return
+        params = self.state.params
+        if self.average is None:
+            self.average = params
+            return
+        w = 1.0 - (1.0 - rate) ** n
+        self.average = _toward(self.average, params, w)
+
+    @property
+    def judged_params(self) -> dict:
+        """The parameters evaluations act with and kept policies hold: the running average
+        where there is one, else the newest."""
+        return self.state.params if self.average is None else self.average
 
     def policy_action(self, obs, *, deterministic: bool, force_expert: int | None = None):
         """(env action, expert, info) of the MoRI policy at one raw observation.
@@ -676,8 +709,9 @@ class MoRILearner:
         """
         sp = self.spaces
         images = sp.images(obs)
+        params = self.state.params if self._acting is None else self._acting
         self._act_key, out = self.agent.act_and_split(
-            self.state.params, sp.state(obs), self._act_key, images, deterministic=deterministic
+            params, sp.state(obs), self._act_key, images, deterministic=deterministic
         )
         out = jax.device_get(out)  # every field to the host in one transfer
         arm, expert = np.asarray(out.action), int(out.expert)
@@ -688,15 +722,17 @@ class MoRILearner:
         return sp.denormalize(action), expert, out
 
     @contextlib.contextmanager
-    def sampling_from(self, key: jax.Array) -> Iterator[None]:
-        """Within it a stochastic policy samples from ``key`` (an evaluation episode's,
-        :func:`evaluation_act_key`); the learner's own stream, which training samples from,
+    def judging(self, key: jax.Array) -> Iterator[None]:
+        """Within it the policy acts as an evaluation judges it: with :attr:`judged_params`,
+        a stochastic policy sampling from ``key`` (an evaluation episode's,
+        :func:`evaluation_act_key`). The learner's own stream, which training samples from,
         is where it was after it."""
         own, self._act_key = self._act_key, key
+        self._acting = self.judged_params
         try:
             yield
         finally:
-            self._act_key = own
+            self._act_key, self._acting = own, None
 
     def run_episode(
         self,
@@ -884,7 +920,7 @@ class MoRILearner:
         t0 = time.perf_counter()
         res = []
         for i in range(episodes):
-            with self.sampling_from(evaluation_act_key(seed + i)):
+            with self.judging(evaluation_act_key(seed + i)):
                 res.append(
                     self.run_episode(
                         train=False,
@@ -940,16 +976,19 @@ class MoRILearner:
             self.counters["updates"] + self.counters["offline_updates"],
             state=self.state,
             buffers=self.buffers.state_dict(),
-            meta=meta,
+            meta={**meta, "average": self.average is not None},
+            average=self.average,
         )
 
     def save_policy(self, path: Path) -> Path:
-        """The parameters alone (:func:`checkpoint.save_policy`): to keep and evaluate."""
-        return save_policy(path, self.state.params)
+        """The parameters evaluations judge (:attr:`judged_params`), alone
+        (:func:`checkpoint.save_policy`): to keep and evaluate."""
+        return save_policy(path, self.judged_params)
 
     def restore_policy(self, path: Path) -> Path:
         """Act with the parameters of a :meth:`save_policy` file (training state untouched)."""
         self.state = self.state.replace(params=load_policy(path, self.state.params))
+        self.average = None  # the file's parameters are what is judged now
         return Path(path)
 
     def restore(self, directory: Path) -> Path:
@@ -967,6 +1006,9 @@ class MoRILearner:
                 f"{path / 'meta.json'}: a field is missing or malformed ({type(exc).__name__}: "
                 f"{exc})"
             ) from exc
+        average = None
+        if meta.get("average"):  # written with a running average: it must be there
+            average = load_policy(path / AVERAGE, self.state.params)
         try:
             self.buffers.load_state_dict(buffers)  # checked whole before anything changes
         except ConfigError as exc:
@@ -974,8 +1016,19 @@ class MoRILearner:
                 f"{path / 'buffers.npz'}: does not hold this learner's buffers ({exc})"
             ) from exc
         self.state = state
+        self.average = average
         self.counters = counters
         self._pending_updates = pending
         self.rng.bit_generator.state = rng.bit_generator.state
         self._act_key = act_key
         return path
+
+
+def _toward(average, params, w: float):
+    """``average`` moved a fraction ``w`` of the way to ``params``, leaf by leaf (floating
+    leaves; others, such as step counts, taken as they are)."""
+
+    def step(a, p):
+        return a + w * (p - a) if jnp.issubdtype(p.dtype, jnp.floating) else p
+
+    return jax.tree.map(step, average, params)

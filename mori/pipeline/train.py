@@ -933,7 +933,7 @@ def watch_run(
         for i in range(episodes):
             before = dict(person.reasons)
             # The evaluation's episode seeds and sampling keys, so the successes match `mori eval`.
-            with learner.sampling_from(evaluation_act_key(EVAL_SEED + i)):
+            with learner.judging(evaluation_act_key(EVAL_SEED + i)):
                 r = learner.run_episode(
                     train=False,
                     deterministic=deterministic,
