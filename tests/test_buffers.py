@@ -348,8 +348,10 @@ def test_a_bad_frame_checkpoint_is_refused_and_changes_nothing(rng):
         with pytest.raises(ConfigError, match=match):
             bufs.load_state_dict(bad)
         np.testing.assert_array_equal(bufs.demo.gather(np.arange(3))["images"], before)
-    with pytest.raises(ConfigError, match="has none"):
-        bufs.add_online_episode([_t(1.0)], success=False)
+    held = len(bufs.frames)
+    with pytest.raises(ConfigError, match="has none"):  # refused whole: nothing stored
+        bufs.add_online_episode([*_frames_episode(rng, 2), _t(1.0)], success=False)
+    assert len(bufs.frames) == held and len(bufs.replay) == 0
 
 
 def test_a_lone_buffer_keeps_its_own_frames_and_checkpoints_them(rng):

@@ -195,7 +195,8 @@ class ReplayBuffer:
 
     def check_state_dict(self, d: dict[str, np.ndarray]) -> None:
         """Raise ConfigError unless ``d`` is a state of this buffer (before anything changes)."""
-        required = ["meta", "obs", "action", "reward", "next_obs", "done", "intervened", "expert"]
+        rows = ["obs", "action", "reward", "next_obs", "done", "intervened", "expert"]
+        required = ["meta", *rows]
         if self.frames is not None and "frame_ids" not in d:
             required += ["images", "next_images"]  # a checkpoint from before the frame store
         missing = [k for k in required if k not in d]
@@ -206,7 +207,7 @@ class ReplayBuffer:
         size, cursor, _added, capacity = (int(v) for v in d["meta"])
         if capacity != self.capacity or not 0 <= size <= capacity or not 0 <= cursor < capacity:
             raise ConfigError("checkpointed buffer does not match this buffer's capacity")
-        for key in [*required[1:8], "label", "mc_return", "uid"]:
+        for key in [*rows, "label", "mc_return", "uid"]:
             if key in d and np.shape(d[key]) != (size, *getattr(self, key).shape[1:]):
                 raise ConfigError(
                     f"checkpointed buffer's {key!r} is {np.shape(d[key])}, this buffer holds "
@@ -363,10 +364,10 @@ class MoRIBuffers:
         observation), stored once."""
         if self.frames is None:
             return [None] * len(episode)
+        if any(t.images is None or t.next_images is None for t in episode):
+            raise ConfigError("these buffers store images: a transition has none")
         out, prev = [], None
         for t in episode:
-            if t.images is None or t.next_images is None:
-                raise ConfigError("these buffers store images: a transition has none")
             same = prev is not None and np.array_equal(prev.next_images, t.images)
             first = out[-1][1] if same else self.frames.put(t.images)
             out.append((first, self.frames.put(t.next_images)))
