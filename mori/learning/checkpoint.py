@@ -38,9 +38,9 @@ from mori.errors import MoriError
 LATEST = "latest"
 FILES = ("state.msgpack", "buffers.npz", "meta.json")
 POLICY = "policy.msgpack"
+"""A kept policy: the agent's parameters alone (no optimiser state, targets or buffers)."""
 AVERAGE = "average.msgpack"
 """In a checkpoint: the averaged parameters evaluations act with (:func:`save_policy`'s format)."""
-"""A kept policy: the agent's parameters alone (no optimiser state, targets or buffers)."""
 _NAME = re.compile(r"^ckpt-(\d+)(?:-(\d+))?$")
 
 FaultHook = Callable[[str], None]
@@ -120,7 +120,7 @@ def save_checkpoint(
         f.flush()
         os.fsync(f.fileno())
     if average is not None:
-        _write(tmp / AVERAGE, flax.serialization.to_bytes(jax.tree.map(np.asarray, average)))
+        _write(tmp / AVERAGE, _params_bytes(average))
     _write(tmp / "meta.json", json.dumps({"step": step, **meta}).encode())
     _fsync_dir(tmp)
     fault("written")
@@ -231,13 +231,18 @@ def load_checkpoint(path: Path, template_state: Any) -> tuple[Any, dict[str, np.
     return state, buffers, meta
 
 
+def _params_bytes(params: Any) -> bytes:
+    """A parameter pytree as a policy file holds it (:func:`load_policy` reads it)."""
+    return flax.serialization.to_bytes(jax.tree.map(np.asarray, params))
+
+
 def save_policy(path: Path, params: Any) -> Path:
     """Write ``params`` (a pytree of arrays) to ``path``, atomically: a policy to keep and
     evaluate, a fraction of a checkpoint's size."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{uuid.uuid4().hex}")
-    _write(tmp, flax.serialization.to_bytes(jax.tree.map(np.asarray, params)))
+    _write(tmp, _params_bytes(params))
     os.replace(tmp, path)
     _fsync_dir(path.parent)
     return path

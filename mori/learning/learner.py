@@ -1024,9 +1024,11 @@ class MoRILearner:
         return path
 
 
+@jax.jit
 def _toward(average, params, w: float):
     """``average`` moved a fraction ``w`` of the way to ``params``, leaf by leaf (floating
-    leaves; others, such as step counts, taken as they are)."""
+    leaves; others, such as step counts, taken as they are). One compiled call, not three
+    dispatches per leaf; ``w`` is traced, so any count of updates reuses it."""
 
     def step(a, p):
         return a + w * (p - a) if jnp.issubdtype(p.dtype, jnp.floating) else p
