@@ -257,21 +257,21 @@ def test_frames_of_overwritten_rows_are_freed_and_their_slots_reused(rng):
     bufs = MoRIBuffers(
         3, 2, demo_capacity=50, success_capacity=50, replay_capacity=20, image_shape=FRAME
     )
-    bufs.add_demonstration(_frames_episode(rng, 4))
+    demo = _frames_episode(rng, 4)
+    bufs.add_demonstration(demo)
     for k in range(30):  # 300 failed policy steps through a 20-row D_replay
         last = _frames_episode(rng, 10, start=100.0 + k, expert=1)
         bufs.add_online_episode(last, success=False)
     # What is held: the demonstration's 5 observations and D_replay's last two episodes' 22.
     assert len(bufs.frames) == 5 + 22
-    assert bufs.frames.nbytes == bufs.frames.chunk * int(np.prod(FRAME))  # one chunk, reused
+    # Freed slots are reused: no slot beyond the most ever held at once (those 27 and the
+    # next episode's 11, stored before it overwrites anything); without reuse, 335 slots.
+    used = np.concatenate([b.frame_ids[: len(b)] for b in (bufs.demo, bufs.success, bufs.replay)])
+    assert used.max() < 5 + 22 + 11
     np.testing.assert_array_equal(
         bufs.replay.gather(np.array([19]))["next_images"][0], last[-1].next_images
     )
-    np.testing.assert_array_equal(bufs.demo.gather(np.array([0]))["images"][0], _first_frames(bufs))
-
-
-def _first_frames(bufs: MoRIBuffers) -> np.ndarray:
-    return bufs.success.gather(np.array([0]))["images"][0]
+    np.testing.assert_array_equal(bufs.demo.gather(np.array([0]))["images"][0], demo[0].images)
 
 
 def test_frames_round_trip_through_a_checkpoint_once_each(rng):

@@ -220,7 +220,7 @@ class ReplayBuffer:
             if ids.shape != (size, 2) or ids.dtype.kind not in "iu":
                 raise ConfigError(f"checkpointed frame ids are {ids.shape} {ids.dtype}")
             if self._own_frames:
-                _check_frames(d.get("frames"), self.frames.frame_shape, ids)
+                self.frames.check(d.get("frames"), ids)
         else:
             for key in ("images", "next_images"):
                 if np.shape(d[key]) != (size, *self.frames.frame_shape):
@@ -251,7 +251,7 @@ class ReplayBuffer:
         if loaded_frames is None and not own and "frame_ids" in d:
             raise ConfigError("a shared frame store's buffer loads through its owner's state")
         if own:
-            loaded_frames = self.frames.load(d.get("frames", _no_frames(self.frames)))
+            loaded_frames = self.frames.load(d.get("frames"))
         self.frame_ids[:] = -1
         if "frame_ids" in d:
             self.frame_ids[:size] = loaded_frames[np.asarray(d["frame_ids"], np.int64)]
@@ -264,25 +264,6 @@ class ReplayBuffer:
                 )
         if own:
             self.frames.release(loaded_frames)
-
-
-def _no_frames(store: FrameStore) -> np.ndarray:
-    return np.zeros((0, *store.frame_shape), np.uint8)
-
-
-def _check_frames(frames, frame_shape: tuple[int, ...], *ids: np.ndarray) -> None:
-    """Raise ConfigError unless ``frames`` are uint8 frames of ``frame_shape`` that every id
-    indexes."""
-    if frames is None:
-        raise ConfigError("the buffer state has frame ids and no frames")
-    if np.shape(frames)[1:] != frame_shape or np.asarray(frames).dtype != np.uint8:
-        raise ConfigError(
-            f"checkpointed frames are {np.shape(frames)[1:]} {np.asarray(frames).dtype}, the "
-            f"buffers hold {frame_shape} uint8"
-        )
-    for i in ids:
-        if i.size and (i.min() < 0 or i.max() >= len(frames)):
-            raise ConfigError("a checkpointed frame id is outside the checkpoint's frames")
 
 
 def lagged_labels(episode: list[Transition], lag: int) -> list[np.ndarray | None]:
@@ -482,12 +463,12 @@ class MoRIBuffers:
             getattr(self, name).check_state_dict(parts[name])
         with_ids = [p["frame_ids"] for p in parts.values() if "frame_ids" in p]
         if self.frames is not None and with_ids:
-            _check_frames(d.get("frames"), self.frames.frame_shape, *with_ids)
+            self.frames.check(d.get("frames"), *with_ids)
         if "counters" not in d or np.shape(d["counters"]) not in ((3,), (4,)):
             raise ConfigError("the buffers' state lacks its counters")
         loaded = None
         if self.frames is not None:
-            loaded = self.frames.load(d["frames"] if with_ids else _no_frames(self.frames))
+            loaded = self.frames.load(d["frames"] if with_ids else None)
         for name, part in parts.items():
             getattr(self, name).load_state_dict(part, loaded)
         if loaded is not None:

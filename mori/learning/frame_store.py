@@ -107,14 +107,27 @@ class FrameStore:
         live, remapped = np.unique(ids, return_inverse=True)
         return self.gather(live), remapped.reshape(ids.shape)
 
-    def load(self, frames: np.ndarray) -> np.ndarray:
-        """Empty the store and fill it with ``frames``; returns their ids, each held once by
-        the caller (rows :meth:`retain` them, then the caller releases its holds)."""
+    def check(self, frames, *ids: np.ndarray) -> None:
+        """Raise ConfigError unless ``frames`` (a checkpoint's) are uint8 frames of this
+        store's shape that every one of ``ids`` indexes."""
+        if frames is None:
+            raise ConfigError("the buffer state has frame ids and no frames")
         frames = np.asarray(frames)
         if frames.shape[1:] != self.frame_shape or frames.dtype != np.uint8:
             raise ConfigError(
                 f"checkpointed frames are {frames.shape[1:]} {frames.dtype}: this store holds "
                 f"{self.frame_shape} uint8"
             )
+        for i in ids:
+            if i.size and (i.min() < 0 or i.max() >= len(frames)):
+                raise ConfigError("a checkpointed frame id is outside the checkpoint's frames")
+
+    def load(self, frames: np.ndarray | None = None) -> np.ndarray:
+        """Empty the store and fill it with ``frames`` (:meth:`check` them first; None: none);
+        returns their ids, each held once by the caller (rows :meth:`retain` them, then the
+        caller releases its holds)."""
         self._chunks, self._refs, self._free = [], np.zeros(0, np.int32), []
+        if frames is None:
+            return np.zeros(0, np.int64)
+        self.check(frames)
         return np.array([self.put(f) for f in frames], np.int64)
