@@ -161,7 +161,10 @@ def test_evaluations_and_kept_policies_judge_the_running_average_of_the_paramete
         np.testing.assert_array_equal(x, y)
     # Training acts with the newest parameters, not the average.
     obs, _ = a.env.reset(seed=1)
-    newest = a.agent.act(a.state.params, a.spaces.state(obs), a._act_key, deterministic=True)
+    state = a.spaces.state(obs)
+    newest = a.agent.act(a.state.params, state, a._act_key, deterministic=True)
+    averaged = a.agent.act(a.average, state, a._act_key, deterministic=True)
+    assert not np.allclose(np.asarray(newest.action), np.asarray(averaged.action), atol=1e-4)
     _, _, out = a.policy_action(obs, deterministic=True)
     np.testing.assert_allclose(np.asarray(out.action), np.asarray(newest.action), atol=1e-6)
 
