@@ -239,8 +239,8 @@ def test_the_end_to_end_paths_buffers_hold_each_rendered_observation_once():
         obs, _ = env.reset(seed=0)
         rendered = [np.stack([obs[k] for k in keys])]
         episode = []
-        for k in range(4):
-            action = np.array([0.5, 0, -0.5 * (k % 2), 0, 0, 0, 1], np.float32)
+        for step in range(4):
+            action = np.array([0.5, 0, -0.5 * (step % 2), 0, 0, 0, 1], np.float32)
             next_obs, reward, terminated, _, _ = env.step(action)
             rendered.append(np.stack([next_obs[k] for k in keys]))
             episode.append(
