@@ -382,3 +382,47 @@ def test_a_hand_slipping_off_the_bar_under_full_spring_force_stays_below_the_vel
     late = TorqueQpConfig(time_budget_s=None, velocity_horizon_s=0.005, velocity_scale=1.0)
     _, info = _replay_slip(ControllerConfig(workspace=DrawerTask().workspace, qp=late))
     assert info.get("reflex") == "joint_velocity_violation"
+
+
+def _quat(axis, angle) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_axisAngle2Quat(q, np.asarray(axis, float), angle)
+    return q
+
+
+def _then(q_world, q_body) -> np.ndarray:
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, q_world, q_body)
+    return out
+
+
+def test_block_yaw_is_the_same_on_every_face_the_cube_rests_on():
+    # A cube tipped onto any face, or turned by 90 degrees, shows the same faces: its yaw, and
+    # the observation's (cos 4 psi, sin 4 psi), must not change (its quaternion does, by up to 2).
+    faces = [_quat((1, 0, 0), a) for a in (0, math.pi / 2, math.pi, -math.pi / 2)]
+    faces += [_quat((0, 1, 0), a) for a in (math.pi / 2, -math.pi / 2)]
+    turns = [_quat((0, 0, 1), k * math.pi / 2) for k in range(4)]
+    for psi in (-0.7, -0.3, 0.0, 0.25, 0.6):
+        upright = _quat((0, 0, 1), psi)
+        assert drawer.square_yaw(upright) == pytest.approx(psi, abs=1e-12)
+        for face in faces:
+            for turn in turns:
+                q = _then(upright, _then(face, turn))
+                assert drawer.square_yaw(q) == pytest.approx(psi, abs=1e-9)
+    # A yaw past 45 degrees is the neighbouring face's: wrapped into [-pi/4, pi/4).
+    assert drawer.square_yaw(_quat((0, 0, 1), 0.9)) == pytest.approx(0.9 - math.pi / 2)
+
+
+def test_object_state_reads_a_tipped_cube_as_the_upright_one(env):
+    env.reset(seed=4)
+    data, task = env.driver.data, env.task
+    a = task._block_qadr
+    q0 = data.qpos[a + 3 : a + 7].copy()
+    psi = drawer.square_yaw(q0)
+    mujoco.mj_forward(env.driver.model, data)
+    upright = task.object_state(env.view())
+    data.qpos[a + 3 : a + 7] = _then(q0, _quat((1, 0, 0), math.pi / 2))
+    mujoco.mj_forward(env.driver.model, data)
+    tipped = task.object_state(env.view())
+    np.testing.assert_allclose(upright[3:5], [math.cos(4 * psi), math.sin(4 * psi)], atol=1e-9)
+    np.testing.assert_allclose(tipped, upright, atol=1e-9)

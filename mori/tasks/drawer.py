@@ -72,8 +72,15 @@ def yaw_of(R: np.ndarray) -> float:
 
 
 def square_yaw(q_wxyz: np.ndarray) -> float:
-    """Yaw of a block with a square footprint, wrapped to its 90-degree symmetry."""
-    yaw = 2.0 * math.atan2(q_wxyz[3], q_wxyz[0])
+    """Yaw of the cube's side faces, wrapped to its 90-degree symmetry, [-pi/4, pi/4), on
+    whichever face it rests: the heading of a body axis other than the most upright one. A
+    cube that tipped over onto another face has the yaw its faces show, not its quaternion's
+    twist about z (which is that only while it stands on its first face)."""
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q_wxyz, dtype=np.float64))
+    R = R.reshape(3, 3)
+    side = (int(np.argmax(np.abs(R[2]))) + 1) % 3
+    yaw = math.atan2(R[1, side], R[0, side])
     return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
 
@@ -87,11 +94,16 @@ class DrawerTask(Task):
     name = "drawer"
     max_steps = 300
     workspace = WorkspaceBox(low=(0.28, -0.25, 0.03), high=(0.75, 0.25, 0.5))
-    object_state_dim = 3 + 4 + 1 + 3 + 3 + 3 + 1
-    """Block position and quaternion (xyzw), drawer opening, handle-bar position; then the
-    block and the bar relative to the TCP and the grasp yaw error (the block's yaw about the
-    TCP's, wrapped to its square's symmetry, [-pi/4, pi/4)): what a policy must otherwise learn
-    to subtract from 20 demonstrations."""
+    object_state_dim = 3 + 2 + 1 + 3 + 3 + 3 + 1
+    """Block position and its yaw as (cos 4 psi, sin 4 psi) (:func:`square_yaw`: the same for
+    every face the cube may rest on, and continuous where psi wraps), drawer opening,
+    handle-bar position; then the block and the bar relative to the TCP and the grasp yaw
+    error (the block's yaw about the TCP's, wrapped to its square's symmetry, [-pi/4, pi/4)):
+    what a policy must otherwise learn to subtract from 20 demonstrations. Not the block's
+    quaternion: a cube knocked onto another face, or spun past 45 degrees, changes it by up to
+    2 with no change a policy should answer to, and the demonstrations' quaternion varies by
+    about 0.01, so the normaliser put those steps 50-100 standard deviations out (7% of
+    D_replay's steps in a 50k drawer run, a9401c4)."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
@@ -199,10 +211,11 @@ class DrawerTask(Task):
         p, q = self.block_pose(view.data)
         bar = self.bar_pos(view.data)
         tcp = view.tcp_pos
+        psi = square_yaw(q)
         return np.r_[
             p,
-            q[1:],
-            q[0],
+            math.cos(4 * psi),
+            math.sin(4 * psi),
             self.opening(view.data),
             bar,
             p - tcp,
