@@ -102,8 +102,8 @@ class DrawerTask(Task):
     what a policy must otherwise learn to subtract from 20 demonstrations. Not the block's
     quaternion: a cube knocked onto another face, or spun past 45 degrees, changes it by up to
     2 with no change a policy should answer to, and the demonstrations' quaternion varies by
-    about 0.01, so the normaliser put those steps 50-100 standard deviations out (7% of
-    D_replay's steps in a 50k drawer run, a9401c4)."""
+    0.01-0.02, so the normaliser put those steps 10-100 standard deviations out (5-7% of
+    D_replay's rows in a 50k drawer run at a9401c4)."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
