@@ -385,3 +385,7 @@ def test_a_frame_store_refuses_what_it_does_not_hold():
     b, c, d = (store.put(np.full(FRAME, v, np.uint8)) for v in (1, 2, 3))
     assert a in (b, c, d) and store.nbytes == 2 * 2 * int(np.prod(FRAME))  # reused, 2 chunks
     np.testing.assert_array_equal(store.gather([d, b])[:, 0, 0, 0, 0], [3, 1])
+    with pytest.raises(ConfigError, match="uint8"):  # refused before the store is emptied
+        store.load(np.zeros((2, *FRAME), np.float32))
+    assert len(store) == 3
+    np.testing.assert_array_equal(store.gather([d, b])[:, 0, 0, 0, 0], [3, 1])

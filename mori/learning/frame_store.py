@@ -123,11 +123,12 @@ class FrameStore:
                 raise ConfigError("a checkpointed frame id is outside the checkpoint's frames")
 
     def load(self, frames: np.ndarray | None = None) -> np.ndarray:
-        """Empty the store and fill it with ``frames`` (:meth:`check` them first; None: none);
-        returns their ids, each held once by the caller (rows :meth:`retain` them, then the
-        caller releases its holds)."""
+        """Empty the store and fill it with ``frames`` (None: none); returns their ids, each
+        held once by the caller (rows :meth:`retain` them, then the caller releases its holds).
+        Frames :meth:`check` refuses leave the store as it was."""
+        if frames is not None:
+            self.check(frames)
         self._chunks, self._refs, self._free = [], np.zeros(0, np.int32), []
         if frames is None:
             return np.zeros(0, np.int64)
-        self.check(frames)
         return np.array([self.put(f) for f in frames], np.int64)
