@@ -80,14 +80,18 @@ def square_yaw(q_wxyz: np.ndarray) -> float:
     mujoco.mju_quat2Mat(R, np.asarray(q_wxyz, dtype=np.float64))
     R = R.reshape(3, 3)
     side = (int(np.argmax(np.abs(R[2]))) + 1) % 3
-    yaw = math.atan2(R[1, side], R[0, side])
-    return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    return _quarter_wrapped(math.atan2(R[1, side], R[0, side]))
 
 
-def grasp_yaw_error(q_wxyz: np.ndarray, view: SimView) -> float:
-    """Turn about world z that aligns the pointing-down hand with the block's faces."""
-    e = square_yaw(q_wxyz) - yaw_of(view.tcp_rot @ R_DOWN.T)
-    return (e + math.pi / 4) % (math.pi / 2) - math.pi / 4
+def _quarter_wrapped(angle: float) -> float:
+    """``angle`` wrapped to a square's symmetry, [-pi/4, pi/4)."""
+    return (angle + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def grasp_yaw_error(block_yaw: float, view: SimView) -> float:
+    """Turn about world z that aligns the pointing-down hand with the block's faces
+    (``block_yaw``: :func:`square_yaw`)."""
+    return _quarter_wrapped(block_yaw - yaw_of(view.tcp_rot @ R_DOWN.T))
 
 
 class DrawerTask(Task):
@@ -220,7 +224,7 @@ class DrawerTask(Task):
             bar,
             p - tcp,
             bar - tcp,
-            grasp_yaw_error(q, view),
+            grasp_yaw_error(psi, view),
         ]
 
     def block_in_drawer(self, data) -> bool:
@@ -354,7 +358,7 @@ class DrawerExpert(ScriptedExpert):
             if ph == 3:  # over the block, yaw aligned, open; down as both errors close
                 self.yaw = square_yaw(block_q)
                 err = float(np.hypot(*(tcp[:2] - block_p[:2])))
-                yaw_err = abs(grasp_yaw_error(block_q, view))
+                yaw_err = abs(grasp_yaw_error(self.yaw, view))
                 z = funnel_height(
                     grasp_z, block_p[2] + PREGRASP_Z, max(err, 0.1 * yaw_err), 0.006, 0.03
                 )
