@@ -397,8 +397,8 @@ def _then(q_world, q_body) -> np.ndarray:
 
 
 def test_block_yaw_is_the_same_on_every_face_the_cube_rests_on():
-    # A cube tipped onto any face, or turned by 90 degrees, shows the same faces: its yaw, and
-    # the observation's (cos 4 psi, sin 4 psi), must not change (its quaternion does, by up to 2).
+    # A cube tipped onto any face, or turned by 90 degrees, shows the same faces: the yaw the
+    # expert turns the hand to must not change (its quaternion does, by up to 2).
     faces = [_quat((1, 0, 0), a) for a in (0, math.pi / 2, math.pi, -math.pi / 2)]
     faces += [_quat((0, 1, 0), a) for a in (math.pi / 2, -math.pi / 2)]
     turns = [_quat((0, 0, 1), k * math.pi / 2) for k in range(4)]
@@ -413,16 +413,22 @@ def test_block_yaw_is_the_same_on_every_face_the_cube_rests_on():
     assert drawer.square_yaw(_quat((0, 0, 1), 0.9)) == pytest.approx(0.9 - math.pi / 2)
 
 
-def test_object_state_reads_a_tipped_cube_as_the_upright_one(env):
+def test_object_state_is_where_things_are_not_how_the_block_is_turned(env):
+    # The layout DrawerTask documents: block, opening, bar, block - TCP, bar - TCP; and nothing
+    # of the block's orientation (its yaw, its quaternion): turned or tipped, the same numbers.
     env.reset(seed=4)
-    data, task = env.driver.data, env.task
+    data, task, view = env.driver.data, env.task, env.view()
+    p, q0 = task.block_pose(data)
+    bar, tcp = task.bar_pos(data), view.tcp_pos
+    state = task.object_state(view)
+    assert state.shape == (task.object_state_dim,) == (13,)
+    np.testing.assert_allclose(state[0:3], p, atol=1e-12)
+    assert state[3] == pytest.approx(task.opening(data), abs=1e-12)
+    np.testing.assert_allclose(state[4:7], bar, atol=1e-12)
+    np.testing.assert_allclose(state[7:10], p - tcp, atol=1e-12)
+    np.testing.assert_allclose(state[10:13], bar - tcp, atol=1e-12)
     a = task._block_qadr
-    q0 = data.qpos[a + 3 : a + 7].copy()
-    psi = drawer.square_yaw(q0)
-    mujoco.mj_forward(env.driver.model, data)
-    upright = task.object_state(env.view())
-    data.qpos[a + 3 : a + 7] = _then(q0, _quat((1, 0, 0), math.pi / 2))
-    mujoco.mj_forward(env.driver.model, data)
-    tipped = task.object_state(env.view())
-    np.testing.assert_allclose(upright[3:5], [math.cos(4 * psi), math.sin(4 * psi)], atol=1e-9)
-    np.testing.assert_allclose(tipped, upright, atol=1e-9)
+    for turn in (_quat((0, 0, 1), 0.6), _quat((1, 0, 0), math.pi / 2), _quat((0, 1, 0), 0.3)):
+        data.qpos[a + 3 : a + 7] = _then(q0, turn)
+        mujoco.mj_forward(env.driver.model, data)
+        np.testing.assert_allclose(task.object_state(env.view()), state, atol=1e-9)

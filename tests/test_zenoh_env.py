@@ -87,7 +87,7 @@ def test_the_zenoh_env_is_the_in_process_env_over_the_wire(drawer_node):
         assert last["gripper_width"][0] < 0.005 and ref_last["gripper_width"][0] < 0.005
         assert np.all(np.isfinite(last["wrench"]))
         # The object state follows the TCP (block relative to the TCP).
-        np.testing.assert_allclose(last["object"][9:12], ref_last["object"][9:12], atol=0.01)
+        np.testing.assert_allclose(last["object"][7:10], ref_last["object"][7:10], atol=0.01)
         assert env.arm.status.counter("nonfinite") == 0
         # A second client cannot take the arm while this one holds the lease.
         with pytest.raises(DriverError, match="refused the lease"):

@@ -98,16 +98,15 @@ class DrawerTask(Task):
     name = "drawer"
     max_steps = 300
     workspace = WorkspaceBox(low=(0.28, -0.25, 0.03), high=(0.75, 0.25, 0.5))
-    object_state_dim = 3 + 2 + 1 + 3 + 3 + 3 + 1
-    """Block position and its yaw as (cos 4 psi, sin 4 psi) (:func:`square_yaw`: the same for
-    every face the cube may rest on, and continuous where psi wraps), drawer opening,
-    handle-bar position; then the block and the bar relative to the TCP and the grasp yaw
-    error (the block's yaw about the TCP's, wrapped to its square's symmetry, [-pi/4, pi/4)):
-    what a policy must otherwise learn to subtract from 20 demonstrations. Not the block's
-    quaternion: a cube knocked onto another face, or spun past 45 degrees, changes it by up to
-    2 with no change a policy should answer to, and the demonstrations' quaternion varies by
-    0.01-0.02, so the normaliser put those steps 10-100 standard deviations out (5-7% of
-    D_replay's rows in a 50k drawer run at a9401c4)."""
+    object_state_dim = 3 + 1 + 3 + 3 + 3
+    """Block position, drawer opening, handle-bar position; then the block and the bar relative
+    to the TCP (what a policy must otherwise learn to subtract from 20 demonstrations). Not the
+    block's yaw, which the cameras do not show either (docs/vision.md) and the grasp does not
+    need (the closing fingers square a cube turned up to 45 degrees); given it, the state
+    policy learned the drawer worse (docs/results.md, "The drawer's state policy without the
+    block's yaw"). Not its quaternion either: a cube knocked
+    onto another face changes it by up to 2 with no change a policy should answer to. The
+    scripted expert reads the yaw from the scene itself (:func:`square_yaw`)."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
@@ -212,20 +211,10 @@ class DrawerTask(Task):
         return data.geom_xpos[self._bar].copy()
 
     def object_state(self, view: SimView) -> np.ndarray:
-        p, q = self.block_pose(view.data)
+        p, _ = self.block_pose(view.data)
         bar = self.bar_pos(view.data)
         tcp = view.tcp_pos
-        psi = square_yaw(q)
-        return np.r_[
-            p,
-            math.cos(4 * psi),
-            math.sin(4 * psi),
-            self.opening(view.data),
-            bar,
-            p - tcp,
-            bar - tcp,
-            grasp_yaw_error(psi, view),
-        ]
+        return np.r_[p, self.opening(view.data), bar, p - tcp, bar - tcp]
 
     def block_in_drawer(self, data) -> bool:
         p, _ = self.block_pose(data)
