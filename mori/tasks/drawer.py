@@ -100,13 +100,15 @@ class DrawerTask(Task):
     workspace = WorkspaceBox(low=(0.28, -0.25, 0.03), high=(0.75, 0.25, 0.5))
     object_state_dim = 3 + 1 + 3 + 3 + 3
     """Block position, drawer opening, handle-bar position; then the block and the bar relative
-    to the TCP (what a policy must otherwise learn to subtract from 20 demonstrations). Not the
-    block's yaw, which the cameras do not show either (docs/vision.md) and the grasp does not
-    need (the closing fingers square a cube turned up to 45 degrees); given it, the state
-    policy learned the drawer worse (docs/results.md, "The drawer's state policy without the
-    block's yaw"). Not its quaternion either: a cube knocked
-    onto another face changes it by up to 2 with no change a policy should answer to. The
-    scripted expert reads the yaw from the scene itself (:func:`square_yaw`)."""
+    to the TCP (what a policy must otherwise learn to subtract from 20 demonstrations).
+
+    Not the block's yaw, which the cameras do not show either (docs/vision.md) and the grasp
+    does not need (the expert grasping at the hand's yaw 0, never turning, wins 30 of 30 noisy
+    episodes): without it the preset ends at 0.60 over four seeds at 20k (48 of 80 final
+    episodes), with it as (cos 4 psi, sin 4 psi) and the grasp yaw error at 0.475 (38 of 80),
+    docs/results.md, "The drawer's state policy without the block's yaw". Not its quaternion
+    either: a cube knocked onto another face changes it by up to 2 with no change a policy
+    should answer to. The scripted expert reads the yaw from the scene (:func:`square_yaw`)."""
 
     def add_to_scene(self, spec: mujoco.MjSpec) -> None:
         wood, dark = (0.6, 0.45, 0.3, 1.0), (0.3, 0.3, 0.3, 1.0)
