@@ -218,26 +218,40 @@ def test_a_logged_learner_episode_on_the_fr3_analyses_like_the_episode_in_memory
     from mori.tasks import make_task
 
     env = Fr3Env(make_task("drawer"))
-    cfg = LearnerConfig(
-        agent=MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16)), seed=5, control_log_every=50
-    )
-    learner = MoRILearner(env, cfg)
-    seen = []
-    path = tmp_path / "ep.mcap"
+    step0, last = env.step, {}
+
+    def step(action):  # the episode's final observation, which no step is seen from
+        out = step0(action)
+        last["tcp"] = out[0]["tcp_pos"].astype(float)
+        return out
+
+    env.step = step
+    # An untrained gate may never switch on a seed (its initial weights put every state on one
+    # side), and which seeds do moves with the observation's size: the first of a few seeded
+    # learners whose episode switches experts (at c8dacae, seed 1).
     try:
-        with EpisodeLog(path) as log:
-            result = learner.run_episode(
-                train=False, seed=2, on_step=lambda d: seen.append(d), log=log
+        for seed in (1, 2, 3, 4):
+            cfg = LearnerConfig(
+                agent=MoRIConfig(hidden=(32, 32), gate_hidden=(16, 16)),
+                seed=seed,
+                control_log_every=50,
             )
+            learner = MoRILearner(env, cfg)
+            seen: list[dict] = []
+            path = tmp_path / f"ep-{seed}.mcap"
+            with EpisodeLog(path) as log:
+                result = learner.run_episode(train=False, seed=2, on_step=seen.append, log=log)
+            if len({d["expert"] for d in seen}) > 1:
+                break
     finally:
         env.close()
-    tcp = [d["obs"]["tcp_pos"].astype(float) for d in seen]
+    tcp = [d["obs"]["tcp_pos"].astype(float) for d in seen] + [last["tcp"]]
     experts = [d["expert"] for d in seen]
     direct = []
-    for k in range(1, len(seen) - 1):
+    for k in range(1, len(seen)):
         if experts[k] != experts[k - 1]:
             direct.append(float(np.linalg.norm(tcp[k + 1] - tcp[k])))
-    assert direct, "the seeded episode was expected to switch experts"
+    assert direct, "none of the seeded episodes switched experts"
     analysed = analyze_switches([path])
     assert analysed["switch_jump_m"]["all"]["n"] == len(direct)
     assert analysed["switch_jump_m"]["all"]["mean"] == pytest.approx(np.mean(direct), rel=1e-6)
