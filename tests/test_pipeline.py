@@ -22,10 +22,9 @@ from mori.errors import ConfigError
 from mori.hil.sim_human import RELEASES
 from mori.learning.checkpoint import latest_checkpoint
 from mori.learning.episode_log import read_log
-from mori.learning.learner import MoRILearner
 from mori.pipeline import config as run_config
 from mori.pipeline import experiments
-from mori.pipeline.train import restore_for_eval, simulated_setup
+from mori.pipeline.train import restored_setup
 from mori.tasks.drawer import DrawerTask
 from mori.tools.cli import build_parser, main, resolve_train_config
 
@@ -562,9 +561,8 @@ def test_a_kept_policy_loads_into_this_version_and_acts(policy):
     networks that would orphan them fails here, not on a user's `mori eval`."""
     kept = policy.parent
     config = run_config.load(kept / "config.toml")
-    with simulated_setup(config, human=False) as env:
-        learner = MoRILearner(env, config.learner_config(kept))
-        assert restore_for_eval(learner, kept) == policy
+    with restored_setup(config, kept, human=False) as (env, learner, read):
+        assert read == policy
         obs, _ = env.reset(seed=10_000)
         for deterministic in (True,) * 20 + (False,) * 20:
             action, expert, _ = learner.policy_action(obs, deterministic=deterministic)

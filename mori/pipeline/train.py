@@ -116,6 +116,19 @@ def simulated_setup(config: TrainConfig, *, human: bool) -> Iterator[Interventio
             human_session.close()
 
 
+@contextmanager
+def restored_setup(
+    config: TrainConfig, run_dir: Path, *, human: bool, at: int | None = None
+) -> Iterator[tuple[InterventionWrapper, MoRILearner, Path]]:
+    """A finished run's policy in its task: :func:`simulated_setup`, a learner of the run's
+    config and :func:`restore_for_eval`'s policy in it; yields the environment, the learner and
+    the file or folder read."""
+    run_dir = Path(run_dir)
+    with simulated_setup(config, human=human) as env:
+        learner = MoRILearner(env, config.learner_config(run_dir))
+        yield env, learner, restore_for_eval(learner, run_dir, at)
+
+
 class Metrics:
     """Appends one JSON line per record (flushed: a killed run keeps what it wrote)."""
 
@@ -668,9 +681,7 @@ def evaluate_run(
     if n < 1:
         raise ConfigError(f"--episodes must be at least 1, got {n}")
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
-    with simulated_setup(config, human=False) as env:
-        learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir), at)
+    with restored_setup(config, run_dir, human=False, at=at) as (env, learner, ckpt):
         if at is not None:  # a kept evaluation's policy: its counts are in its record
             trained = _eval_counts(Path(run_dir), at)
         elif ckpt.name == POLICY:  # an exported run: its counts are in its own report
@@ -711,10 +722,8 @@ def fit_run(
         raise ConfigError(f"{path} does not exist: give the run's demonstrations with --demos")
     _, episodes = load_demos(path)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=False))
-    with simulated_setup(config, human=False) as env:
+    with restored_setup(config, run_dir, human=False, at=at) as (env, learner, ckpt):
         check_demos_fit(path, episodes, env)
-        learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, run_dir, at)
         fit = demo_fit(learner, episodes, force)
     return {
         "run": str(run_dir),
@@ -839,10 +848,8 @@ def assist_run(
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
     force = config.algorithm.forced_expert
     rows, alone_results, assisted_results = [], [], []
-    with simulated_setup(config, human=True) as env:
+    with restored_setup(config, run_dir, human=True, at=at) as (env, learner, ckpt):
         person = env.human
-        learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir), at)
         bar = progress_bar(2 * episodes, 0, progress, desc=f"alone / with {model}", unit="ep")
         for i in range(episodes):
             env.enabled = False
@@ -925,11 +932,9 @@ def watch_run(
     check_buildable(config)
     config = dataclasses.replace(config, run=dataclasses.replace(config.run, human=True))
     rows = []
-    with simulated_setup(config, human=True) as env:
+    with restored_setup(config, run_dir, human=True, at=at) as (env, learner, ckpt):
         person = env.human
         person.watch_only = True
-        learner = MoRILearner(env, config.learner_config(run_dir))
-        ckpt = restore_for_eval(learner, Path(run_dir), at)
         for i in range(episodes):
             before = dict(person.reasons)
             # The evaluation's episode seeds and sampling keys, so the successes match `mori eval`.
