@@ -22,7 +22,7 @@ from mori.tasks.towel_box import (
     LID_REST_Z,
 )
 from mori.tasks.towel_fold import PLACE_ABOVE, TOWEL
-from mori.tasks.towel_moves import SUBPHASES
+from mori.tasks.towel_moves import SUBPHASES, Move, MoveExpert
 
 
 @pytest.fixture(scope="module")
@@ -241,3 +241,52 @@ def test_the_fold_expert_double_folds_seeded_towels(fold_env):
     # Two episodes here; the 20-episode rate is `mori bench env --task towel_fold
     # --expert-episodes 20`.
     assert expert_wins(fold_env, range(2)) == 2
+
+
+def test_a_stack_that_came_apart_is_picked_at_its_first_vertex(fold_env):
+    # Two corners meant to lie on each other: at 3 cm apart their mean is 1.5 cm from both,
+    # out of the pads' reach (PINCH_RADIUS_XY) of either, so a pick there would take nothing.
+    # The pinch is closed by hand at the pick point on the set state (no time passes).
+    env, towel = fold_env, fold_env.task.towel
+    model, data, m = env.driver.model, env.driver.data, TOWEL.count - 1
+    first, second = towel.vertex(0, m), towel.vertex(m, m)
+    for apart, both in ((0.03, False), (0.006, True)):
+        env.reset(seed=0)
+        x = towel.positions(data)
+        x[second] = x[first] + (apart, 0.0, 0.006)
+        _set_towel(env, x)
+        pick = towel.pick_point(data, (first, second))
+        aim = x[[first, second]].mean(axis=0) if both else x[first]
+        np.testing.assert_allclose(pick[:2], aim[:2], atol=1e-9)
+        towel.update_pinch(model, data, pick, 0.08)  # open
+        towel.update_pinch(model, data, pick, 0.0)  # closed at the pick point
+        held = set(towel.pinched(data).tolist())
+        assert held == ({first, second} if both else {first}), (apart, held)
+        towel.update_pinch(model, data, pick, 0.08)
+
+
+def test_the_move_expert_goes_on_after_empty_picks(fold_env):
+    # A pick point with no cloth under it: the fingers close on nothing each time; after
+    # MAX_TRIES the expert goes on to the next move instead of trying for ever.
+    env, towel = fold_env, fold_env.task.towel
+    env.reset(seed=0)
+    corner = towel.vertex(TOWEL.count - 1, 0)
+    bare = np.array([0.35, 0.2, 0.013])
+    nothing = Move(
+        pick=lambda view: bare,
+        place=lambda view: bare + (0.05, 0.0, 0.0),
+        holding=lambda view: towel.holds_any(view.data, (corner,)),
+    )
+    real = Move(
+        pick=lambda view: towel.pick_point(view.data, (corner,)),
+        place=lambda view: towel.positions(view.data)[towel.vertex(0, 0)] + (0, 0, 0.015),
+        holding=lambda view: towel.holds_any(view.data, (corner,)),
+    )
+    expert = MoveExpert((nothing, real), np.random.default_rng(0), 0.0)
+    for _ in range(300):
+        env.step(expert(env.view()))
+        if expert.phase >= SUBPHASES:
+            break
+    assert expert.phase >= SUBPHASES  # on to the real move
+    assert expert.tries == {0: MoveExpert.MAX_TRIES}
+    assert len(towel.pinched(env.driver.data)) == 0

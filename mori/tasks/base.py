@@ -49,16 +49,24 @@ def toward(
     grip: float,
     yaw: float = 0.0,
     max_step: float = ACTION_TRANSLATION,
+    gain: float = 1.0,
     rng: np.random.Generator | None = None,
     noise: float = 0.0,
 ) -> np.ndarray:
     """The 7-D action that moves the TCP toward ``target`` by at most ``max_step`` per step,
-    turns it to point down at ``yaw`` about the world z axis, and commands the gripper."""
+    turns it to point down at ``yaw`` about the world z axis, and commands the gripper.
+
+    ``gain`` is the share of the remaining error (position and orientation) asked for in one
+    step. The controller adds each action to its target, which the arm follows a step or so
+    late, so at ``gain`` 1 a hand that arrives at speed overshoots and rings: from rest 8-12 cm
+    away, up to 0.9 cm over and 6-8 steps to settle within 6 mm (0.3 cm and 4 steps at 0.5);
+    in towel_fold's descent onto a vertex near the floor (scene 107) it swung +-2.5 cm, the
+    hand's pitch rocking with it, for 20 steps and more."""
     a = np.zeros(7)
-    a[:3] = np.clip((np.asarray(target) - view.tcp_pos) / max_step, -1, 1) * (
+    a[:3] = np.clip(gain * (np.asarray(target) - view.tcp_pos) / max_step, -1, 1) * (
         max_step / ACTION_TRANSLATION
     )
-    a[3:6] = np.clip(rotation_to_down(view, yaw) / ACTION_ROTATION, -1, 1)
+    a[3:6] = np.clip(gain * rotation_to_down(view, yaw) / ACTION_ROTATION, -1, 1)
     a[6] = grip
     if noise > 0 and rng is not None:
         a[:6] += rng.normal(0.0, noise, 6)
@@ -140,6 +148,8 @@ class ScriptedExpert(abc.ABC):
     rng: np.random.Generator | None = None
     noise: float = 0.0
     """Std of the Gaussian noise on the delta pose of every action (0: none)."""
+    gain: float = 1.0
+    """Share of the remaining distance asked for per step (:func:`toward`)."""
 
     def aim_at(
         self,
@@ -150,7 +160,7 @@ class ScriptedExpert(abc.ABC):
         yaw: float = 0.0,
         max_step: float = ACTION_TRANSLATION,
     ) -> np.ndarray:
-        """:func:`toward` with the expert's own noise, remembering the aim."""
+        """:func:`toward` with the expert's own noise and gain, remembering the aim."""
         self.aim = Aim(np.asarray(target, dtype=float).copy(), float(yaw), float(grip), max_step)
         return toward(
             view,
@@ -158,6 +168,7 @@ class ScriptedExpert(abc.ABC):
             grip=grip,
             yaw=yaw,
             max_step=max_step,
+            gain=self.gain,
             rng=self.rng,
             noise=self.noise,
         )

@@ -159,9 +159,13 @@ class Towel:
         self.set_positions(model, data, self._made_at + (offset_xy[0], offset_xy[1], 0.0))
 
     def pick_point(self, data: mujoco.MjData, vertices) -> np.ndarray:
-        """Where the TCP closes to pinch ``vertices``: above their mean, fingertips clear of
+        """Where the TCP closes to pinch ``vertices``: above their mean when one pinch takes
+        them all (each within ``PINCH_PATCH`` of the first), else above the first (the mean of
+        a stack that came apart lies out of the pads' reach of every one); fingertips clear of
         the floor."""
-        p = self.positions(data)[list(vertices)].mean(axis=0)
+        x = self.positions(data)[list(vertices)]
+        together = bool(np.all(np.linalg.norm(x[:, :2] - x[0, :2], axis=1) < PINCH_PATCH))
+        p = x.mean(axis=0) if together else x[0]
         return np.array([p[0], p[1], max(p[2] + PICK_ABOVE, PICK_MIN_Z)])
 
     def holds_any(self, data: mujoco.MjData, vertices) -> bool:

@@ -80,6 +80,14 @@ class MoveExpert(ScriptedExpert):
     until it has none; ``phase`` counts sub-steps over the whole task."""
 
     POS_TOL = 0.006
+    gain = 0.5
+    """:func:`mori.tasks.base.toward`'s: a hand that rings about its pick point closes a vertex
+    spacing's fraction off it. The towel_fold expert within the time limit, 30 scenes clean
+    and 30 with action noise 0.1: 51 of 60 at 0.5, 46 at 1 (docs/results.md, "The towel
+    experts' moves")."""
+    MAX_TRIES = 3
+    """Picks of one move that come up empty (or slip) before the expert goes on without it (a
+    point the pads cannot take stays so; the corrective moves may mend what it left undone)."""
     COLUMN_RADIUS = 0.01
     """m from the vertical through the pick point within which the hand counts as over it."""
 
@@ -98,6 +106,9 @@ class MoveExpert(ScriptedExpert):
         self.wait = 0
         self.waypoints: tuple[np.ndarray, ...] = ()
         self.waypoint = 0
+        self.close_at: np.ndarray | None = None
+        self.tries: dict[int, int] = {}
+        """Empty picks per move."""
 
     def _toward(self, view: SimView, target, grip: float) -> np.ndarray:
         return self.aim_at(view, target, grip=grip)
@@ -113,6 +124,7 @@ class MoveExpert(ScriptedExpert):
     def _start_carry(self, view: SimView, mv: Move) -> None:
         self.phase = self.phase // SUBPHASES * SUBPHASES + 3
         self.wait = self.waypoint = 0
+        self.close_at = None
         place = np.asarray(mv.place(view), float)
         self.waypoints = (*mv.path(view.tcp_pos.copy(), place, mv.travel_z), place)
 
@@ -154,8 +166,10 @@ class MoveExpert(ScriptedExpert):
                 return self._toward(view, (p[0], p[1], self.moves[-1].travel_z), OPEN)
             mv = self.moves[k]
             p = view.tcp_pos
-            if sub == 3 and not mv.holding(view):  # it slipped: pick it again
-                self.phase, self.wait = k * SUBPHASES, 0
+            if sub == 3 and not mv.holding(view):  # it slipped: pick it again, or give up
+                self.tries[k] = self.tries.get(k, 0) + 1
+                given_up = self.tries[k] >= self.MAX_TRIES
+                self.phase, self.wait = (k + given_up) * SUBPHASES, 0
                 continue
             if sub == 0:  # above the pick point, open
                 pick = mv.pick(view)
@@ -168,14 +182,16 @@ class MoveExpert(ScriptedExpert):
                 target = mv.pick(view)
                 if self._at(view, target):
                     self._next()
+                    self.close_at = np.asarray(target, float)
                     continue
                 return self._toward(view, target, OPEN)
-            if sub == 2:  # close, in place
+            if sub == 2:  # close on the pick point (the hand arrives moving: held where it
+                # is, it would drift a vertex spacing's fraction on and pinch a neighbour)
                 self.wait += 1
                 if self.wait > mv.close_steps:
                     self._start_carry(view, mv)
                     continue
-                return self._toward(view, p, CLOSE)
+                return self._toward(view, p if self.close_at is None else self.close_at, CLOSE)
             if sub == 3:  # carry: through the waypoints, the last one the place point
                 target = self.waypoints[self.waypoint]
                 last = self.waypoint == len(self.waypoints) - 1
