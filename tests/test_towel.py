@@ -290,3 +290,28 @@ def test_the_move_expert_goes_on_after_empty_picks(fold_env):
     assert expert.phase >= SUBPHASES  # on to the real move
     assert expert.tries == {0: MoveExpert.MAX_TRIES}
     assert len(towel.pinched(env.driver.data)) == 0
+
+
+def test_the_fold_expert_closes_its_fingers_while_it_still_descends(fold_env):
+    # Written to be imitated: the close is a stretch of the path, not one state at the pick
+    # point where the arm's label is zero (a copy then stands there with open fingers).
+    env, towel = fold_env, fold_env.task.towel
+    env.reset(seed=0)
+    expert = env.task.expert(np.random.default_rng(0))
+    corner = towel.vertex(TOWEL.count - 1, 0)
+    pick = towel.pick_point(env.driver.data, (corner,))
+    closing_above, at_pick_open = [], 0
+    for _ in range(80):
+        view = env.view()
+        action = expert(view)
+        above = view.tcp_pos[2] - pick[2]
+        if action[6] <= -0.5 and view.gripper_width > 0.07:  # the fingers still open
+            closing_above.append(above)
+        if abs(above) < MoveExpert.POS_TOL and action[6] >= 0.5:
+            at_pick_open += 1
+        env.step(action)
+        if towel.holds_any(env.driver.data, (corner,)):
+            break
+    assert towel.holds_any(env.driver.data, (corner,))
+    assert max(closing_above) > MoveExpert.POS_TOL  # the close began on the way down
+    assert at_pick_open == 0  # never open at the pick point

@@ -85,6 +85,13 @@ class MoveExpert(ScriptedExpert):
     spacing's fraction off it. The towel_fold expert within the time limit, 30 scenes clean
     and 30 with action noise 0.1: 51 of 60 at 0.5, 46 at 1 (docs/results.md, "The towel
     experts' moves")."""
+    CLOSE_FROM = 0.02
+    """m above the pick point from which the fingers close as the hand descends. Written to be
+    imitated: closed only once there, the close is one state among the descent's open ones
+    (a learned copy then stands at the pick point with open fingers, towel_fold at 284904c);
+    closing while still descending makes it a stretch of the path, as the drawer expert's."""
+    RISE = 0.01
+    """m above the hand it aims at while it lets go: a release that moves on, not a stop."""
     MAX_TRIES = 3
     """Picks of one move that come up empty (or slip) before the expert goes on without it (a
     point the pads cannot take stays so; the corrective moves may mend what it left undone)."""
@@ -178,13 +185,16 @@ class MoveExpert(ScriptedExpert):
                     self._next()
                     continue
                 return self._toward(view, target, OPEN)
-            if sub == 1:  # down onto it
+            if sub == 1:  # down onto it, the fingers closing over the last CLOSE_FROM
                 target = mv.pick(view)
                 if self._at(view, target):
+                    closing = self.wait
                     self._next()
-                    self.close_at = np.asarray(target, float)
+                    self.wait, self.close_at = closing, np.asarray(target, float)
                     continue
-                return self._toward(view, target, OPEN)
+                near = p[2] - target[2] < self.CLOSE_FROM
+                self.wait += near
+                return self._toward(view, target, CLOSE if near else OPEN)
             if sub == 2:  # close on the pick point (the hand arrives moving: held where it
                 # is, it would drift a vertex spacing's fraction on and pinch a neighbour)
                 self.wait += 1
@@ -202,12 +212,12 @@ class MoveExpert(ScriptedExpert):
                         self.waypoint += 1
                     continue
                 return self._toward(view, target, CLOSE)
-            if sub == 4:  # let go
+            if sub == 4:  # let go, rising slowly
                 self.wait += 1
                 if self.wait > mv.open_steps:
                     self._next()
                     continue
-                return self._toward(view, p, OPEN)
+                return self._toward(view, p + (0.0, 0.0, self.RISE), OPEN)
             # sub == 5: straight up
             target = (p[0], p[1], mv.travel_z)
             if p[2] > mv.travel_z - 0.015:
