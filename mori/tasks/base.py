@@ -149,7 +149,7 @@ class ScriptedExpert(abc.ABC):
     noise: float = 0.0
     """Std of the Gaussian noise on the delta pose of every action (0: none)."""
     gain: float = 1.0
-    """Share of the remaining distance asked for per step (:func:`toward`)."""
+    """Share of the remaining error asked for per step (:func:`toward`)."""
 
     def aim_at(
         self,

@@ -1,7 +1,8 @@
 """Scripted pick-carry-place moves, the building block of the towel tasks' experts.
 
-A move closes the fingers at a pick point, carries what it holds through waypoints (by default
-up to a travel height, across, and down) and opens them at a place point. The pick point is read
+A move closes the fingers as it arrives at a pick point, carries what it holds through
+waypoints (by default up to a travel height, across, and down) and opens them at a place
+point, rising. The pick point is read
 from the simulation every step until the fingers close (a towel moves); the waypoints and the
 place point are fixed when the carry starts (a place point read off a towel would otherwise
 move with whatever the hand drags along). A move whose object slipped away starts
@@ -82,9 +83,9 @@ class MoveExpert(ScriptedExpert):
     POS_TOL = 0.006
     gain = 0.5
     """:func:`mori.tasks.base.toward`'s: a hand that rings about its pick point closes a vertex
-    spacing's fraction off it. The towel_fold expert within the time limit, 30 scenes clean
-    and 30 with action noise 0.1: 51 of 60 at 0.5, 46 at 1 (docs/results.md, "The towel
-    experts' moves")."""
+    spacing's fraction off it. The towel_fold expert within the time limit at 284904c, 30
+    scenes clean and 30 with action noise 0.1: 51 of 60 at 0.5, 46 at 1 (docs/results.md,
+    "The towel experts' moves")."""
     CLOSE_FROM = 0.02
     """m above the pick point from which the fingers close as the hand descends. Written to be
     imitated: closed only once there, the close is one state among the descent's open ones
@@ -115,7 +116,7 @@ class MoveExpert(ScriptedExpert):
         self.waypoint = 0
         self.close_at: np.ndarray | None = None
         self.tries: dict[int, int] = {}
-        """Empty picks per move."""
+        """Empty picks and slips per move."""
 
     def _toward(self, view: SimView, target, grip: float) -> np.ndarray:
         return self.aim_at(view, target, grip=grip)
@@ -193,7 +194,7 @@ class MoveExpert(ScriptedExpert):
                     self.wait, self.close_at = closing, np.asarray(target, float)
                     continue
                 near = p[2] - target[2] < self.CLOSE_FROM
-                self.wait += near
+                self.wait += int(near)
                 return self._toward(view, target, CLOSE if near else OPEN)
             if sub == 2:  # close on the pick point (the hand arrives moving: held where it
                 # is, it would drift a vertex spacing's fraction on and pinch a neighbour)
