@@ -59,7 +59,7 @@ def toward(
     ``gain`` is the share of the remaining error (position and orientation) asked for in one
     step. The controller adds each action to its target, which the arm follows a step or so
     late, so at ``gain`` 1 a hand that arrives at speed overshoots and rings: from rest 8-12 cm
-    away, up to 0.9 cm over and 6-8 steps to settle within 6 mm (0.3 cm and 4 steps at 0.5);
+    away, up to 0.9 cm over and 6-8 steps to settle within 6 mm (0.3 cm and 4-5 at 0.5);
     in towel_fold's descent onto a vertex near the floor (scene 107) it swung +-2.5 cm, the
     hand's pitch rocking with it, for 20 steps and more."""
     a = np.zeros(7)

@@ -1,12 +1,11 @@
 """Scripted pick-carry-place moves, the building block of the towel tasks' experts.
 
-A move closes the fingers as it arrives at a pick point, carries what it holds through
-waypoints (by default up to a travel height, across, and down) and opens them at a place
-point, rising. The pick point is read
-from the simulation every step until the fingers close (a towel moves); the waypoints and the
-place point are fixed when the carry starts (a place point read off a towel would otherwise
-move with whatever the hand drags along). A move whose object slipped away starts
-again from above the pick point.
+A move closes the fingers as it arrives at a pick point, carries what it holds through waypoints
+(by default up to a travel height, across, and down) and opens them at a place point, rising.
+The pick point is read from the simulation every step until the fingers close (a towel moves);
+the waypoints and the place point are fixed when the carry starts (a place point read off a
+towel would otherwise move with whatever the hand drags along). A move whose object slipped away
+starts again from above the pick point.
 
 A move may say how its result looks (``done``): :meth:`MoveExpert.sync` then reads the stage off
 the scene, as the person judging a policy does (the lid is off, the corner is folded over).
@@ -132,7 +131,6 @@ class MoveExpert(ScriptedExpert):
     def _start_carry(self, view: SimView, mv: Move) -> None:
         self.phase = self.phase // SUBPHASES * SUBPHASES + 3
         self.wait = self.waypoint = 0
-        self.close_at = None
         place = np.asarray(mv.place(view), float)
         self.waypoints = (*mv.path(view.tcp_pos.copy(), place, mv.travel_z), place)
 
@@ -188,10 +186,9 @@ class MoveExpert(ScriptedExpert):
                 return self._toward(view, target, OPEN)
             if sub == 1:  # down onto it, the fingers closing over the last CLOSE_FROM
                 target = mv.pick(view)
-                if self._at(view, target):
-                    closing = self.wait
-                    self._next()
-                    self.wait, self.close_at = closing, np.asarray(target, float)
+                if self._at(view, target):  # on to the close, its steps so far kept in wait
+                    self.phase += 1
+                    self.close_at = np.asarray(target, float)
                     continue
                 near = p[2] - target[2] < self.CLOSE_FROM
                 self.wait += int(near)
